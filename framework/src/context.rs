@@ -1,0 +1,289 @@
+//! What a stage sees: [`SetupCtx`] for `init` (full access) and [`StageCtx`] for a step (only
+//! what the stage declared).
+
+use std::cell::{Ref, RefMut};
+use std::path::{Path, PathBuf};
+
+use glam::IVec3;
+
+use crate::error::StageError;
+use crate::field::{Element, Value};
+use crate::lattice::Lattice;
+use crate::report::FrameRecord;
+use crate::resources::{Ledger, Resources};
+use crate::scene::Scene;
+use crate::stage::{Key, StageInfo};
+use crate::store::Store;
+
+/// Simulation time of a step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Time {
+    /// Frame number, 1-based while stepping (0 = the initial state).
+    pub frame: u32,
+    /// Substep within the frame, 0-based.
+    pub substep: u32,
+    /// Simulated time at the start of this step, s.
+    pub t: f64,
+    /// Length of this step, s.
+    pub dt: f64,
+}
+
+/// Structural changes a stage asks for; applied by the scheduler right after the stage.
+#[derive(Debug, Default)]
+pub struct Commands {
+    pub(crate) spawns: Vec<(Vec<(&'static str, Value)>, Option<IVec3>)>,
+    pub(crate) despawns: Vec<usize>,
+}
+
+impl Commands {
+    /// Applies and clears the queued changes: removals first (indices as seen by the stage),
+    /// then insertions in the order they were queued.
+    pub(crate) fn apply(&mut self, store: &mut Store) -> Result<(), StageError> {
+        store.remove(&self.despawns);
+        self.despawns.clear();
+        for (values, cell) in self.spawns.drain(..) {
+            store.push(&values, cell)?;
+        }
+        Ok(())
+    }
+    /// Whether nothing is queued.
+    pub fn is_empty(&self) -> bool {
+        self.spawns.is_empty() && self.despawns.is_empty()
+    }
+}
+
+/// Where files come from and go to.
+#[derive(Clone, Debug, Default)]
+pub struct Paths {
+    /// Directory of the scene file (relative mesh paths are tried here first).
+    pub scene_dir: PathBuf,
+    /// Model directory (`ICEMELT_MODELS`, default `models/`).
+    pub model_dir: PathBuf,
+    /// The run directory (outputs).
+    pub out_dir: PathBuf,
+}
+
+impl Paths {
+    /// Resolves an input file: absolute as given, else relative to the scene's directory, else
+    /// to the model directory. The error names every path tried.
+    pub fn resolve_input(&self, p: &str) -> Result<PathBuf, StageError> {
+        let path = Path::new(p);
+        let tried: Vec<PathBuf> = if path.is_absolute() {
+            vec![path.to_path_buf()]
+        } else {
+            vec![self.scene_dir.join(path), self.model_dir.join(path)]
+        };
+        tried.iter().find(|t| t.is_file()).cloned().ok_or_else(|| {
+            StageError::input(format!(
+                "file '{p}' not found; tried {} (set ICEMELT_MODELS to the directory holding the models)",
+                tried.iter().map(|t| format!("'{}'", t.display())).collect::<Vec<_>>().join(", ")
+            ))
+        })
+    }
+}
+
+/// Context of a stage's `init`: full access to the store, before the first frame.
+pub struct SetupCtx<'a> {
+    /// The particle store.
+    pub store: &'a mut Store,
+    /// Resource slots.
+    pub resources: &'a Resources,
+    /// The scene.
+    pub scene: &'a Scene,
+    /// Input and output locations.
+    pub paths: &'a Paths,
+    /// Run-long totals.
+    pub ledger: &'a mut Ledger,
+}
+
+/// Context of one step of a stage. Field, resource and structure access is checked against
+/// the stage's declared [`StageInfo`].
+pub struct StageCtx<'a> {
+    pub(crate) name: &'a str,
+    pub(crate) info: &'a StageInfo,
+    pub(crate) store: &'a Store,
+    pub(crate) resources: &'a Resources,
+    pub(crate) scene: &'a Scene,
+    pub(crate) paths: &'a Paths,
+    pub(crate) ledger: &'a mut Ledger,
+    pub(crate) record: &'a mut FrameRecord,
+    pub(crate) commands: &'a mut Commands,
+    pub(crate) time: Time,
+}
+
+impl<'a> StageCtx<'a> {
+    fn check_read(&self, key: Key) -> Result<(), StageError> {
+        if self.info.may_read(&key) {
+            Ok(())
+        } else {
+            Err(StageError::Undeclared(format!(
+                "read of {key} by '{}'",
+                self.name
+            )))
+        }
+    }
+    fn check_write(&self, key: Key) -> Result<(), StageError> {
+        if self.info.may_write(&key) {
+            Ok(())
+        } else {
+            Err(StageError::Undeclared(format!(
+                "write of {key} by '{}'",
+                self.name
+            )))
+        }
+    }
+
+    /// Shared access to a declared field.
+    pub fn read<T: Element>(&self, field: &str) -> Result<Ref<'_, [T]>, StageError> {
+        self.check_read(Key::field(field))?;
+        Ok(self.store.read(field)?)
+    }
+
+    /// Exclusive access to a declared written field.
+    pub fn write<T: Element>(&self, field: &str) -> Result<RefMut<'_, [T]>, StageError> {
+        self.check_write(Key::field(field))?;
+        Ok(self.store.write(field)?)
+    }
+
+    /// The whole store, read-only (requires reading all fields).
+    pub fn store(&self) -> Result<&Store, StageError> {
+        self.check_read(Key::AllFields)?;
+        Ok(self.store)
+    }
+
+    /// Number of particles (always allowed).
+    pub fn len(&self) -> usize {
+        self.store.len()
+    }
+
+    /// Whether there are no particles.
+    pub fn is_empty(&self) -> bool {
+        self.store.is_empty()
+    }
+
+    /// The lattice (requires reading the particle set).
+    pub fn lattice(&self) -> Result<Option<&Lattice>, StageError> {
+        self.check_read(Key::Particles)?;
+        Ok(self.store.lattice())
+    }
+
+    /// Lattice cell of particle `p` (requires reading the particle set).
+    pub fn cell_of(&self, p: usize) -> Result<Option<IVec3>, StageError> {
+        self.check_read(Key::Particles)?;
+        Ok(self.store.cell_of(p))
+    }
+
+    /// Stable particle ids (requires reading the particle set).
+    pub fn ids(&self) -> Result<&[u64], StageError> {
+        self.check_read(Key::Particles)?;
+        Ok(self.store.ids())
+    }
+
+    /// Queues a new particle (applied after this stage). Requires writing the particle set.
+    pub fn spawn(
+        &mut self,
+        values: Vec<(&'static str, Value)>,
+        cell: Option<IVec3>,
+    ) -> Result<(), StageError> {
+        self.check_write(Key::Particles)?;
+        self.commands.spawns.push((values, cell));
+        Ok(())
+    }
+
+    /// Queues the removal of particle `p` (applied after this stage, before queued spawns).
+    pub fn despawn(&mut self, p: usize) -> Result<(), StageError> {
+        self.check_write(Key::Particles)?;
+        self.commands.despawns.push(p);
+        Ok(())
+    }
+
+    /// Shared access to a declared resource.
+    pub fn resource<T: 'static>(&self, name: &str) -> Result<Ref<'_, T>, StageError> {
+        self.check_read(Key::resource(name))?;
+        Ok(self.resources.get(name)?)
+    }
+
+    /// Whether a declared resource holds a value yet.
+    pub fn has_resource(&self, name: &str) -> bool {
+        self.info.may_read(&Key::resource(name)) && self.resources.is_set(name)
+    }
+
+    /// Stores a declared written resource.
+    pub fn set_resource<T: Send + 'static>(&self, name: &str, value: T) -> Result<(), StageError> {
+        self.check_write(Key::resource(name))?;
+        Ok(self.resources.set(name, value)?)
+    }
+
+    /// Exclusive access to a declared written resource.
+    pub fn resource_mut<T: 'static>(&self, name: &str) -> Result<RefMut<'_, T>, StageError> {
+        self.check_write(Key::resource(name))?;
+        Ok(self.resources.get_mut(name)?)
+    }
+
+    /// Adds to a run-long f64 total (e.g. `"energy_absorbed_J"`).
+    pub fn ledger_add(&mut self, key: &str, amount: f64) {
+        self.ledger.add(key, amount);
+    }
+
+    /// Run-long totals so far.
+    pub fn ledger(&self) -> &Ledger {
+        self.ledger
+    }
+
+    /// Records a diagnostic value for this frame's row of the report.
+    pub fn record(&mut self, key: &str, value: f64) {
+        self.record.set(key, value, false);
+    }
+
+    /// Records a count for this frame (averaged in the Table-2 summary).
+    pub fn record_count(&mut self, key: &str, value: f64) {
+        self.record.set(key, value, true);
+    }
+
+    /// The scene (world description and run settings).
+    pub fn scene(&self) -> &Scene {
+        self.scene
+    }
+
+    /// Input and output locations.
+    pub fn paths(&self) -> &Paths {
+        self.paths
+    }
+
+    /// Time of this step.
+    pub fn time(&self) -> Time {
+        self.time
+    }
+
+    /// Step length, s.
+    pub fn dt(&self) -> f64 {
+        self.time.dt
+    }
+
+    /// A seed for this stage and step, derived from the scene seed, the stage name, the frame
+    /// and the substep: the same on every run and every thread count. `stream` separates
+    /// independent random streams of one stage.
+    pub fn seed(&self, stream: u64) -> u64 {
+        let mut h = splitmix(self.scene.seed ^ 0x1ce_3e17);
+        for b in self.name.bytes() {
+            h = splitmix(h ^ b as u64);
+        }
+        splitmix(
+            h ^ splitmix(((self.time.frame as u64) << 32) | self.time.substep as u64)
+                ^ splitmix(stream),
+        )
+    }
+
+    /// The stage's name in the scene.
+    pub fn name(&self) -> &str {
+        self.name
+    }
+}
+
+/// SplitMix64 finaliser: a cheap, well-mixed hash for seed derivation.
+pub fn splitmix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}

@@ -1,0 +1,171 @@
+//! Error types of the framework. Every variant says whether it is the user's input
+//! ([`Error::is_bad_input`], exit code 2) or an internal failure (exit code 1).
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+use crate::resources::ResourceError;
+use crate::store::StoreError;
+
+/// Failure inside a stage.
+#[derive(Debug, Error)]
+pub enum StageError {
+    /// Store access failed (undeclared or mistyped field).
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// Resource access failed.
+    #[error(transparent)]
+    Resource(#[from] ResourceError),
+    /// An access the stage did not declare.
+    #[error("access to {0} was not declared in the stage's info()")]
+    Undeclared(String),
+    /// The user's input is unusable (a mesh that cannot be read, an object outside the
+    /// domain, ...). Reported with exit code 2.
+    #[error("{0}")]
+    Input(String),
+    /// A file could not be written or read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// Any other failure.
+    #[error("{0}")]
+    Other(String),
+}
+
+impl StageError {
+    /// An input error with a message.
+    pub fn input(msg: impl Into<String>) -> Self {
+        StageError::Input(msg.into())
+    }
+    /// An I/O error on a path.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        StageError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}
+
+/// A problem with the scene file or its values.
+#[derive(Debug, Error)]
+pub enum SceneError {
+    /// The scene file could not be read.
+    #[error("{path}: cannot read scene: {source}")]
+    Read {
+        /// Scene path.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// RON syntax or type error at a position.
+    #[error("{file}:{line}:{col}: {message}")]
+    Parse {
+        /// Scene file (or `<--set ...>`).
+        file: String,
+        /// 1-based line.
+        line: usize,
+        /// 1-based column.
+        col: usize,
+        /// What went wrong, and what would be accepted.
+        message: String,
+    },
+    /// A value is out of range, not finite, or inconsistent; names the field.
+    #[error("{file}: {field}: {message}")]
+    Value {
+        /// Scene file.
+        file: String,
+        /// Path of the field, e.g. `objects[0].temperature` or `stages[2] (AirHeat).h`.
+        field: String,
+        /// What is wrong and what would be accepted.
+        message: String,
+    },
+    /// Several value errors at once.
+    #[error("{}", .0.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("\n"))]
+    Many(Vec<SceneError>),
+}
+
+/// A problem building the stage graph.
+#[derive(Debug, Error, PartialEq)]
+pub enum GraphError {
+    /// The ordering constraints form a cycle.
+    #[error("stage ordering has a cycle: {}", .0.join(" -> "))]
+    Cycle(Vec<String>),
+    /// The scene asks for an output no stage produces.
+    #[error("output '{output}' is requested but no stage produces it (known outputs: {known})")]
+    NoProducer {
+        /// The output.
+        output: String,
+        /// Outputs the registry knows.
+        known: String,
+    },
+    /// An effect name nobody implements.
+    #[error("unknown effect '{name}' (known effects: {known})")]
+    UnknownEffect {
+        /// The effect.
+        name: String,
+        /// Known effects.
+        known: String,
+    },
+    /// An output name nobody implements.
+    #[error("unknown output '{name}' (known outputs: {known})")]
+    UnknownOutput {
+        /// The output.
+        name: String,
+        /// Known outputs.
+        known: String,
+    },
+    /// Two stages declare the same field differently.
+    #[error("{0}")]
+    Field(String),
+}
+
+/// Any error of a run.
+#[derive(Debug, Error)]
+pub enum Error {
+    /// Bad scene.
+    #[error(transparent)]
+    Scene(#[from] SceneError),
+    /// Bad graph.
+    #[error(transparent)]
+    Graph(#[from] GraphError),
+    /// A stage failed.
+    #[error("stage '{stage}' failed: {source}")]
+    Stage {
+        /// Stage name.
+        stage: String,
+        /// Cause.
+        source: StageError,
+    },
+    /// The output directory is unusable.
+    #[error("{path}: {message}")]
+    Output {
+        /// The path.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// An I/O failure while writing results.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+}
+
+impl Error {
+    /// Whether this error is the user's input (exit code 2) rather than an internal failure.
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            Error::Scene(_) | Error::Graph(_) | Error::Output { .. } => true,
+            Error::Stage { source, .. } => matches!(source, StageError::Input(_)),
+            Error::Io { .. } => false,
+        }
+    }
+}

@@ -1,0 +1,289 @@
+//! VTK exporters (vtkio, XML PolyData `.vtp`): particles with every field as point data, and
+//! triangle meshes; each with a ParaView collection (`.pvd`) so a run opens as one time series.
+//! Every file is written atomically.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use vtkio::model::{
+    Attribute, Attributes, ByteOrder, DataArray, DataSet, ElementType, IOBuffer, PolyDataPiece,
+    Version, VertexNumbers, Vtk,
+};
+
+use crate::atomic::write_atomic;
+use crate::context::StageCtx;
+use crate::error::StageError;
+use crate::field::ColumnData;
+use crate::mesh::{TriangleMesh, SURFACE_MESH};
+use crate::registry::{Origin, Registry, RegistryError};
+use crate::report::OUTPUT_GROUP;
+use crate::stage::{Activity, Key, ParamDoc, Stage, StageInfo, StageType};
+
+/// Registers the framework's stages.
+pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
+    r.register::<VtkParticles>(Origin::Framework)?;
+    r.register::<VtkSurface>(Origin::Framework)?;
+    Ok(())
+}
+
+/// A ParaView collection file listing one dataset per frame.
+#[derive(Clone, Debug, Default)]
+pub struct Collection {
+    entries: Vec<(f64, String)>,
+}
+
+impl Collection {
+    /// Adds a dataset (path relative to the `.pvd`) at a time, s, and rewrites the file.
+    pub fn add(&mut self, pvd: &Path, time: f64, file: String) -> std::io::Result<()> {
+        self.entries.push((time, file));
+        let mut s = String::from(
+            "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\" byte_order=\"LittleEndian\">\n  <Collection>\n",
+        );
+        for (t, f) in &self.entries {
+            s.push_str(&format!(
+                "    <DataSet timestep=\"{t}\" group=\"\" part=\"0\" file=\"{f}\"/>\n"
+            ));
+        }
+        s.push_str("  </Collection>\n</VTKFile>\n");
+        write_atomic(pvd, s.as_bytes())
+    }
+}
+
+fn write_vtp(path: &Path, piece: PolyDataPiece) -> Result<(), StageError> {
+    let vtk = Vtk {
+        version: Version::new_xml(1, 0),
+        title: String::new(),
+        byte_order: ByteOrder::LittleEndian,
+        file_path: None,
+        data: DataSet::inline(piece),
+    };
+    let mut buf = Vec::new();
+    vtk.write_xml(&mut buf)
+        .map_err(|e| StageError::Other(format!("{}: VTK encoding failed: {e}", path.display())))?;
+    write_atomic(path, &buf).map_err(|e| StageError::io(path, e))
+}
+
+fn attribute(name: &str, data: &ColumnData) -> Attribute {
+    match data {
+        ColumnData::F32(v) => Attribute::DataArray(DataArray {
+            name: name.into(),
+            elem: ElementType::Scalars {
+                num_comp: 1,
+                lookup_table: None,
+            },
+            data: IOBuffer::F32(v.clone()),
+        }),
+        ColumnData::U32(v) => Attribute::DataArray(DataArray {
+            name: name.into(),
+            elem: ElementType::Scalars {
+                num_comp: 1,
+                lookup_table: None,
+            },
+            data: IOBuffer::U32(v.clone()),
+        }),
+        ColumnData::Vec3(v) => Attribute::DataArray(DataArray {
+            name: name.into(),
+            elem: ElementType::Vectors,
+            data: IOBuffer::F32(v.iter().flat_map(|p| p.to_array()).collect()),
+        }),
+    }
+}
+
+fn frame_file(dir: &str, stem: &str, frame: u32) -> String {
+    format!("{dir}/{stem}_{frame:05}.vtp")
+}
+
+/// Writes every particle with all its fields (and its stable id) as point data, one `.vtp` per
+/// output frame under `particles/`, listed in `particles.pvd`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VtkParticles {
+    /// Field used as the point coordinates (default `"position"`).
+    pub position_field: String,
+    #[serde(skip)]
+    collection: Collection,
+}
+
+impl Default for VtkParticles {
+    fn default() -> Self {
+        VtkParticles {
+            position_field: "position".into(),
+            collection: Collection::default(),
+        }
+    }
+}
+
+impl StageType for VtkParticles {
+    const NAME: &'static str = "VtkParticles";
+    const SUMMARY: &'static str =
+        "VTK PolyData of all particles with every field as point data, plus a .pvd time series";
+    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
+        name: "position_field",
+        unit: "-",
+        doc: "Vec3 field used as point coordinates",
+    }];
+}
+
+#[typetag::serde]
+impl Stage for VtkParticles {
+    fn info(&self) -> StageInfo {
+        StageInfo::new(OUTPUT_GROUP)
+            .read_key(Key::AllFields)
+            .read_key(Key::Particles)
+            .output("particles_vtk")
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let store = ctx.store()?;
+        let frame = ctx.time().frame;
+        let mut attrs = vec![];
+        let mut points = None;
+        let mut bad_kind = false;
+        store.for_each_column(|c| {
+            if c.spec.name == self.position_field {
+                match &c.data {
+                    ColumnData::Vec3(v) => {
+                        points = Some(v.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>())
+                    }
+                    _ => bad_kind = true,
+                }
+            }
+            attrs.push(attribute(c.spec.name, &c.data));
+        });
+        if bad_kind {
+            return Err(StageError::input(format!(
+                "VtkParticles.position_field '{}' is not a Vec3 field",
+                self.position_field
+            )));
+        }
+        let points = points.ok_or_else(|| {
+            StageError::input(format!(
+                "VtkParticles.position_field '{}' is not a registered field",
+                self.position_field
+            ))
+        })?;
+        attrs.push(Attribute::DataArray(DataArray {
+            name: "id".into(),
+            elem: ElementType::Scalars {
+                num_comp: 1,
+                lookup_table: None,
+            },
+            data: IOBuffer::U64(store.ids().to_vec()),
+        }));
+        let n = store.len() as u64;
+        let piece = PolyDataPiece {
+            points: IOBuffer::F32(points),
+            verts: Some(VertexNumbers::XML {
+                connectivity: (0..n).collect(),
+                offsets: (1..=n).collect(),
+            }),
+            lines: None,
+            polys: None,
+            strips: None,
+            data: Attributes {
+                point: attrs,
+                cell: vec![],
+            },
+        };
+        let out = &ctx.paths().out_dir;
+        write_frame(
+            out,
+            "particles",
+            frame,
+            ctx.time().t,
+            piece,
+            &mut self.collection,
+        )
+    }
+}
+
+fn write_frame(
+    out: &Path,
+    stem: &str,
+    frame: u32,
+    t: f64,
+    piece: PolyDataPiece,
+    collection: &mut Collection,
+) -> Result<(), StageError> {
+    let dir: PathBuf = out.join(stem);
+    std::fs::create_dir_all(&dir).map_err(|e| StageError::io(&dir, e))?;
+    let rel = frame_file(stem, stem, frame);
+    write_vtp(&out.join(&rel), piece)?;
+    let pvd = out.join(format!("{stem}.pvd"));
+    collection
+        .add(&pvd, t, rel)
+        .map_err(|e| StageError::io(&pvd, e))
+}
+
+/// Writes the surface mesh resource (with normals when present), one `.vtp` per output frame
+/// under `surface/`, listed in `surface.pvd`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VtkSurface {
+    #[serde(skip)]
+    collection: Collection,
+}
+
+impl StageType for VtkSurface {
+    const NAME: &'static str = "VtkSurface";
+    const SUMMARY: &'static str =
+        "VTK PolyData of the surface mesh (triangles, normals), plus a .pvd time series";
+    const PARAMS: &'static [ParamDoc] = &[];
+}
+
+/// Converts a mesh to a VTK piece.
+pub fn mesh_piece(m: &TriangleMesh) -> PolyDataPiece {
+    let n = m.triangles.len() as u64;
+    let mut point = vec![];
+    if m.normals.len() == m.positions.len() && !m.normals.is_empty() {
+        point.push(Attribute::DataArray(DataArray {
+            name: "normal".into(),
+            elem: ElementType::Normals,
+            data: IOBuffer::F32(m.normals.iter().flat_map(|p| p.to_array()).collect()),
+        }));
+    }
+    PolyDataPiece {
+        points: IOBuffer::F32(m.positions.iter().flat_map(|p| p.to_array()).collect()),
+        verts: None,
+        lines: None,
+        polys: Some(VertexNumbers::XML {
+            connectivity: m.triangles.iter().flat_map(|t| t.map(u64::from)).collect(),
+            offsets: (1..=n).map(|i| 3 * i).collect(),
+        }),
+        strips: None,
+        data: Attributes {
+            point,
+            cell: vec![],
+        },
+    }
+}
+
+#[typetag::serde]
+impl Stage for VtkSurface {
+    fn info(&self) -> StageInfo {
+        StageInfo::new(OUTPUT_GROUP)
+            .read_key(Key::resource(SURFACE_MESH))
+            .output("surface_vtk")
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        if ctx.has_resource(SURFACE_MESH) {
+            Activity::Run
+        } else {
+            Activity::Skip("no surface mesh produced yet")
+        }
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let piece = mesh_piece(&*ctx.resource::<TriangleMesh>(SURFACE_MESH)?);
+        let (frame, t) = (ctx.time().frame, ctx.time().t);
+        write_frame(
+            &ctx.paths().out_dir,
+            "surface",
+            frame,
+            t,
+            piece,
+            &mut self.collection,
+        )
+    }
+}

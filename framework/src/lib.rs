@@ -1,0 +1,36 @@
+//! # icemelt-framework
+//!
+//! The machinery of icemelt, with no physics in it: a structure-of-arrays particle
+//! [`Store`] with a voxel [`Lattice`], the [`Stage`] trait with declared data access, the RON
+//! [`Scene`](scene::Scene), the [`Registry`] that resolves stage names (built-in or plugin),
+//! the [`graph`] planner that orders and prunes stages, the [`Simulation`] scheduler, VTK
+//! [`exporters`] and the run [`report`].
+
+pub mod atomic;
+pub mod context;
+pub mod error;
+pub mod exporters;
+pub mod field;
+pub mod graph;
+pub mod lattice;
+pub mod mesh;
+pub mod registry;
+pub mod report;
+pub mod resources;
+pub mod scene;
+pub mod scheduler;
+pub mod stage;
+pub mod store;
+
+pub use context::{Paths, SetupCtx, StageCtx, Time};
+pub use error::{Error, GraphError, SceneError, StageError};
+pub use field::{FieldKind, FieldSpec, Value};
+pub use lattice::Lattice;
+pub use registry::{Origin, Registry};
+pub use scheduler::Simulation;
+pub use stage::{Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageInfo, StageType};
+pub use store::Store;
+
+/// Re-exported so stage crates use the same versions.
+pub use glam;
+pub use typetag;

@@ -1,0 +1,450 @@
+//! Steps a [`Plan`] over the store, frame after frame: substep-rate stages in every substep,
+//! then frame-rate stages, then the outputs; times every stage and counts skips.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::context::{Commands, Paths, SetupCtx, StageCtx, Time};
+use crate::error::{Error, GraphError, StageError};
+use crate::graph::{plan, Plan, REPORT};
+use crate::registry::Registry;
+use crate::report::{mean, DiagnosticsCsv, FrameRecord, Manifest, RunSummary, StageStats};
+use crate::resources::{Ledger, Resources};
+use crate::scene::{resolved_ron, LoadedScene, Scene};
+use crate::stage::{Activity, Key, Rate};
+use crate::store::Store;
+
+/// A scene ready to run: planned, with its store, resources and statistics.
+pub struct Simulation {
+    /// The scene.
+    pub scene: Scene,
+    /// Scene file as shown in messages.
+    pub scene_file: String,
+    /// The plan (ordered stages, dropped stages, edges).
+    pub plan: Plan,
+    /// The particles.
+    pub store: Store,
+    /// Resource slots.
+    pub resources: Resources,
+    /// Run-long totals.
+    pub ledger: Ledger,
+    /// Input/output locations.
+    pub paths: Paths,
+    stats: Vec<StageStats>,
+    record: FrameRecord,
+    commands: Commands,
+    frame: u32,
+    t: f64,
+    csv: Option<DiagnosticsCsv>,
+    started: Option<Instant>,
+    count_values: Vec<(String, Vec<f64>)>,
+    resolved: String,
+}
+
+/// What the progress callback sees after each frame.
+pub struct Progress<'a> {
+    /// Frame just finished.
+    pub frame: u32,
+    /// Frames in the run.
+    pub frames: u32,
+    /// Particles now.
+    pub particles: usize,
+    /// This frame's diagnostics.
+    pub record: &'a FrameRecord,
+}
+
+fn stage_error(stage: &str, source: StageError) -> Error {
+    Error::Stage {
+        stage: stage.to_string(),
+        source,
+    }
+}
+
+fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic payload".into())
+}
+
+impl Simulation {
+    /// Plans a loaded scene and prepares the store (fields, resources). Writes nothing.
+    pub fn new(
+        loaded: LoadedScene,
+        registry: &Registry,
+        model_dir: PathBuf,
+    ) -> Result<Self, Error> {
+        let LoadedScene {
+            mut scene,
+            file,
+            dir,
+        } = loaded;
+        let resolved = resolved_ron(&scene);
+        let stages = std::mem::take(&mut scene.stages.0);
+        let plan = plan(stages, &scene.effects, &scene.outputs, registry)?;
+        let mut store = Store::new();
+        let mut resources = Resources::default();
+        for p in &plan.stages {
+            for spec in &p.info.fields {
+                store
+                    .register(*spec)
+                    .map_err(|e| GraphError::Field(format!("stage '{}': {e}", p.name)))?;
+            }
+            for k in p.info.reads.iter().chain(&p.info.writes) {
+                if let Key::Resource(r) = k {
+                    resources.declare(r);
+                }
+            }
+        }
+        let stats = plan
+            .stages
+            .iter()
+            .map(|p| StageStats::new(&p.name, p.info.group, p.info.rate))
+            .collect();
+        Ok(Simulation {
+            scene,
+            scene_file: file,
+            plan,
+            store,
+            resources,
+            ledger: Ledger::default(),
+            paths: Paths {
+                scene_dir: dir,
+                model_dir,
+                out_dir: PathBuf::new(),
+            },
+            stats,
+            record: FrameRecord::default(),
+            commands: Commands::default(),
+            frame: 0,
+            t: 0.0,
+            csv: None,
+            started: None,
+            count_values: vec![],
+            resolved,
+        })
+    }
+
+    /// Runs every stage's `init` in plan order (voxelisation, ...). Writes nothing.
+    pub fn init(&mut self) -> Result<(), Error> {
+        let Simulation {
+            plan,
+            store,
+            resources,
+            scene,
+            paths,
+            ledger,
+            ..
+        } = self;
+        for p in &mut plan.stages {
+            let mut setup = SetupCtx {
+                store,
+                resources,
+                scene,
+                paths,
+                ledger,
+            };
+            let r = catch_unwind(AssertUnwindSafe(|| p.stage.init(&mut setup)));
+            match r {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => return Err(stage_error(&p.name, e)),
+                Err(panic) => {
+                    return Err(stage_error(
+                        &p.name,
+                        StageError::Other(format!("panicked in init: {}", panic_message(panic))),
+                    ))
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Prepares the run directory (refusing a non-empty directory that is not an icemelt run),
+    /// writes the resolved scene and the manifest, and the frame-0 outputs.
+    pub fn start(&mut self, out_dir: &Path, manifest: Manifest) -> Result<(), Error> {
+        prepare_out_dir(out_dir)?;
+        self.paths.out_dir = out_dir.to_path_buf();
+        let io = |path: PathBuf| move |source| Error::Io { path, source };
+        crate::atomic::write_atomic(&out_dir.join("scene.ron"), self.resolved.as_bytes())
+            .map_err(io(out_dir.join("scene.ron")))?;
+        crate::report::write_json(&out_dir.join("manifest.json"), &manifest)
+            .map_err(io(out_dir.join("manifest.json")))?;
+        self.csv = Some(DiagnosticsCsv::new(out_dir.join("diagnostics.csv")));
+        self.started = Some(Instant::now());
+        self.outputs(true)
+    }
+
+    /// The resolved scene text (every default filled in), as written to `scene.ron`.
+    pub fn resolved_scene(&self) -> &str {
+        &self.resolved
+    }
+
+    fn time(&self, substep: u32, dt: f64) -> Time {
+        Time {
+            frame: self.frame,
+            substep,
+            t: self.t,
+            dt,
+        }
+    }
+
+    fn run_stage(&mut self, i: usize, time: Time) -> Result<(), Error> {
+        let Simulation {
+            plan,
+            store,
+            resources,
+            scene,
+            paths,
+            ledger,
+            record,
+            commands,
+            stats,
+            ..
+        } = self;
+        let p = &mut plan.stages[i];
+        let mut ctx = StageCtx {
+            name: &p.name,
+            info: &p.info,
+            store,
+            resources,
+            scene,
+            paths,
+            ledger,
+            record,
+            commands,
+            time,
+        };
+        match p.stage.activity(&ctx) {
+            Activity::Skip(reason) => {
+                *stats[i].skipped.entry(reason.to_string()).or_insert(0) += 1;
+                return Ok(());
+            }
+            Activity::Run => {}
+        }
+        let t0 = Instant::now();
+        let r = catch_unwind(AssertUnwindSafe(|| p.stage.run(&mut ctx)));
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        match r {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(stage_error(&p.name, e)),
+            Err(panic) => {
+                return Err(stage_error(
+                    &p.name,
+                    StageError::Other(format!("panicked: {}", panic_message(panic))),
+                ))
+            }
+        }
+        let s = &mut stats[i];
+        s.runs += 1;
+        // Frame 0 (initial outputs) and finish are not timed into any frame.
+        if time.frame > 0 {
+            let f = time.frame as usize;
+            if s.frame_ms.len() < f {
+                s.frame_ms.resize(f, 0.0);
+            }
+            s.frame_ms[f - 1] += ms;
+        }
+        if !commands.is_empty() {
+            commands.apply(store).map_err(|e| stage_error(&p.name, e))?;
+        }
+        Ok(())
+    }
+
+    /// Runs the output stages: report stages every frame, the others on output frames.
+    fn outputs(&mut self, initial: bool) -> Result<(), Error> {
+        let last = self.frame == self.scene.frames;
+        let every = self.scene.output_every;
+        let is_output_frame = initial || self.frame % every == 0 || last;
+        for i in 0..self.plan.stages.len() {
+            let info = &self.plan.stages[i].info;
+            let Some(o) = info.output else { continue };
+            if o == REPORT || is_output_frame {
+                let time = self.time(0, if initial { 0.0 } else { self.scene.frame_time });
+                self.run_stage(i, time)?;
+            }
+        }
+        self.record.set("frame", self.frame as f64, false);
+        self.record.set("time_s", self.t, false);
+        self.record.set("particles", self.store.len() as f64, false);
+        if !initial {
+            for (k, v, count) in self.record.iter() {
+                if !count {
+                    continue;
+                }
+                match self.count_values.iter_mut().find(|(n, _)| n == k) {
+                    Some((_, vals)) => vals.push(v),
+                    None => self.count_values.push((k.to_string(), vec![v])),
+                }
+            }
+        }
+        if let Some(csv) = &mut self.csv {
+            let path = self.paths.out_dir.join("diagnostics.csv");
+            csv.push(&self.record)
+                .map_err(|source| Error::Io { path, source })?;
+        }
+        Ok(())
+    }
+
+    /// Simulates one frame and writes its outputs. Returns this frame's diagnostics.
+    pub fn step(&mut self) -> Result<&FrameRecord, Error> {
+        self.frame += 1;
+        self.record.clear();
+        let substeps = self.scene.substeps;
+        let dt = self.scene.substep_dt();
+        let frame_start = self.t;
+        for sub in 0..substeps {
+            self.t = frame_start + sub as f64 * dt;
+            for i in 0..self.plan.stages.len() {
+                if self.plan.stages[i].info.rate == Rate::Substep
+                    && self.plan.stages[i].info.output.is_none()
+                {
+                    self.run_stage(i, self.time(sub, dt))?;
+                }
+            }
+        }
+        self.t = frame_start;
+        for i in 0..self.plan.stages.len() {
+            let info = &self.plan.stages[i].info;
+            if info.output.is_some() {
+                continue;
+            }
+            let n = match info.rate {
+                Rate::Frame => 1,
+                Rate::EveryFrames(n) if self.frame % n.max(1) == 0 => n.max(1),
+                _ => continue,
+            };
+            let time = self.time(0, self.scene.frame_time * n as f64);
+            self.run_stage(i, time)?;
+        }
+        self.t = frame_start + self.scene.frame_time;
+        for s in &mut self.stats {
+            s.frame_ms.resize(self.frame as usize, 0.0);
+        }
+        self.outputs(false)?;
+        Ok(&self.record)
+    }
+
+    /// Frames simulated so far.
+    pub fn frame(&self) -> u32 {
+        self.frame
+    }
+
+    /// Runs `frames` frames (or the scene's), calling `progress` after each.
+    pub fn run(
+        &mut self,
+        frames: Option<u32>,
+        mut progress: impl FnMut(Progress<'_>),
+    ) -> Result<RunSummary, Error> {
+        let frames = frames.unwrap_or(self.scene.frames);
+        self.scene.frames = frames;
+        while self.frame < frames {
+            self.step()?;
+            progress(Progress {
+                frame: self.frame,
+                frames,
+                particles: self.store.len(),
+                record: &self.record,
+            });
+        }
+        self.finish()
+    }
+
+    /// Runs every stage's `finish` and writes `timings.json`.
+    pub fn finish(&mut self) -> Result<RunSummary, Error> {
+        let time = self.time(0, 0.0);
+        for i in 0..self.plan.stages.len() {
+            let Simulation {
+                plan,
+                store,
+                resources,
+                scene,
+                paths,
+                ledger,
+                record,
+                commands,
+                ..
+            } = self;
+            let p = &mut plan.stages[i];
+            let mut ctx = StageCtx {
+                name: &p.name,
+                info: &p.info,
+                store,
+                resources,
+                scene,
+                paths,
+                ledger,
+                record,
+                commands,
+                time,
+            };
+            p.stage
+                .finish(&mut ctx)
+                .map_err(|e| stage_error(&p.name, e))?;
+        }
+        let summary = self.summary();
+        if self.csv.is_some() {
+            let path = self.paths.out_dir.join("timings.json");
+            crate::atomic::write_atomic(&path, summary.to_json().as_bytes())
+                .map_err(|source| Error::Io { path, source })?;
+        }
+        Ok(summary)
+    }
+
+    /// Statistics so far.
+    pub fn summary(&self) -> RunSummary {
+        let counts = self.count_averages();
+        RunSummary {
+            scene: self.scene.name.clone(),
+            frames: self.frame,
+            stages: self.stats.clone(),
+            counts,
+            wall_s: self
+                .started
+                .map(|s| s.elapsed().as_secs_f64())
+                .unwrap_or(0.0),
+        }
+    }
+
+    fn count_averages(&self) -> Vec<(String, f64)> {
+        self.count_values
+            .iter()
+            .map(|(k, v)| (k.clone(), mean(v)))
+            .collect()
+    }
+}
+
+/// Makes `dir` an empty run directory. An existing directory is reused only if it is empty or
+/// an earlier icemelt run (it holds `manifest.json`); anything else is refused.
+pub fn prepare_out_dir(dir: &Path) -> Result<(), Error> {
+    let refuse = |message: String| Error::Output {
+        path: dir.to_path_buf(),
+        message,
+    };
+    if dir.exists() {
+        if !dir.is_dir() {
+            return Err(refuse(
+                "exists and is not a directory; choose another --out".into(),
+            ));
+        }
+        let mut entries =
+            std::fs::read_dir(dir).map_err(|e| refuse(format!("cannot read: {e}")))?;
+        if entries.next().is_some() {
+            if !dir.join("manifest.json").is_file() {
+                return Err(refuse(
+                    "is not empty and holds no icemelt run (no manifest.json); refusing to overwrite it, choose another --out"
+                        .into(),
+                ));
+            }
+            std::fs::remove_dir_all(dir)
+                .map_err(|e| refuse(format!("cannot clear the earlier run: {e}")))?;
+        }
+    }
+    std::fs::create_dir_all(dir)
+        .map_err(|e| refuse(format!("cannot create the run directory: {e}")))?;
+    let probe = dir.join(".write-test");
+    std::fs::write(&probe, b"")
+        .map_err(|e| refuse(format!("cannot write in the run directory: {e}")))?;
+    let _ = std::fs::remove_file(probe);
+    Ok(())
+}

@@ -1,0 +1,297 @@
+//! The [`Stage`] trait: one step of the simulation, with declared data access, effect and rate.
+
+use std::fmt;
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use crate::context::{SetupCtx, StageCtx};
+use crate::error::StageError;
+use crate::field::FieldSpec;
+
+/// Something a stage reads or writes. Declarations are the contract: the scheduler orders,
+/// prunes and (later) moves data between host and device from them, and a stage's context
+/// refuses any access that was not declared.
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+pub enum Key {
+    /// A particle field (column), by name.
+    Field(String),
+    /// Every particle field (exporters).
+    AllFields,
+    /// A named resource (a mesh, a grid, ...): a per-step product, ordered producer -> consumer.
+    Resource(String),
+    /// The particle set itself: adding or removing particles, the lattice map.
+    Particles,
+}
+
+impl Key {
+    /// Shorthand for a field key.
+    pub fn field(name: &str) -> Key {
+        Key::Field(name.to_string())
+    }
+    /// Shorthand for a resource key.
+    pub fn resource(name: &str) -> Key {
+        Key::Resource(name.to_string())
+    }
+    /// Whether an access to `self` and one to `other` touch the same data.
+    pub fn overlaps(&self, other: &Key) -> bool {
+        match (self, other) {
+            (Key::AllFields, Key::Field(_) | Key::AllFields) | (Key::Field(_), Key::AllFields) => {
+                true
+            }
+            (a, b) => a == b,
+        }
+    }
+}
+
+impl fmt::Display for Key {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Key::Field(n) => write!(f, "{n}"),
+            Key::AllFields => write!(f, "<all fields>"),
+            Key::Resource(n) => write!(f, "resource:{n}"),
+            Key::Particles => write!(f, "<particles>"),
+        }
+    }
+}
+
+/// How often a stage runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Rate {
+    /// Only its `init` runs, before the first frame (voxelisation, ...).
+    Setup,
+    /// Every substep, with the substep's dt.
+    Substep,
+    /// Once per frame, with the frame time as dt.
+    Frame,
+    /// Every N frames (N >= 1), with N frame times as dt.
+    EveryFrames(u32),
+}
+
+impl fmt::Display for Rate {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Rate::Setup => write!(f, "setup"),
+            Rate::Substep => write!(f, "every substep"),
+            Rate::Frame => write!(f, "every frame"),
+            Rate::EveryFrames(n) => write!(f, "every {n} frames"),
+        }
+    }
+}
+
+/// What a stage declares about itself; computed once per run from its parameters.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StageInfo {
+    /// Data it reads.
+    pub reads: Vec<Key>,
+    /// Data it writes (a read-modify-write is listed in both).
+    pub writes: Vec<Key>,
+    /// Fields it needs to exist (created before any `init`).
+    pub fields: Vec<FieldSpec>,
+    /// The physical effect it simulates (`"radiation"`, `"air"`, `"melting"`, ...). `None`:
+    /// core machinery that is on whenever something needs it.
+    pub effect: Option<&'static str>,
+    /// The output it produces (`"particles_vtk"`, `"report"`, ...); `None` for simulation stages.
+    /// An output stage runs only if the scene asks for its output.
+    pub output: Option<&'static str>,
+    /// How often it runs.
+    pub rate: Rate,
+    /// Column of the paper's Table 2 / 3 its time is reported under (`"heat transfer"`, ...).
+    pub group: &'static str,
+}
+
+impl StageInfo {
+    /// A frame-rate simulation stage with no access declared yet.
+    pub fn new(group: &'static str) -> Self {
+        StageInfo {
+            reads: vec![],
+            writes: vec![],
+            fields: vec![],
+            effect: None,
+            output: None,
+            rate: Rate::Frame,
+            group,
+        }
+    }
+    /// Adds read fields.
+    pub fn reads(mut self, fields: &[&str]) -> Self {
+        self.reads.extend(fields.iter().map(|f| Key::field(f)));
+        self
+    }
+    /// Adds written fields.
+    pub fn writes(mut self, fields: &[&str]) -> Self {
+        self.writes.extend(fields.iter().map(|f| Key::field(f)));
+        self
+    }
+    /// Adds read-modify-write fields (listed in both reads and writes).
+    pub fn updates(self, fields: &[&str]) -> Self {
+        self.reads(fields).writes(fields)
+    }
+    /// Adds a read key.
+    pub fn read_key(mut self, key: Key) -> Self {
+        self.reads.push(key);
+        self
+    }
+    /// Adds a written key.
+    pub fn write_key(mut self, key: Key) -> Self {
+        self.writes.push(key);
+        self
+    }
+    /// Declares fields that must exist.
+    pub fn fields(mut self, specs: &[FieldSpec]) -> Self {
+        self.fields.extend_from_slice(specs);
+        self
+    }
+    /// Sets the effect.
+    pub fn effect(mut self, effect: &'static str) -> Self {
+        self.effect = Some(effect);
+        self
+    }
+    /// Marks the stage as the producer of an output.
+    pub fn output(mut self, output: &'static str) -> Self {
+        self.output = Some(output);
+        self
+    }
+    /// Sets the rate.
+    pub fn rate(mut self, rate: Rate) -> Self {
+        self.rate = rate;
+        self
+    }
+    /// Whether the stage may read `key`.
+    pub fn may_read(&self, key: &Key) -> bool {
+        self.reads
+            .iter()
+            .chain(&self.writes)
+            .any(|k| k.overlaps(key) && !matches!((k, key), (Key::Field(_), Key::AllFields)))
+    }
+    /// Whether the stage may write `key`.
+    pub fn may_write(&self, key: &Key) -> bool {
+        self.writes
+            .iter()
+            .any(|k| k.overlaps(key) && !matches!((k, key), (Key::Field(_), Key::AllFields)))
+    }
+}
+
+/// Whether a stage has work this step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activity {
+    /// Run it.
+    Run,
+    /// Nothing to do; the reason is counted in the report.
+    Skip(&'static str),
+}
+
+/// One stage of the simulation.
+///
+/// Parameters are the implementing type's serde fields: a scene names the stage and gives
+/// them as `(type: "Name", params: (...))`. Built-in stages use typetag for (de)serialisation;
+/// the scene loader resolves names through the [`Registry`](crate::Registry), which also holds
+/// stages from dynamic plugins.
+#[typetag::serde(tag = "type", content = "params")]
+pub trait Stage: Send {
+    /// Declared access, effect, rate and report group.
+    fn info(&self) -> StageInfo;
+
+    /// Checks parameter ranges. Each error names the parameter and what would be accepted.
+    fn validate(&self) -> Result<(), Vec<ParamError>> {
+        Ok(())
+    }
+
+    /// Runs once before the first frame, with full access to the store (voxelisation, ...).
+    fn init(&mut self, _setup: &mut SetupCtx<'_>) -> Result<(), StageError> {
+        Ok(())
+    }
+
+    /// Whether there is work this step. A skipped stage is counted, not run.
+    fn activity(&self, _ctx: &StageCtx<'_>) -> Activity {
+        Activity::Run
+    }
+
+    /// One step.
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError>;
+
+    /// Runs once after the last frame (flush outputs, ...).
+    fn finish(&mut self, _ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        Ok(())
+    }
+}
+
+/// A parameter value that is out of range.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParamError {
+    /// Parameter name (a path inside the stage's params, e.g. `"h"` or `"source.size"`).
+    pub field: String,
+    /// What is wrong and what would be accepted.
+    pub message: String,
+}
+
+impl fmt::Display for ParamError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.field, self.message)
+    }
+}
+
+/// Collects parameter checks.
+#[derive(Debug, Default)]
+pub struct Checks(pub Vec<ParamError>);
+
+impl Checks {
+    /// Requires `lo <= v <= hi` and finite; `unit` is shown in the message.
+    pub fn range(&mut self, field: &str, v: f64, lo: f64, hi: f64, unit: &str) -> &mut Self {
+        if !v.is_finite() || v < lo || v > hi {
+            self.0.push(ParamError {
+                field: field.to_string(),
+                message: format!("must be a finite number in [{lo}, {hi}] {unit}; got {v}"),
+            });
+        }
+        self
+    }
+    /// Requires a finite number strictly greater than `lo`.
+    pub fn above(&mut self, field: &str, v: f64, lo: f64, unit: &str) -> &mut Self {
+        if !v.is_finite() || v <= lo {
+            self.0.push(ParamError {
+                field: field.to_string(),
+                message: format!("must be a finite number greater than {lo} {unit}; got {v}"),
+            });
+        }
+        self
+    }
+    /// Adds an arbitrary failed check.
+    pub fn fail(&mut self, field: &str, message: impl Into<String>) -> &mut Self {
+        self.0.push(ParamError {
+            field: field.to_string(),
+            message: message.into(),
+        });
+        self
+    }
+    /// The result.
+    pub fn finish(&mut self) -> Result<(), Vec<ParamError>> {
+        if self.0.is_empty() {
+            Ok(())
+        } else {
+            Err(std::mem::take(&mut self.0))
+        }
+    }
+}
+
+/// Documentation of one parameter, shown by `icemelt stages`. The default value is taken from
+/// the type's `Default`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ParamDoc {
+    /// Field name as written in a scene.
+    pub name: &'static str,
+    /// SI unit, or `"-"`.
+    pub unit: &'static str,
+    /// Meaning and accepted range.
+    pub doc: &'static str,
+}
+
+/// A stage type that can be registered: it has a name, a summary, parameter docs and defaults.
+pub trait StageType: Stage + Serialize + DeserializeOwned + Default + 'static {
+    /// Name used in scenes; must equal the typetag name.
+    const NAME: &'static str;
+    /// One-line description, with the paper's equation numbers where they apply.
+    const SUMMARY: &'static str;
+    /// One entry per parameter field.
+    const PARAMS: &'static [ParamDoc];
+}

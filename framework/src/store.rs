@@ -1,0 +1,390 @@
+//! The particle store: structure-of-arrays columns keyed by field name, stable particle ids,
+//! and the voxel lattice map kept consistent through insertions and removals.
+
+use std::cell::{Ref, RefCell, RefMut};
+use std::collections::BTreeMap;
+
+use glam::IVec3;
+use thiserror::Error;
+
+use crate::field::{Column, ColumnData, Element, FieldKind, FieldSpec, Freshness, Value};
+use crate::lattice::{Lattice, NONE};
+
+/// Errors of store access. They point at a stage bug or a conflicting declaration.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum StoreError {
+    /// No column of that name.
+    #[error("no particle field '{name}' (registered fields: {known})")]
+    UnknownField {
+        /// Requested name.
+        name: String,
+        /// Comma-separated registered names.
+        known: String,
+    },
+    /// The column holds another element type.
+    #[error("field '{name}' holds {actual:?}, not {requested:?}")]
+    KindMismatch {
+        /// Field name.
+        name: String,
+        /// Kind of the column.
+        actual: FieldKind,
+        /// Kind asked for.
+        requested: FieldKind,
+    },
+    /// Two declarations of one field disagree.
+    #[error("field '{name}' declared twice with different types or units ({a:?} vs {b:?})")]
+    ConflictingSpec {
+        /// Field name.
+        name: String,
+        /// First declaration.
+        a: FieldKind,
+        /// Second declaration.
+        b: FieldKind,
+    },
+    /// The column is already borrowed mutably (or immutably, for a write).
+    #[error("field '{0}' is already borrowed by this stage")]
+    Borrowed(String),
+    /// A lattice cell is outside the lattice or already holds a particle.
+    #[error("lattice cell {0} is outside the lattice or already occupied")]
+    CellUnavailable(IVec3),
+    /// A lattice operation with no lattice set.
+    #[error("the store has no lattice yet")]
+    NoLattice,
+}
+
+/// All particles of a run.
+#[derive(Debug, Default)]
+pub struct Store {
+    columns: BTreeMap<&'static str, RefCell<Column>>,
+    ids: Vec<u64>,
+    next_id: u64,
+    cell: Vec<u32>,
+    lattice: Option<Lattice>,
+}
+
+impl Store {
+    /// An empty store with no fields.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Number of particles.
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    /// Whether there are no particles.
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+
+    /// Registers a field; existing particles get its default. Registering the same spec twice
+    /// is a no-op; a different kind or unit under the same name is an error.
+    pub fn register(&mut self, spec: FieldSpec) -> Result<(), StoreError> {
+        if let Some(c) = self.columns.get(spec.name) {
+            let have = c.borrow().spec;
+            if have.kind != spec.kind || have.unit != spec.unit {
+                return Err(StoreError::ConflictingSpec {
+                    name: spec.name.into(),
+                    a: have.kind,
+                    b: spec.kind,
+                });
+            }
+            return Ok(());
+        }
+        let mut data = ColumnData::new(spec.kind);
+        for _ in 0..self.len() {
+            data.push(spec.default);
+        }
+        self.columns.insert(
+            spec.name,
+            RefCell::new(Column {
+                spec,
+                data,
+                freshness: Freshness::default(),
+            }),
+        );
+        Ok(())
+    }
+
+    /// Whether a field is registered.
+    pub fn has_field(&self, name: &str) -> bool {
+        self.columns.contains_key(name)
+    }
+
+    /// Declarations of all fields, in name order.
+    pub fn specs(&self) -> Vec<FieldSpec> {
+        self.columns.values().map(|c| c.borrow().spec).collect()
+    }
+
+    fn column(&self, name: &str) -> Result<&RefCell<Column>, StoreError> {
+        self.columns
+            .get(name)
+            .ok_or_else(|| StoreError::UnknownField {
+                name: name.into(),
+                known: self.columns.keys().copied().collect::<Vec<_>>().join(", "),
+            })
+    }
+
+    /// Shared access to a typed column.
+    pub fn read<T: Element>(&self, name: &str) -> Result<Ref<'_, [T]>, StoreError> {
+        let cell = self.column(name)?;
+        let col = cell
+            .try_borrow()
+            .map_err(|_| StoreError::Borrowed(name.into()))?;
+        let actual = col.data.kind();
+        Ref::filter_map(col, |c| T::slice(&c.data)).map_err(|_| StoreError::KindMismatch {
+            name: name.into(),
+            actual,
+            requested: T::KIND,
+        })
+    }
+
+    /// Exclusive access to a typed column (its length cannot change). Marks the host copy fresh.
+    pub fn write<T: Element>(&self, name: &str) -> Result<RefMut<'_, [T]>, StoreError> {
+        let cell = self.column(name)?;
+        let mut col = cell
+            .try_borrow_mut()
+            .map_err(|_| StoreError::Borrowed(name.into()))?;
+        let actual = col.data.kind();
+        if actual != T::KIND {
+            return Err(StoreError::KindMismatch {
+                name: name.into(),
+                actual,
+                requested: T::KIND,
+            });
+        }
+        col.freshness.host_written();
+        Ok(RefMut::map(col, |c| {
+            T::vec_mut(&mut c.data)
+                .expect("kind checked")
+                .as_mut_slice()
+        }))
+    }
+
+    /// Visits every column (for exporters and checksums), in name order.
+    pub fn for_each_column(&self, mut f: impl FnMut(&Column)) {
+        for c in self.columns.values() {
+            f(&c.borrow());
+        }
+    }
+
+    /// Freshness of a column.
+    pub fn freshness(&self, name: &str) -> Result<Freshness, StoreError> {
+        Ok(self.column(name)?.borrow().freshness)
+    }
+
+    /// Stable id of each particle (never reused within a run).
+    pub fn ids(&self) -> &[u64] {
+        &self.ids
+    }
+
+    /// Installs the lattice. Particles already placed in cells keep their cells only if the
+    /// store is empty; call this before adding lattice particles.
+    pub fn set_lattice(&mut self, lattice: Lattice) {
+        self.lattice = Some(lattice);
+        for c in &mut self.cell {
+            *c = NONE;
+        }
+    }
+
+    /// The lattice, if one was set.
+    pub fn lattice(&self) -> Option<&Lattice> {
+        self.lattice.as_ref()
+    }
+
+    /// Lattice cell (i, j, k) of particle `p`, if it sits in one.
+    pub fn cell_of(&self, p: usize) -> Option<IVec3> {
+        let l = self.cell[p];
+        (l != NONE).then(|| {
+            self.lattice
+                .as_ref()
+                .expect("cell without lattice")
+                .coords(l)
+        })
+    }
+
+    /// Adds a particle. Fields not given take their defaults; `cell` places it in the lattice.
+    /// Returns its index.
+    pub fn push(
+        &mut self,
+        values: &[(&str, Value)],
+        cell: Option<IVec3>,
+    ) -> Result<usize, StoreError> {
+        for (name, v) in values {
+            let c = self.column(name)?;
+            let actual = c.borrow().spec.kind;
+            if actual != v.kind() {
+                return Err(StoreError::KindMismatch {
+                    name: (*name).into(),
+                    actual,
+                    requested: v.kind(),
+                });
+            }
+        }
+        let linear = match cell {
+            None => NONE,
+            Some(c) => {
+                let lat = self.lattice.as_ref().ok_or(StoreError::NoLattice)?;
+                match lat.linear(c) {
+                    Some(l) if lat.get_linear(l) == NONE => l,
+                    _ => return Err(StoreError::CellUnavailable(c)),
+                }
+            }
+        };
+        let index = self.len();
+        for (name, col) in self.columns.iter_mut() {
+            let col = col.get_mut();
+            let v = values
+                .iter()
+                .rev()
+                .find(|(n, _)| n == name)
+                .map(|(_, v)| *v)
+                .unwrap_or(col.spec.default);
+            col.data.push(v);
+            col.freshness.host_written();
+        }
+        self.ids.push(self.next_id);
+        self.next_id += 1;
+        self.cell.push(linear);
+        if linear != NONE {
+            self.lattice
+                .as_mut()
+                .expect("checked")
+                .set_linear(linear, index as u32);
+        }
+        Ok(index)
+    }
+
+    /// Removes particles by index (duplicates ignored). The last particles move into the freed
+    /// slots (swap-remove, highest index first), so the result is deterministic; the lattice map
+    /// follows every move.
+    pub fn remove(&mut self, indices: &[usize]) {
+        let mut sorted: Vec<usize> = indices
+            .iter()
+            .copied()
+            .filter(|&i| i < self.len())
+            .collect();
+        sorted.sort_unstable();
+        sorted.dedup();
+        for &i in sorted.iter().rev() {
+            let last = self.len() - 1;
+            if self.cell[i] != NONE {
+                self.lattice
+                    .as_mut()
+                    .expect("cell without lattice")
+                    .set_linear(self.cell[i], NONE);
+            }
+            if i != last && self.cell[last] != NONE {
+                self.lattice
+                    .as_mut()
+                    .expect("cell without lattice")
+                    .set_linear(self.cell[last], i as u32);
+            }
+            for col in self.columns.values_mut() {
+                let col = col.get_mut();
+                col.data.swap_remove(i);
+                col.freshness.host_written();
+            }
+            self.ids.swap_remove(i);
+            self.cell.swap_remove(i);
+        }
+    }
+
+    /// Checks the lattice map against the per-particle cells (used by tests and debug checks).
+    pub fn lattice_consistent(&self) -> bool {
+        let Some(lat) = &self.lattice else {
+            return self.cell.iter().all(|&c| c == NONE);
+        };
+        let mut placed = 0;
+        for (p, &l) in self.cell.iter().enumerate() {
+            if l != NONE {
+                placed += 1;
+                if lat.get_linear(l) != p as u32 {
+                    return false;
+                }
+            }
+        }
+        placed == lat.occupied_count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+    use proptest::prelude::*;
+
+    const T: FieldSpec = FieldSpec::f32("temperature", "K", "temperature", 250.0);
+
+    fn store(n: u32) -> Store {
+        let mut s = Store::new();
+        s.register(T).unwrap();
+        s.register(FieldSpec::vec3("position", "m", "position"))
+            .unwrap();
+        s.set_lattice(Lattice::new([n, n, n], Vec3::ZERO, 1.0));
+        s
+    }
+
+    #[test]
+    fn defaults_and_kinds() {
+        let mut s = store(2);
+        s.push(&[], Some(IVec3::ZERO)).unwrap();
+        assert_eq!(&*s.read::<f32>("temperature").unwrap(), &[250.0]);
+        assert!(matches!(
+            s.read::<u32>("temperature"),
+            Err(StoreError::KindMismatch { .. })
+        ));
+        assert!(matches!(
+            s.read::<f32>("nope"),
+            Err(StoreError::UnknownField { .. })
+        ));
+        assert!(matches!(
+            s.push(&[], Some(IVec3::ZERO)),
+            Err(StoreError::CellUnavailable(_))
+        ));
+        let _w = s.write::<f32>("temperature").unwrap();
+        assert!(matches!(
+            s.read::<f32>("temperature"),
+            Err(StoreError::Borrowed(_))
+        ));
+    }
+
+    #[test]
+    fn late_field_gets_default_and_conflict_is_an_error() {
+        let mut s = store(2);
+        s.push(&[], None).unwrap();
+        s.register(FieldSpec::u32("phase", "-", "phase", 7))
+            .unwrap();
+        assert_eq!(&*s.read::<u32>("phase").unwrap(), &[7]);
+        assert!(s.register(FieldSpec::f32("phase", "-", "x", 0.0)).is_err());
+    }
+
+    proptest! {
+        /// Random inserts and removals never break the (i, j, k) <-> particle map, and every
+        /// particle keeps the values it was given.
+        #[test]
+        fn lattice_stays_consistent(ops in proptest::collection::vec((any::<bool>(), 0u32..64, any::<u16>()), 1..200)) {
+            let mut s = store(4);
+            for (insert, cell, pick) in ops {
+                if insert {
+                    let c = IVec3::new((cell % 4) as i32, ((cell / 4) % 4) as i32, (cell / 16) as i32);
+                    let tag = cell as f32;
+                    let _ = s.push(&[("temperature", Value::F32(tag))], Some(c));
+                } else if !s.is_empty() {
+                    let i = pick as usize % s.len();
+                    let n = s.len();
+                    s.remove(&[i, (i + 7) % n]);
+                }
+                prop_assert!(s.lattice_consistent());
+                let t = s.read::<f32>("temperature").unwrap();
+                for p in 0..s.len() {
+                    let c = s.cell_of(p).unwrap();
+                    let lin = s.lattice().unwrap().linear(c).unwrap();
+                    prop_assert_eq!(t[p], lin as f32);
+                    prop_assert_eq!(s.lattice().unwrap().at(c), Some(p as u32));
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,224 @@
+//! # icemelt
+//!
+//! Particle-based ice-melting simulation with virtual water (Lii & Wong 2014), as a framework:
+//! a scheduler runs a RON-configured graph of [`Stage`](framework::Stage) trait objects over one
+//! shared particle store. This crate is the facade and the command-line tool; the machinery is
+//! in [`framework`], the physics in [`stages`].
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+pub use icemelt_framework as framework;
+pub use icemelt_stages as stages;
+
+use framework::error::Error;
+use framework::report::Manifest;
+use framework::scene::{load_scene, load_text, LoadedScene};
+use framework::{Registry, Simulation};
+
+/// The built-in default scene, run by `icemelt` with no arguments.
+pub const DEFAULT_SCENE: &str = include_str!("../configs/default.ron");
+
+/// How the default scene is named in messages.
+pub const DEFAULT_SCENE_LABEL: &str = "<built-in default scene>";
+
+/// Every stage this build knows: the framework's and the built-in ones.
+pub fn registry() -> Registry {
+    stages::registry()
+}
+
+/// Directory holding mesh files: `ICEMELT_MODELS`, default `models/`.
+pub fn model_dir() -> PathBuf {
+    std::env::var_os("ICEMELT_MODELS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("models"))
+}
+
+/// Where a scene comes from.
+#[derive(Clone, Debug)]
+pub enum SceneSource {
+    /// A RON file.
+    File(PathBuf),
+    /// [`DEFAULT_SCENE`].
+    BuiltIn,
+}
+
+/// Loads, overrides and validates a scene.
+pub fn load(
+    source: &SceneSource,
+    overrides: &[String],
+    registry: &Registry,
+) -> Result<LoadedScene, Error> {
+    Ok(match source {
+        SceneSource::File(p) => load_scene(p, overrides, registry)?,
+        SceneSource::BuiltIn => load_text(
+            DEFAULT_SCENE,
+            DEFAULT_SCENE_LABEL,
+            PathBuf::from("."),
+            overrides,
+            registry,
+        )?,
+    })
+}
+
+/// Loads a scene, plans it and runs every stage's `init` (voxelisation). Writes nothing.
+pub fn prepare(
+    source: &SceneSource,
+    overrides: &[String],
+    registry: &Registry,
+) -> Result<Simulation, Error> {
+    let loaded = load(source, overrides, registry)?;
+    let mut sim = Simulation::new(loaded, registry, model_dir())?;
+    sim.init()?;
+    Ok(sim)
+}
+
+/// The manifest of a run.
+pub fn manifest(sim: &Simulation, overrides: &[String], threads: usize) -> Manifest {
+    let rev = env!("ICEMELT_GIT_REV");
+    Manifest {
+        icemelt_version: env!("CARGO_PKG_VERSION").into(),
+        git_revision: (!rev.is_empty()).then(|| rev.to_string()),
+        scene_file: sim.scene_file.clone(),
+        scene_name: sim.scene.name.clone(),
+        scene_sha256: framework::report::sha256_hex(sim.resolved_scene()),
+        seed: sim.scene.seed,
+        threads,
+        frames: sim.scene.frames,
+        overrides: overrides.to_vec(),
+    }
+}
+
+/// The default run directory of a scene: `out/<name>`.
+pub fn default_out_dir(sim: &Simulation) -> PathBuf {
+    Path::new("out").join(&sim.scene.name)
+}
+
+/// `icemelt check` text: the ordered graph with each stage's rate, effect, reads and writes,
+/// the ordering edges, and what was dropped or added and why.
+pub fn describe_plan(sim: &Simulation) -> String {
+    let plan = &sim.plan;
+    let mut s = String::new();
+    let _ = writeln!(s, "scene '{}' ({}): valid", sim.scene.name, sim.scene_file);
+    let _ = writeln!(
+        s,
+        "  {} frames x {} s, {} substeps; effects: [{}]; outputs: [report{}]",
+        sim.scene.frames,
+        sim.scene.frame_time,
+        sim.scene.substeps,
+        sim.scene.effects.join(", "),
+        sim.scene
+            .outputs
+            .iter()
+            .map(|o| format!(", {o}"))
+            .collect::<String>()
+    );
+    let _ = writeln!(s, "  {} particles after setup", sim.store.len());
+    let _ = writeln!(s, "\nstages in execution order:");
+    let list = |keys: &[framework::Key]| {
+        if keys.is_empty() {
+            "-".to_string()
+        } else {
+            keys.iter()
+                .map(|k| k.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        }
+    };
+    for (i, p) in plan.stages.iter().enumerate() {
+        let what = match (p.info.effect, p.info.output) {
+            (_, Some(o)) => format!("output {o}"),
+            (Some(e), None) => format!("effect {e}"),
+            (None, None) => "core".into(),
+        };
+        let _ = writeln!(
+            s,
+            "  {}. {} [{}; {}; group '{}']",
+            i + 1,
+            p.name,
+            what,
+            p.info.rate,
+            p.info.group
+        );
+        let _ = writeln!(s, "       reads:  {}", list(&p.info.reads));
+        let _ = writeln!(s, "       writes: {}", list(&p.info.writes));
+    }
+    if !plan.edges.is_empty() {
+        let _ = writeln!(s, "\nordering edges:");
+        for e in &plan.edges {
+            let _ = writeln!(
+                s,
+                "  {} -> {} (via {})",
+                plan.stages[e.from].name, plan.stages[e.to].name, e.via
+            );
+        }
+    }
+    if !plan.added.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nadded for requested outputs: {}",
+            plan.added.join(", ")
+        );
+    }
+    let _ = writeln!(s, "\ndropped:");
+    if plan.dropped.is_empty() {
+        let _ = writeln!(s, "  (none)");
+    }
+    for d in &plan.dropped {
+        let _ = writeln!(s, "  stages[{}] {}: {}", d.index, d.name, d.reason);
+    }
+    s
+}
+
+/// `icemelt stages` text: every registered stage with its origin, effect or output, rate,
+/// parameters with defaults and units.
+pub fn describe_stages(registry: &Registry) -> String {
+    let mut s = String::new();
+    for e in registry.entries() {
+        let what = match (e.info.effect, e.info.output) {
+            (_, Some(o)) => format!("output {o}"),
+            (Some(x), None) => format!("effect {x}"),
+            (None, None) => "core".into(),
+        };
+        let _ = writeln!(s, "{} ({}; {}; {})", e.name, e.origin, what, e.info.rate);
+        let _ = writeln!(s, "    {}", e.summary);
+        let defaults = default_values(&e.defaults);
+        for p in e.params {
+            let d = defaults
+                .iter()
+                .find(|(k, _)| k == p.name)
+                .map(|(_, v)| v.as_str())
+                .unwrap_or("?");
+            let _ = writeln!(s, "    - {} = {}  [{}]  {}", p.name, d, p.unit, p.doc);
+        }
+    }
+    let _ = writeln!(s, "\neffects: {}", registry.effects().join(", "));
+    let _ = writeln!(s, "outputs: {}", registry.outputs().join(", "));
+    s
+}
+
+/// Splits the RON of a default parameter struct `(a: 1, b: Some(2))` into (name, value) pairs.
+fn default_values(ron_text: &str) -> Vec<(String, String)> {
+    let inner = ron_text
+        .trim()
+        .trim_start_matches('(')
+        .trim_end_matches(')');
+    let mut out = vec![];
+    let (mut depth, mut start) = (0i32, 0usize);
+    let bytes = inner.as_bytes();
+    for i in 0..=bytes.len() {
+        let c = bytes.get(i).copied().unwrap_or(b',');
+        match c {
+            b'(' | b'[' | b'{' => depth += 1,
+            b')' | b']' | b'}' => depth -= 1,
+            b',' if depth == 0 => {
+                if let Some((k, v)) = inner[start..i].split_once(':') {
+                    out.push((k.trim().to_string(), v.trim().to_string()));
+                }
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    out
+}

@@ -1,0 +1,215 @@
+//! The `icemelt` command line: `run`, `check`, `stages`; no arguments runs the built-in
+//! default scene. Exit codes: 0 ok, 2 bad input, 1 internal failure.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use icemelt::framework::error::Error as SimError;
+use icemelt::{describe_plan, describe_stages, SceneSource};
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Parser)]
+#[command(
+    name = "icemelt",
+    version,
+    about = "Particle-based ice-melting simulation with virtual water (Lii & Wong 2014)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a scene and write its run directory.
+    Run(RunArgs),
+    /// Validate a scene and print the pruned, ordered stage graph (writes nothing).
+    Check {
+        /// Scene file (RON).
+        scene: PathBuf,
+        /// Override a value: key.path=value (value in RON), repeatable.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
+    /// List every registered stage with its parameters, defaults and units.
+    Stages,
+}
+
+#[derive(clap::Args, Default)]
+struct RunArgs {
+    /// Scene file (RON); omitted: the built-in default scene.
+    scene: Option<PathBuf>,
+    /// Number of frames (overrides the scene's `frames`).
+    #[arg(long)]
+    frames: Option<u32>,
+    /// Run directory (default out/<scene name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Override a value: key.path=value (value in RON), repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// No progress output.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        None => run(RunArgs::default()),
+        Some(Command::Run(args)) => run(args),
+        Some(Command::Check { scene, set }) => check(scene, set),
+        Some(Command::Stages) => {
+            print!("{}", describe_stages(&icemelt::registry()));
+            Ok(())
+        }
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let bad_input = e
+                .downcast_ref::<SimError>()
+                .is_some_and(SimError::is_bad_input);
+            eprintln!("error: {e:#}");
+            ExitCode::from(if bad_input { 2 } else { 1 })
+        }
+    }
+}
+
+fn check(scene: PathBuf, set: Vec<String>) -> Result<()> {
+    let sim = icemelt::prepare(&SceneSource::File(scene), &set, &icemelt::registry())?;
+    print!("{}", describe_plan(&sim));
+    Ok(())
+}
+
+fn run(args: RunArgs) -> Result<()> {
+    let source = args
+        .scene
+        .clone()
+        .map(SceneSource::File)
+        .unwrap_or(SceneSource::BuiltIn);
+    let threads = args.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    if threads == 0 {
+        anyhow::bail!(SimError::Output {
+            path: PathBuf::from("--threads"),
+            message: "must be at least 1".into()
+        });
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("cannot start worker threads")?;
+    pool.install(|| run_in_pool(args, source, threads))
+}
+
+fn run_in_pool(args: RunArgs, source: SceneSource, threads: usize) -> Result<()> {
+    let registry = icemelt::registry();
+    let mut overrides = args.set.clone();
+    if let Some(f) = args.frames {
+        overrides.push(format!("frames={f}"));
+    }
+    let mut sim = icemelt::prepare(&source, &overrides, &registry)?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| icemelt::default_out_dir(&sim));
+    let manifest = icemelt::manifest(&sim, &overrides, threads);
+    if !args.quiet {
+        eprintln!(
+            "icemelt: scene '{}' ({}), {} particles, {} frames, {} threads -> {}",
+            sim.scene.name,
+            sim.scene_file,
+            sim.store.len(),
+            sim.scene.frames,
+            threads,
+            out.display()
+        );
+    }
+    sim.start(&out, manifest)?;
+    let frames = sim.scene.frames;
+    let progress = Progress::new(frames as u64, args.quiet);
+    let result = sim.run(None, |p| {
+        let counts = ["ice_particles", "water_particles"]
+            .iter()
+            .filter_map(|k| {
+                p.record
+                    .get(k)
+                    .map(|v| format!("{}: {}", k.replace('_', " "), v))
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
+        progress.frame(p.frame as u64, &counts);
+    });
+    progress.done();
+    let summary = result?;
+    if !args.quiet {
+        println!("{}", summary.table());
+    }
+    println!("output written to {}", out.display());
+    Ok(())
+}
+
+/// A progress bar on a terminal, plain lines (about every 10%) elsewhere, nothing with -q.
+struct Progress {
+    bar: Option<ProgressBar>,
+    plain: bool,
+    total: u64,
+}
+
+impl Progress {
+    fn new(total: u64, quiet: bool) -> Self {
+        if quiet {
+            return Progress {
+                bar: None,
+                plain: false,
+                total,
+            };
+        }
+        if std::io::stderr().is_terminal() {
+            let bar = ProgressBar::new(total);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "frame {pos}/{len} [{bar:30}] {elapsed_precise} ETA {eta} {msg}",
+                )
+                .expect("valid template")
+                .progress_chars("=> "),
+            );
+            bar.enable_steady_tick(Duration::from_millis(200));
+            Progress {
+                bar: Some(bar),
+                plain: false,
+                total,
+            }
+        } else {
+            Progress {
+                bar: None,
+                plain: true,
+                total,
+            }
+        }
+    }
+    fn frame(&self, frame: u64, counts: &str) {
+        if let Some(b) = &self.bar {
+            b.set_position(frame);
+            b.set_message(counts.to_string());
+        } else if self.plain && (frame % (self.total / 10).max(1) == 0 || frame == self.total) {
+            eprintln!("frame {frame}/{}: {counts}", self.total);
+        }
+    }
+    fn done(&self) {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+    }
+}

@@ -1,0 +1,167 @@
+//! Heat from the surrounding air, IUDN10 style (method.md Sec. 3): Newton exchange
+//! `Q_a = h_air (T_air - T_a) A_exposed dt` with `A_exposed` = voxel face area x faces open to
+//! air. Integrated exactly over the step (exponential approach to the air temperature, then
+//! latent heat at the melting point), so it is stable at any step size.
+
+use icemelt_framework::{
+    Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
+    StageType,
+};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::fields::*;
+use crate::heat::{deposit, ENERGY_ABSORBED};
+
+/// Newton heat exchange between the air and the exposed faces of ice particles.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AirHeat {
+    /// Heat-transfer coefficient, W/(m^2 K); `None` takes the scene's `air.coefficient`.
+    pub coefficient: Option<f32>,
+}
+
+impl Default for AirHeat {
+    fn default() -> Self {
+        AirHeat { coefficient: None }
+    }
+}
+
+impl StageType for AirHeat {
+    const NAME: &'static str = "AirHeat";
+    const SUMMARY: &'static str =
+        "warm air: Newton exchange on voxel faces exposed to air (IUDN10; method.md Sec. 3)";
+    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
+        name: "coefficient",
+        unit: "W/(m^2 K)",
+        doc: "h_air in [0, 1e6]; None = the scene's air.coefficient",
+    }];
+}
+
+/// Heat `Q` (J) a particle at `t` takes from air at `ta` over `dt`, with conductance `g = h A`
+/// (W/K), heat capacity `mc` (J/K) and melting point `tm`, integrated exactly: the temperature
+/// relaxes exponentially towards `ta` and stops at `tm`, where the rest is latent heat.
+pub fn newton_heat(g: f64, mc: f64, t: f64, ta: f64, tm: f64, dt: f64) -> f64 {
+    if g <= 0.0 || dt <= 0.0 {
+        return 0.0;
+    }
+    if t >= tm && ta >= tm {
+        return g * (ta - tm) * dt; // at the melting point: all latent
+    }
+    let tau = mc / g;
+    if ta > tm && t < tm {
+        // Time to reach the melting point.
+        let t_star = tau * ((ta - t) / (ta - tm)).ln();
+        if dt <= t_star {
+            mc * (ta - t) * (1.0 - (-dt / tau).exp())
+        } else {
+            mc * (tm - t) + g * (ta - tm) * (dt - t_star)
+        }
+    } else {
+        // Cooling or warming that stays on one side of the melting point.
+        let target = if t > tm { tm.max(ta) } else { ta };
+        mc * (target - t) * (1.0 - (-dt / tau).exp())
+    }
+}
+
+#[typetag::serde]
+impl Stage for AirHeat {
+    fn info(&self) -> StageInfo {
+        StageInfo::new("heat transfer")
+            .effect("air")
+            .rate(Rate::Substep)
+            .read_key(Key::Particles)
+            .reads(&[AIR_FACES.name, MASS.name, OBJECT.name, PHASE.name])
+            .updates(&[TEMPERATURE.name, LATENT_HEAT.name])
+            .fields(&[AIR_FACES, MASS, OBJECT, PHASE, TEMPERATURE, LATENT_HEAT])
+    }
+
+    fn validate(&self) -> Result<(), Vec<ParamError>> {
+        let mut c = Checks::default();
+        if let Some(h) = self.coefficient {
+            c.range("coefficient", h as f64, 0.0, 1e6, "W/(m^2 K)");
+        }
+        c.finish()
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        let h = self.coefficient.unwrap_or(ctx.scene().air.coefficient);
+        if h <= 0.0 || ctx.is_empty() {
+            Activity::Skip("no air exchange (coefficient 0 or no particles)")
+        } else {
+            Activity::Run
+        }
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let scene = ctx.scene();
+        let h = self.coefficient.unwrap_or(scene.air.coefficient) as f64;
+        let ta = scene.air.temperature as f64;
+        let dt = ctx.dt();
+        let face = {
+            let lat = ctx.lattice()?.ok_or_else(|| {
+                StageError::Other("AirHeat needs the ice lattice (Voxelize)".into())
+            })?;
+            (lat.spacing as f64).powi(2)
+        };
+        let objects = &scene.objects;
+        let total: f64 = {
+            let (faces_col, mass_col) = (
+                ctx.read::<u32>(AIR_FACES.name)?,
+                ctx.read::<f32>(MASS.name)?,
+            );
+            let (object_col, phase_col) =
+                (ctx.read::<u32>(OBJECT.name)?, ctx.read::<u32>(PHASE.name)?);
+            let (faces, mass, object, phase) = (&*faces_col, &*mass_col, &*object_col, &*phase_col);
+            let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
+            let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+            let chunk = 4096;
+            let partial: Vec<f64> = temp
+                .par_chunks_mut(chunk)
+                .zip(latent.par_chunks_mut(chunk))
+                .enumerate()
+                .map(|(ci, (ts, es))| {
+                    let mut sum = 0.0;
+                    for (k, (t, e)) in ts.iter_mut().zip(es.iter_mut()).enumerate() {
+                        let p = ci * chunk + k;
+                        if phase[p] != ICE || faces[p] == 0 {
+                            continue;
+                        }
+                        let mat = &objects[object[p] as usize].material;
+                        let m = mass[p] as f64;
+                        let c = mat.specific_heat as f64;
+                        let tm = mat.melting_point as f64;
+                        let g = h * face * faces[p] as f64;
+                        let q = newton_heat(g, m * c, *t as f64, ta, tm, dt);
+                        deposit(q, m, c, tm, t, e);
+                        sum += q;
+                    }
+                    sum
+                })
+                .collect();
+            partial.iter().sum()
+        };
+        ctx.ledger_add(ENERGY_ABSORBED, total);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exact_integration_matches_the_exponential_and_stays_bounded() {
+        // Lumped body: T(t) = Ta + (T0 - Ta) exp(-t/tau).
+        let (g, mc, t0, ta, tm) = (0.01, 1.0, 250.0, 260.0, 273.15);
+        let q = newton_heat(g, mc, t0, ta, tm, 50.0);
+        let expect = mc * (ta - t0) * (1.0 - (-50.0f64 * g / mc).exp());
+        assert!((q - expect).abs() < 1e-12);
+        // A huge step never overshoots the air temperature.
+        assert!((newton_heat(g, mc, t0, ta, tm, 1e9) - mc * (ta - t0)).abs() < 1e-9);
+        // Crossing the melting point: sensible part then latent part.
+        let q = newton_heat(g, mc, 263.15, 293.15, tm, 1e4);
+        let t_star = mc / g * ((293.15f64 - 263.15) / (293.15 - tm)).ln();
+        assert!((q - (mc * 10.0 + g * 20.0 * (1e4 - t_star))).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,163 @@
+//! Conservation diagnostics for the run report (method.md Sec. 10): total mass
+//! `rho_ice sum V + rho_water (sum Z + water particles)` and the energy balance
+//! (heat absorbed = sensible + latent heat stored), accumulated in f64 every frame.
+
+use icemelt_framework::report::OUTPUT_GROUP;
+use icemelt_framework::{Key, ParamDoc, Stage, StageCtx, StageError, StageInfo, StageType};
+use serde::{Deserialize, Serialize};
+
+use crate::compensated;
+use crate::constants::{C_WATER, RHO_WATER};
+use crate::fields::*;
+use crate::heat::{sensible, ENERGY_ABSORBED, ENERGY_RELEASED, LATENT_CONVERTED, WATER_RELEASED};
+
+/// Per-frame mass and energy totals, particle counts and temperature range.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Diagnostics {
+    /// Total mass of the initial state, kg (set on the first call).
+    #[serde(skip)]
+    mass0: Option<f64>,
+    /// Stored heat of the initial state, J (set on the first call).
+    #[serde(skip)]
+    heat0: Option<f64>,
+}
+
+impl StageType for Diagnostics {
+    const NAME: &'static str = "Diagnostics";
+    const SUMMARY: &'static str =
+        "mass and energy totals per frame in f64 (method.md Sec. 10), for the run report";
+    const PARAMS: &'static [ParamDoc] = &[];
+}
+
+/// Totals of one state.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Totals {
+    /// Ice particles.
+    pub ice_particles: usize,
+    /// Water particles.
+    pub water_particles: usize,
+    /// rho_ice sum V, kg.
+    pub ice_kg: f64,
+    /// rho_water sum Z, kg.
+    pub virtual_water_kg: f64,
+    /// Mass of water particles, kg.
+    pub water_particle_kg: f64,
+    /// sum V, m^3.
+    pub ice_m3: f64,
+    /// Heat stored relative to all ice at its melting point, J (without converted latent heat).
+    pub heat_j: f64,
+    /// Lowest and highest temperature, K.
+    pub t_range: (f64, f64),
+}
+
+impl Diagnostics {
+    /// Computes the totals of the current state.
+    pub fn totals(ctx: &StageCtx<'_>) -> Result<Totals, StageError> {
+        let objects = &ctx.scene().objects;
+        let phase = ctx.read::<u32>(PHASE.name)?;
+        let volume = ctx.read::<f32>(ICE_VOLUME.name)?;
+        let volume_lo = ctx.read::<f32>(ICE_VOLUME_LO.name)?;
+        let water = ctx.read::<f32>(VIRTUAL_WATER.name)?;
+        let water_lo = ctx.read::<f32>(VIRTUAL_WATER_LO.name)?;
+        let mass = ctx.read::<f32>(MASS.name)?;
+        let temp = ctx.read::<f32>(TEMPERATURE.name)?;
+        let latent = ctx.read::<f32>(LATENT_HEAT.name)?;
+        let object = ctx.read::<u32>(OBJECT.name)?;
+        let mut t = Totals {
+            t_range: (f64::INFINITY, f64::NEG_INFINITY),
+            ..Default::default()
+        };
+        for p in 0..phase.len() {
+            let tp = temp[p] as f64;
+            t.t_range = (t.t_range.0.min(tp), t.t_range.1.max(tp));
+            if phase[p] == ICE {
+                let mat = &objects[object[p] as usize].material;
+                t.ice_particles += 1;
+                let v = compensated::value(volume[p], volume_lo[p]);
+                t.ice_m3 += v;
+                t.ice_kg += mat.density as f64 * v;
+                t.virtual_water_kg += RHO_WATER * compensated::value(water[p], water_lo[p]);
+                t.heat_j += sensible(
+                    mass[p] as f64,
+                    mat.specific_heat as f64,
+                    mat.melting_point as f64,
+                    tp,
+                ) + latent[p] as f64;
+            } else {
+                t.water_particles += 1;
+                t.water_particle_kg += mass[p] as f64;
+                t.heat_j += sensible(mass[p] as f64, C_WATER, 273.15, tp) + latent[p] as f64;
+            }
+        }
+        if phase.is_empty() {
+            t.t_range = (f64::NAN, f64::NAN);
+        }
+        Ok(t)
+    }
+}
+
+#[typetag::serde]
+impl Stage for Diagnostics {
+    fn info(&self) -> StageInfo {
+        StageInfo::new(OUTPUT_GROUP)
+            .output("report")
+            .read_key(Key::Particles)
+            .reads(&[
+                PHASE.name,
+                ICE_VOLUME.name,
+                ICE_VOLUME_LO.name,
+                VIRTUAL_WATER.name,
+                VIRTUAL_WATER_LO.name,
+                MASS.name,
+                TEMPERATURE.name,
+                LATENT_HEAT.name,
+                OBJECT.name,
+            ])
+            .fields(&[
+                PHASE,
+                ICE_VOLUME,
+                ICE_VOLUME_LO,
+                VIRTUAL_WATER,
+                VIRTUAL_WATER_LO,
+                MASS,
+                TEMPERATURE,
+                LATENT_HEAT,
+                OBJECT,
+            ])
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let t = Self::totals(ctx)?;
+        let ledger = ctx.ledger();
+        let released = ledger.get(WATER_RELEASED);
+        let mass = t.ice_kg + t.virtual_water_kg + t.water_particle_kg + released;
+        let heat = t.heat_j + ledger.get(LATENT_CONVERTED) + ledger.get(ENERGY_RELEASED);
+        let absorbed = ledger.get(ENERGY_ABSORBED);
+        let mass0 = *self.mass0.get_or_insert(mass);
+        let heat0 = *self.heat0.get_or_insert(heat);
+        let stored = heat - heat0;
+        ctx.record_count("ice_particles", t.ice_particles as f64);
+        ctx.record_count("water_particles", t.water_particles as f64);
+        ctx.record("ice_mass_kg", t.ice_kg);
+        ctx.record("virtual_water_mass_kg", t.virtual_water_kg);
+        ctx.record("water_particle_mass_kg", t.water_particle_kg);
+        ctx.record("released_water_mass_kg", released);
+        ctx.record("total_mass_kg", mass);
+        ctx.record(
+            "mass_drift_rel",
+            if mass0 > 0.0 {
+                (mass - mass0) / mass0
+            } else {
+                0.0
+            },
+        );
+        ctx.record("ice_volume_m3", t.ice_m3);
+        ctx.record("energy_absorbed_J", absorbed);
+        ctx.record("energy_stored_J", stored);
+        ctx.record("energy_balance_J", stored - absorbed);
+        ctx.record("temperature_min_K", t.t_range.0);
+        ctx.record("temperature_max_K", t.t_range.1);
+        Ok(())
+    }
+}

@@ -1,0 +1,45 @@
+//! Interior / external classification of ice particles (Sec. 3): a particle is interior when
+//! ice touches all six faces of its voxel. Open faces resting on a floor, table or ceiling
+//! touch that plane, not air.
+
+use icemelt_framework::glam::{IVec3, Vec3};
+use icemelt_framework::lattice::FACES;
+use icemelt_framework::scene::{Facing, Plane};
+use icemelt_framework::Lattice;
+
+/// Whether face `dir` (one of [`FACES`]) of cell `c` rests on one of the planes.
+pub fn face_on_plane(lat: &Lattice, c: IVec3, dir: IVec3, planes: &[Plane]) -> bool {
+    if dir.y == 0 {
+        return false;
+    }
+    let centre: Vec3 = lat.centre(c);
+    let face_y = centre.y + 0.5 * lat.spacing * dir.y as f32;
+    planes.iter().any(|p| {
+        let facing_ok = matches!((p.facing, dir.y), (Facing::Up, -1) | (Facing::Down, 1));
+        let in_rect = p.rect.is_none_or(|(lo, hi)| {
+            centre.x >= lo.x && centre.x <= hi.x && centre.z >= lo.y && centre.z <= hi.y
+        });
+        facing_ok && in_rect && (face_y - p.height).abs() <= 0.5 * lat.spacing
+    })
+}
+
+/// (open faces, air faces) of cell `c`, treating cells for which `gone` is true as empty.
+pub fn classify(
+    lat: &Lattice,
+    c: IVec3,
+    planes: &[Plane],
+    gone: impl Fn(u32) -> bool,
+) -> (u32, u32) {
+    let mut open = 0;
+    let mut air = 0;
+    for d in FACES {
+        let filled = lat.at(c + d).is_some_and(|p| !gone(p));
+        if !filled {
+            open += 1;
+            if !face_on_plane(lat, c, d, planes) {
+                air += 1;
+            }
+        }
+    }
+    (open, air)
+}

@@ -1,0 +1,35 @@
+//! # icemelt-stages
+//!
+//! The built-in stages: the method of Lii & Wong, *Ice melting simulation with water flow
+//! handling* (The Visual Computer 30(5), 2014), one module per concept of the paper, with the
+//! paper's equation numbers in their doc comments. Adding a stage is one file plus one line in
+//! [`register`].
+
+pub mod air_heat;
+pub mod compensated;
+pub mod constants;
+pub mod diagnostics;
+pub mod exposure;
+pub mod fields;
+pub mod heat;
+pub mod phase_transition;
+pub mod solid;
+pub mod voxelize;
+
+use icemelt_framework::registry::{Origin, Registry, RegistryError};
+
+/// Registers every built-in stage.
+pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
+    r.register::<voxelize::Voxelize>(Origin::Builtin)?;
+    r.register::<air_heat::AirHeat>(Origin::Builtin)?;
+    r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
+    r.register::<diagnostics::Diagnostics>(Origin::Builtin)?;
+    Ok(())
+}
+
+/// A registry with the framework's and the built-in stages.
+pub fn registry() -> Registry {
+    let mut r = Registry::with_framework_stages();
+    register(&mut r).expect("built-in stage names are unique");
+    r
+}

@@ -1,0 +1,222 @@
+//! Phase transition, the paper's method (Eq. 2-3): latent heat turns ice gradually into
+//! virtual water. `ratio = dE_a / (m_a L)` (Eq. 2), `dV = gamma V_a ratio` is added to Z_a and
+//! `dV / gamma` taken from V_a (Eq. 3), with gamma = rho_ice / rho_water so that mass is
+//! conserved; the particle mass follows the ice volume, m_a = rho_ice V_a. A particle that
+//! melts away first hands its virtual water (and any heat beyond its latent heat) to its ice
+//! neighbours (Sec. 5.2, case 1); the external/interior classification of those neighbours is
+//! updated.
+
+use icemelt_framework::lattice::FACES;
+use icemelt_framework::{
+    Activity, Key, ParamDoc, Rate, Stage, StageCtx, StageError, StageInfo, StageType,
+};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::compensated;
+use crate::constants::RHO_WATER;
+use crate::exposure::classify;
+use crate::fields::*;
+use crate::heat::{deposit, ENERGY_RELEASED, LATENT_CONVERTED, WATER_RELEASED};
+
+/// Gradual ice -> virtual water conversion (Eq. 2-3).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PhaseTransition {}
+
+impl StageType for PhaseTransition {
+    const NAME: &'static str = "PhaseTransition";
+    const SUMMARY: &'static str =
+        "latent heat -> virtual water, gamma = rho_ice/rho_water, mass follows ice volume (Eq. 2-3, Sec. 5.2)";
+    const PARAMS: &'static [ParamDoc] = &[];
+}
+
+/// Per-particle result of the conversion.
+struct Melt {
+    /// Latent heat turned into water this step, J.
+    converted: f64,
+    /// Heat beyond the particle's whole latent heat, J (only when it melted away).
+    excess: f64,
+    /// Whether the particle melted away.
+    gone: bool,
+}
+
+#[typetag::serde]
+impl Stage for PhaseTransition {
+    fn info(&self) -> StageInfo {
+        StageInfo::new("phase transition")
+            .effect("melting")
+            .rate(Rate::Substep)
+            .read_key(Key::Particles)
+            .write_key(Key::Particles)
+            .reads(&[OBJECT.name, PHASE.name])
+            .updates(&[
+                LATENT_HEAT.name,
+                TEMPERATURE.name,
+                ICE_VOLUME.name,
+                ICE_VOLUME_LO.name,
+                MASS.name,
+                VIRTUAL_WATER.name,
+                VIRTUAL_WATER_LO.name,
+                OPEN_FACES.name,
+                AIR_FACES.name,
+            ])
+            .fields(&[
+                OBJECT,
+                PHASE,
+                LATENT_HEAT,
+                TEMPERATURE,
+                ICE_VOLUME,
+                ICE_VOLUME_LO,
+                MASS,
+                VIRTUAL_WATER,
+                VIRTUAL_WATER_LO,
+                OPEN_FACES,
+                AIR_FACES,
+            ])
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        let any = ctx
+            .read::<f32>(LATENT_HEAT.name)
+            .map(|e| e.iter().any(|&x| x > 0.0))
+            .unwrap_or(true);
+        if any {
+            Activity::Run
+        } else {
+            Activity::Skip("no latent heat to convert")
+        }
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let objects = &ctx.scene().objects;
+        let planes = ctx.scene().planes.clone();
+        let (converted, released, released_energy, gone) = {
+            let (object_col, phase_col) =
+                (ctx.read::<u32>(OBJECT.name)?, ctx.read::<u32>(PHASE.name)?);
+            let (object, phase) = (&*object_col, &*phase_col);
+            let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+            let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
+            let mut volume = ctx.write::<f32>(ICE_VOLUME.name)?;
+            let mut volume_lo = ctx.write::<f32>(ICE_VOLUME_LO.name)?;
+            let mut mass = ctx.write::<f32>(MASS.name)?;
+            let mut water = ctx.write::<f32>(VIRTUAL_WATER.name)?;
+            let mut water_lo = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
+            let melts: Vec<Melt> = (
+                latent.par_iter_mut(),
+                volume.par_iter_mut(),
+                volume_lo.par_iter_mut(),
+                mass.par_iter_mut(),
+                water.par_iter_mut(),
+                water_lo.par_iter_mut(),
+            )
+                .into_par_iter()
+                .enumerate()
+                .map(|(p, (e, v, v_lo, m, z, z_lo))| {
+                    let none = Melt {
+                        converted: 0.0,
+                        excess: 0.0,
+                        gone: false,
+                    };
+                    if phase[p] != ICE || *e <= 0.0 {
+                        return none;
+                    }
+                    let mat = &objects[object[p] as usize].material;
+                    let (rho, l) = (mat.density as f64, mat.latent_heat as f64);
+                    let e0 = *e as f64;
+                    let m_ice = rho * compensated::value(*v, *v_lo);
+                    if e0 >= m_ice * l {
+                        // Melts away this step: all its ice becomes virtual water.
+                        compensated::add(z, z_lo, m_ice / RHO_WATER);
+                        compensated::set(v, v_lo, 0.0);
+                        *m = 0.0;
+                        *e = 0.0;
+                        return Melt {
+                            converted: m_ice * l,
+                            excess: e0 - m_ice * l,
+                            gone: true,
+                        };
+                    }
+                    let dm = e0 / l; // Eq. 2: ratio = dE / (m L); Eq. 3: V loses ratio * V
+                    compensated::add(v, v_lo, -dm / rho);
+                    compensated::add(z, z_lo, dm / RHO_WATER); // gamma = rho_ice / rho_water
+                    *m = (rho * compensated::value(*v, *v_lo)) as f32;
+                    *e = 0.0;
+                    Melt {
+                        converted: e0,
+                        excess: 0.0,
+                        gone: false,
+                    }
+                })
+                .collect();
+            let converted: f64 = melts.iter().map(|m| m.converted).sum();
+            let gone: Vec<usize> = melts
+                .iter()
+                .enumerate()
+                .filter(|(_, m)| m.gone)
+                .map(|(p, _)| p)
+                .collect();
+            // Hand-off to ice neighbours (Sec. 5.2, case 1), in index order.
+            let lat = ctx
+                .lattice()?
+                .ok_or_else(|| StageError::Other("PhaseTransition needs the ice lattice".into()))?;
+            let is_gone = |q: u32| gone.binary_search(&(q as usize)).is_ok();
+            let (mut released, mut released_energy) = (0.0, 0.0);
+            for &p in &gone {
+                let Some(c) = ctx.cell_of(p)? else { continue };
+                let heirs: Vec<usize> = FACES
+                    .iter()
+                    .filter_map(|d| lat.at(c + *d))
+                    .filter(|&q| !is_gone(q) && phase[q as usize] == ICE)
+                    .map(|q| q as usize)
+                    .collect();
+                let (z, excess) = (compensated::value(water[p], water_lo[p]), melts[p].excess);
+                if heirs.is_empty() {
+                    released += z * RHO_WATER;
+                    released_energy += excess;
+                } else {
+                    let k = heirs.len() as f64;
+                    for q in heirs {
+                        compensated::add(&mut water[q], &mut water_lo[q], z / k);
+                        let mat = &objects[object[q] as usize].material;
+                        let (c, tm) = (mat.specific_heat as f64, mat.melting_point as f64);
+                        deposit(
+                            excess / k,
+                            mass[q] as f64,
+                            c,
+                            tm,
+                            &mut temp[q],
+                            &mut latent[q],
+                        );
+                    }
+                }
+                compensated::set(&mut water[p], &mut water_lo[p], 0.0);
+            }
+            // Neighbours of removed particles may have become external.
+            if !gone.is_empty() {
+                let mut open = ctx.write::<u32>(OPEN_FACES.name)?;
+                let mut air = ctx.write::<u32>(AIR_FACES.name)?;
+                for &p in &gone {
+                    let Some(c) = ctx.cell_of(p)? else { continue };
+                    for d in FACES {
+                        if let Some(q) = lat.at(c + d).filter(|&q| !is_gone(q)) {
+                            let qc = c + d;
+                            (open[q as usize], air[q as usize]) =
+                                classify(lat, qc, &planes, is_gone);
+                        }
+                    }
+                }
+            }
+            (converted, released, released_energy, gone)
+        };
+        ctx.ledger_add(LATENT_CONVERTED, converted);
+        if released > 0.0 {
+            ctx.ledger_add(WATER_RELEASED, released);
+            ctx.ledger_add(ENERGY_RELEASED, released_energy);
+        }
+        for p in gone {
+            ctx.despawn(p)?;
+        }
+        Ok(())
+    }
+}
