@@ -77,7 +77,12 @@ fn main() -> ExitCode {
             let bad_input = e
                 .downcast_ref::<SimError>()
                 .is_some_and(SimError::is_bad_input);
-            eprintln!("error: {e:#}");
+            match e.downcast_ref::<SimError>() {
+                // Our messages carry their causes already.
+                Some(sim) => eprintln!("error: {sim}"),
+                None => eprintln!("error: {e:#}"),
+            }
+
             ExitCode::from(if bad_input { 2 } else { 1 })
         }
     }

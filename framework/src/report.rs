@@ -123,6 +123,8 @@ pub struct StageStats {
     /// Wall time per frame, ms (sum over the frame's substeps); one entry per frame.
     #[serde(skip)]
     pub frame_ms: Vec<f64>,
+    /// Wall time of `init`, ms.
+    pub init_ms: f64,
     /// Calls that ran.
     pub runs: u64,
     /// Calls skipped, by reason.
@@ -137,6 +139,7 @@ impl StageStats {
             group: group.into(),
             rate: rate.to_string(),
             frame_ms: vec![],
+            init_ms: 0.0,
             runs: 0,
             skipped: BTreeMap::new(),
         }
@@ -186,6 +189,7 @@ struct StageRow<'a> {
     group: &'a str,
     rate: &'a str,
     frames: usize,
+    init_ms: f64,
     runs: u64,
     skipped: u64,
     skip_reasons: &'a BTreeMap<String, u64>,
@@ -213,10 +217,10 @@ pub struct RunSummary {
 pub const OUTPUT_GROUP: &str = "output";
 
 impl RunSummary {
-    /// Mean ms per frame by group, in first-appearance order.
+    /// Mean ms per frame by group, in first-appearance order (setup-only stages excluded).
     pub fn groups(&self) -> Vec<(String, f64)> {
         let mut g: Vec<(String, f64)> = vec![];
-        for s in &self.stages {
+        for s in self.stages.iter().filter(|s| s.rate != Rate::Setup.to_string()) {
             match g.iter_mut().find(|(n, _)| *n == s.group) {
                 Some(e) => e.1 += s.mean_ms(),
                 None => g.push((s.group.clone(), s.mean_ms())),
@@ -244,6 +248,7 @@ impl RunSummary {
                 group: &s.group,
                 rate: &s.rate,
                 frames: s.frame_ms.len(),
+                init_ms: s.init_ms,
                 runs: s.runs,
                 skipped: s.skipped_total(),
                 skip_reasons: &s.skipped,
@@ -320,10 +325,11 @@ impl RunSummary {
             };
             let _ = writeln!(
                 out,
-                "| {} | {} | {} | {:.3} | {:.3} | {} | {}{} |",
+                "| {} | {} | {} | {:.1} | {:.3} | {:.3} | {} | {}{} |",
                 s.name,
                 s.group,
                 s.rate,
+                s.init_ms,
                 s.mean_ms(),
                 s.median_ms(),
                 s.runs,

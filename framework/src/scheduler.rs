@@ -135,9 +135,11 @@ impl Simulation {
             scene,
             paths,
             ledger,
+            stats,
+            scene_file,
             ..
         } = self;
-        for p in &mut plan.stages {
+        for (p, st) in plan.stages.iter_mut().zip(stats.iter_mut()) {
             let mut setup = SetupCtx {
                 store,
                 resources,
@@ -145,10 +147,16 @@ impl Simulation {
                 paths,
                 ledger,
             };
+            let t0 = Instant::now();
             let r = catch_unwind(AssertUnwindSafe(|| p.stage.init(&mut setup)));
+            st.init_ms = t0.elapsed().as_secs_f64() * 1e3;
             match r {
                 Ok(Ok(())) => {}
+                Ok(Err(StageError::Input(msg))) => {
+                    return Err(stage_error(&p.name, StageError::Input(format!("{scene_file}: {msg}"))))
+                }
                 Ok(Err(e)) => return Err(stage_error(&p.name, e)),
+
                 Err(panic) => {
                     return Err(stage_error(
                         &p.name,

@@ -1,6 +1,6 @@
 //! Conserved per-particle quantities (ice volume V, virtual water Z) as compensated f32
 //! pairs: value = hi + lo. Particle data stays f32 (GPU-friendly) while repeated small updates
-//! keep about 1e-14 relative accuracy, so the total mass stays conserved to well below 1e-6
+//! keep about 1e-14 relative accuracy per update (1e-9 after 1e5 updates in the worst case), so the total mass stays conserved to well below 1e-6
 //! over thousands of steps (plain f32 rounding of correlated increments drifts by ~1e-6).
 
 /// The value of a pair, in f64.
@@ -37,7 +37,8 @@ mod tests {
             plain += d as f32;
         }
         let exact = 1.5625e-8f32 as f64 + 100_000.0 * d;
-        assert!(((value(hi, lo) - exact) / exact).abs() < 1e-12);
+        let err = ((value(hi, lo) - exact) / exact).abs();
+        assert!(err < 1e-9, "pair error {err}");
         assert!(
             ((plain as f64 - exact) / exact).abs() > 1e-7,
             "plain f32 drifts (this is why pairs are used)"

@@ -1,0 +1,68 @@
+//! Helpers shared by the end-to-end tests.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The icemelt binary built for these tests.
+pub fn icemelt() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_icemelt"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+/// Runs icemelt with arguments and returns its output.
+pub fn run(args: &[&str]) -> Output {
+    icemelt().args(args).output().expect("icemelt runs")
+}
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Writes a scene into a fresh temporary directory; returns (dir, path).
+pub fn scene_file(text: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let p = dir.path().join("scene.ron");
+    std::fs::write(&p, text).expect("write scene");
+    (dir, p)
+}
+
+/// stderr as text.
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Whether a directory holds no file at all.
+pub fn is_empty_dir(p: &Path) -> bool {
+    !p.exists() || std::fs::read_dir(p).map(|mut d| d.next().is_none()).unwrap_or(false)
+}
+
+/// A small, fast scene: an 8^3-cell ice cube in warm air, melting.
+pub const SMALL: &str = r#"(
+    name: "small", seed: 3, frames: 12, frame_time: 120.0, substeps: 2,
+    domain: (min: (-0.02, 0.0, -0.02), max: (0.02, 0.04, 0.02)),
+    objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.01, 0.0), temperature: 268.15)],
+    planes: [(height: 0.0)],
+    air: (temperature: 303.15, coefficient: 25.0),
+    effects: ["air", "melting"],
+    outputs: ["particles_vtk"],
+    output_every: 4,
+    stages: [(type: "Voxelize", params: (cell: Cells(16))), (type: "AirHeat"), (type: "PhaseTransition"), (type: "Diagnostics")],
+)"#;
+
+/// Reads diagnostics.csv of a run directory as (header, rows).
+pub fn diagnostics(dir: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let text = std::fs::read_to_string(dir.join("diagnostics.csv")).expect("diagnostics.csv");
+    let mut lines = text.lines();
+    let header: Vec<String> = lines.next().expect("header").split(',').map(String::from).collect();
+    let rows = lines.map(|l| l.split(',').map(|c| c.parse::<f64>().unwrap_or(f64::NAN)).collect()).collect();
+    (header, rows)
+}
+
+/// Column of a diagnostics table.
+pub fn column(t: &(Vec<String>, Vec<Vec<f64>>), name: &str) -> Vec<f64> {
+    let i = t.0.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name} in {:?}", t.0));
+    t.1.iter().map(|r| r[i]).collect()
+}
