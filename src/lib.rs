@@ -200,7 +200,10 @@ pub fn describe_stages(registry: &Registry) -> String {
 /// Splits the RON of a default parameter struct `(a: 1, b: Some(2))` into (name, value) pairs.
 fn default_values(ron_text: &str) -> Vec<(String, String)> {
     let t = ron_text.trim();
-    let inner = t.strip_prefix('(').and_then(|t| t.strip_suffix(')')).unwrap_or(t);
+    let inner = t
+        .strip_prefix('(')
+        .and_then(|t| t.strip_suffix(')'))
+        .unwrap_or(t);
     let mut out = vec![];
     let (mut depth, mut start) = (0i32, 0usize);
     let bytes = inner.as_bytes();

@@ -27,7 +27,10 @@ fn a_good_scene_checks_with_exit_0_and_prints_the_graph() {
 
 #[test]
 fn ron_syntax_error_names_file_line_and_column() {
-    let (code, err) = check("(\n effects: [\"air\"],\n stages: [(type: \"AirHeat\" params: ())],\n)", &[]);
+    let (code, err) = check(
+        "(\n effects: [\"air\"],\n stages: [(type: \"AirHeat\" params: ())],\n)",
+        &[],
+    );
     assert_eq!(code, 2);
     assert!(err.contains("scene.ron:3:"), "{err}");
     assert!(err.contains("Expected comma"), "{err}");
@@ -37,7 +40,10 @@ fn ron_syntax_error_names_file_line_and_column() {
 fn unknown_stage_names_the_closest_known_ones() {
     let (code, err) = check(r#"(effects: [], stages: [(type: "AirHaet")])"#, &[]);
     assert_eq!(code, 2);
-    assert!(err.contains("unknown stage 'AirHaet'; did you mean 'AirHeat'?"), "{err}");
+    assert!(
+        err.contains("unknown stage 'AirHaet'; did you mean 'AirHeat'?"),
+        "{err}"
+    );
     assert!(err.contains("scene.ron:1:"), "{err}");
 }
 
@@ -46,22 +52,42 @@ fn unknown_keys_are_errors() {
     let (code, err) = check(r#"(effects: [], colour: 3, stages: [])"#, &[]);
     assert_eq!(code, 2);
     assert!(err.contains("Unexpected field named `colour`"), "{err}");
-    let (code, err) = check(r#"(effects: ["air"], stages: [(type: "AirHeat", params: (coefficent: 3.0))])"#, &[]);
+    let (code, err) = check(
+        r#"(effects: ["air"], stages: [(type: "AirHeat", params: (coefficent: 3.0))])"#,
+        &[],
+    );
     assert_eq!(code, 2);
-    assert!(err.contains("stage 'AirHeat': Unexpected field named `coefficent`, expected `coefficient`"), "{err}");
+    assert!(
+        err.contains(
+            "stage 'AirHeat': Unexpected field named `coefficent`, expected `coefficient`"
+        ),
+        "{err}"
+    );
 }
 
 #[test]
 fn out_of_range_and_non_finite_values_name_the_field_and_the_range() {
-    let (code, err) = check(r#"(effects: ["air"], stages: [(type: "AirHeat", params: (coefficient: -3.0))])"#, &[]);
+    let (code, err) = check(
+        r#"(effects: ["air"], stages: [(type: "AirHeat", params: (coefficient: -3.0))])"#,
+        &[],
+    );
     assert_eq!(code, 2);
     assert!(err.contains("stages[0] (AirHeat).coefficient: must be a finite number in [0, 1000000] W/(m^2 K); got -3"), "{err}");
-    let (code, err) = check(&format!("(effects: [\"air\"], air: (temperature: NaN), {STAGES})"), &[]);
+    let (code, err) = check(
+        &format!("(effects: [\"air\"], air: (temperature: NaN), {STAGES})"),
+        &[],
+    );
     assert_eq!(code, 2);
-    assert!(err.contains("air.temperature: must be a finite number in [1, 10000] K; got NaN"), "{err}");
+    assert!(
+        err.contains("air.temperature: must be a finite number in [1, 10000] K; got NaN"),
+        "{err}"
+    );
     let (code, err) = check(&format!("(effects: [], frame_time: inf, {STAGES})"), &[]);
     assert_eq!(code, 2);
-    assert!(err.contains("frame_time: must be a finite number greater than 0 s; got inf"), "{err}");
+    assert!(
+        err.contains("frame_time: must be a finite number greater than 0 s; got inf"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -80,7 +106,10 @@ fn a_missing_mesh_names_the_paths_it_tried() {
         &[],
     );
     assert_eq!(code, 2);
-    assert!(err.contains("objects[0].shape.path: file 'nope.obj' not found; tried"), "{err}");
+    assert!(
+        err.contains("objects[0].shape.path: file 'nope.obj' not found; tried"),
+        "{err}"
+    );
     assert!(err.contains("models/nope.obj"), "{err}");
 }
 
@@ -94,25 +123,46 @@ fn unknown_effects_empty_and_missing_files_are_bad_input() {
     assert!(err.contains("scene.ron:1:1: the scene is empty"), "{err}");
     let o = run(&["check", "/no/such/scene.ron"]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("/no/such/scene.ron: cannot read scene"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("/no/such/scene.ron: cannot read scene"),
+        "{}",
+        stderr(&o)
+    );
     let (code, err) = check(r#"(stages: [])"#, &[]);
     assert_eq!(code, 2);
-    assert!(err.contains("missing field named `effects`") || err.contains("`effects`"), "{err}");
+    assert!(
+        err.contains("missing field named `effects`") || err.contains("`effects`"),
+        "{err}"
+    );
 }
 
 #[test]
 fn set_overrides_apply_and_bad_ones_are_named() {
-    let (code, err) = check(SMALL, &["--set", "stages.AirHeat.coefficient=5", "--set", "air.temperature=280"]);
+    let (code, err) = check(
+        SMALL,
+        &[
+            "--set",
+            "stages.AirHeat.coefficient=5",
+            "--set",
+            "air.temperature=280",
+        ],
+    );
     assert_eq!(code, 0, "{err}");
     let (code, err) = check(SMALL, &["--set", "air.temprature=5"]);
     assert_eq!(code, 2);
-    assert!(err.contains("no key 'temprature' under 'air' (did you mean 'temperature'?)"), "{err}");
+    assert!(
+        err.contains("no key 'temprature' under 'air' (did you mean 'temperature'?)"),
+        "{err}"
+    );
     let (code, err) = check(SMALL, &["--set", "air.temperature=NaN"]);
     assert_eq!(code, 2);
     assert!(err.contains("must be a finite number"), "{err}");
     let (code, err) = check(SMALL, &["--set", "frames=0"]);
     assert_eq!(code, 2);
-    assert!(err.contains("frames: must be a finite number in [1, 10000000] frames; got 0"), "{err}");
+    assert!(
+        err.contains("frames: must be a finite number in [1, 10000000] frames; got 0"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -121,7 +171,10 @@ fn a_failed_validation_writes_nothing() {
     let out = d.path().join("run");
     let o = run(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(!out.exists(), "nothing may be written for a scene that fails validation");
+    assert!(
+        !out.exists(),
+        "nothing may be written for a scene that fails validation"
+    );
 }
 
 #[test]
@@ -129,16 +182,39 @@ fn an_unwritable_or_foreign_output_directory_is_refused() {
     let (d, p) = scene_file(SMALL);
     let blocker = d.path().join("file");
     std::fs::write(&blocker, "x").unwrap();
-    let o = run(&["run", p.to_str().unwrap(), "-q", "--out", blocker.join("sub").to_str().unwrap()]);
+    let o = run(&[
+        "run",
+        p.to_str().unwrap(),
+        "-q",
+        "--out",
+        blocker.join("sub").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("cannot create the run directory"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("cannot create the run directory"),
+        "{}",
+        stderr(&o)
+    );
     let foreign = d.path().join("mine");
     std::fs::create_dir(&foreign).unwrap();
     std::fs::write(foreign.join("thesis.tex"), "precious").unwrap();
-    let o = run(&["run", p.to_str().unwrap(), "-q", "--out", foreign.to_str().unwrap()]);
+    let o = run(&[
+        "run",
+        p.to_str().unwrap(),
+        "-q",
+        "--out",
+        foreign.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("holds no icemelt run"), "{}", stderr(&o));
-    assert_eq!(std::fs::read_to_string(foreign.join("thesis.tex")).unwrap(), "precious");
+    assert!(
+        stderr(&o).contains("holds no icemelt run"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(
+        std::fs::read_to_string(foreign.join("thesis.tex")).unwrap(),
+        "precious"
+    );
 }
 
 #[test]
@@ -147,10 +223,16 @@ fn usage_errors_exit_2_and_stages_lists_parameters() {
     let o = run(&["stages"]);
     assert_eq!(o.status.code(), Some(0));
     let s = String::from_utf8_lossy(&o.stdout);
-    assert!(s.contains("AirHeat (built-in; effect air; every substep)"), "{s}");
+    assert!(
+        s.contains("AirHeat (built-in; effect air; every substep)"),
+        "{s}"
+    );
     assert!(s.contains("- coefficient = None  [W/(m^2 K)]"), "{s}");
     assert!(s.contains("- cell = Cells(32)"), "{s}");
-    assert!(s.contains("VtkParticles (framework; output particles_vtk"), "{s}");
+    assert!(
+        s.contains("VtkParticles (framework; output particles_vtk"),
+        "{s}"
+    );
 }
 
 #[test]
@@ -159,7 +241,11 @@ fn every_shipped_scene_checks() {
     for entry in std::fs::read_dir(root().join("configs")).unwrap() {
         let p = entry.unwrap().path();
         if p.extension().is_some_and(|e| e == "ron") {
-            let o = icemelt().args(["check", p.to_str().unwrap()]).env("ICEMELT_MODELS", root().join("../shared/models")).output().unwrap();
+            let o = icemelt()
+                .args(["check", p.to_str().unwrap()])
+                .env("ICEMELT_MODELS", root().join("../shared/models"))
+                .output()
+                .unwrap();
             assert_eq!(o.status.code(), Some(0), "{}: {}", p.display(), stderr(&o));
             n += 1;
         }

@@ -36,7 +36,10 @@ pub fn stderr(o: &Output) -> String {
 
 /// Whether a directory holds no file at all.
 pub fn is_empty_dir(p: &Path) -> bool {
-    !p.exists() || std::fs::read_dir(p).map(|mut d| d.next().is_none()).unwrap_or(false)
+    !p.exists()
+        || std::fs::read_dir(p)
+            .map(|mut d| d.next().is_none())
+            .unwrap_or(false)
 }
 
 /// A small, fast scene: an 8^3-cell ice cube in warm air, melting.
@@ -56,13 +59,27 @@ pub const SMALL: &str = r#"(
 pub fn diagnostics(dir: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     let text = std::fs::read_to_string(dir.join("diagnostics.csv")).expect("diagnostics.csv");
     let mut lines = text.lines();
-    let header: Vec<String> = lines.next().expect("header").split(',').map(String::from).collect();
-    let rows = lines.map(|l| l.split(',').map(|c| c.parse::<f64>().unwrap_or(f64::NAN)).collect()).collect();
+    let header: Vec<String> = lines
+        .next()
+        .expect("header")
+        .split(',')
+        .map(String::from)
+        .collect();
+    let rows = lines
+        .map(|l| {
+            l.split(',')
+                .map(|c| c.parse::<f64>().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
     (header, rows)
 }
 
 /// Column of a diagnostics table.
 pub fn column(t: &(Vec<String>, Vec<Vec<f64>>), name: &str) -> Vec<f64> {
-    let i = t.0.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name} in {:?}", t.0));
+    let i =
+        t.0.iter()
+            .position(|h| h == name)
+            .unwrap_or_else(|| panic!("no column {name} in {:?}", t.0));
     t.1.iter().map(|r| r[i]).collect()
 }

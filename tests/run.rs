@@ -21,18 +21,40 @@ fn run_small(dir: &Path, text: &str, extra: &[&str]) -> std::path::PathBuf {
 fn the_run_directory_explains_itself() {
     let d = tempfile::tempdir().unwrap();
     let out = run_small(d.path(), SMALL, &["-q"]);
-    for f in ["scene.ron", "manifest.json", "diagnostics.csv", "timings.json", "particles.pvd"] {
+    for f in [
+        "scene.ron",
+        "manifest.json",
+        "diagnostics.csv",
+        "timings.json",
+        "particles.pvd",
+    ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
-    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(m["seed"], 3);
     assert_eq!(m["scene_sha256"].as_str().unwrap().len(), 64);
     // The resolved scene is itself a valid scene that resolves to the same text.
     let o = run(&["check", out.join("scene.ron").to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    let t: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap()).unwrap();
-    let names: Vec<&str> = t["stages"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap()).collect();
-    assert_eq!(names, ["Voxelize", "AirHeat", "PhaseTransition", "Diagnostics", "VtkParticles"]);
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap()).unwrap();
+    let names: Vec<&str> = t["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "Voxelize",
+            "AirHeat",
+            "PhaseTransition",
+            "Diagnostics",
+            "VtkParticles"
+        ]
+    );
     // Frames 0, 4, 8, 12 are output frames.
     let pvd = std::fs::read_to_string(out.join("particles.pvd")).unwrap();
     assert_eq!(pvd.matches("<DataSet").count(), 4, "{pvd}");
@@ -42,35 +64,61 @@ fn the_run_directory_explains_itself() {
 #[test]
 fn mass_is_conserved_and_the_energy_balance_closes() {
     let d = tempfile::tempdir().unwrap();
-    let out = run_small(d.path(), &SMALL.replace("frames: 12", "frames: 60"), &["-q"]);
+    let out = run_small(
+        d.path(),
+        &SMALL.replace("frames: 12", "frames: 60"),
+        &["-q"],
+    );
     let t = diagnostics(&out);
     let mass = column(&t, "total_mass_kg");
     let ice = column(&t, "ice_particles");
     assert!(ice.last().unwrap() < &ice[0], "the cube must melt: {ice:?}");
     for m in &mass {
-        assert!(((m - mass[0]) / mass[0]).abs() < 1e-9, "mass {m} vs {}", mass[0]);
+        assert!(
+            ((m - mass[0]) / mass[0]).abs() < 1e-9,
+            "mass {m} vs {}",
+            mass[0]
+        );
     }
     let absorbed = column(&t, "energy_absorbed_J");
     let stored = column(&t, "energy_stored_J");
     let a = *absorbed.last().unwrap();
     assert!(a > 100.0, "warm air heats the ice: {a} J");
     for (a, s) in absorbed.iter().zip(&stored) {
-        assert!((a - s).abs() <= 1e-5 * a.abs().max(1.0), "absorbed {a} J vs stored {s} J");
+        assert!(
+            (a - s).abs() <= 1e-5 * a.abs().max(1.0),
+            "absorbed {a} J vs stored {s} J"
+        );
     }
 }
 
 #[test]
 fn with_no_heat_nothing_changes_and_stages_are_skipped() {
     let d = tempfile::tempdir().unwrap();
-    let text = SMALL.replace("temperature: 303.15, coefficient: 25.0", "temperature: 268.15, coefficient: 0.0");
+    let text = SMALL.replace(
+        "temperature: 303.15, coefficient: 25.0",
+        "temperature: 268.15, coefficient: 0.0",
+    );
     let out = run_small(d.path(), &text, &["-q"]);
     let t = diagnostics(&out);
-    for c in ["total_mass_kg", "ice_volume_m3", "temperature_min_K", "temperature_max_K", "ice_particles"] {
+    for c in [
+        "total_mass_kg",
+        "ice_volume_m3",
+        "temperature_min_K",
+        "temperature_max_K",
+        "ice_particles",
+    ] {
         let v = column(&t, c);
         assert!(v.iter().all(|x| *x == v[0]), "{c} changed: {v:?}");
     }
-    let timings: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap()).unwrap();
-    let air = timings["stages"].as_array().unwrap().iter().find(|s| s["name"] == "AirHeat").unwrap();
+    let timings: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap()).unwrap();
+    let air = timings["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "AirHeat")
+        .unwrap();
     assert_eq!(air["skipped"], 24, "12 frames x 2 substeps skipped: {air}");
     assert_eq!(air["runs"], 0);
 }
@@ -81,14 +129,25 @@ fn one_and_two_threads_give_identical_outputs() {
     let d2 = tempfile::tempdir().unwrap();
     let a = run_small(d1.path(), SMALL, &["-q", "--threads", "1"]);
     let b = run_small(d2.path(), SMALL, &["-q", "--threads", "2"]);
-    for f in ["diagnostics.csv", "scene.ron", "particles/particles_00012.vtp", "particles.pvd"] {
-        assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f} differs");
+    for f in [
+        "diagnostics.csv",
+        "scene.ron",
+        "particles/particles_00012.vtp",
+        "particles.pvd",
+    ] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
 }
 
 #[test]
 fn vtk_files_open_in_an_independent_reader_with_the_right_counts_and_fields() {
-    let probe = std::process::Command::new("python3").args(["-c", "import vtk"]).output();
+    let probe = std::process::Command::new("python3")
+        .args(["-c", "import vtk"])
+        .output();
     if !probe.is_ok_and(|o| o.status.success()) {
         assert!(
             std::env::var_os("ICEMELT_REQUIRE_VTK").is_none(),
@@ -99,7 +158,10 @@ fn vtk_files_open_in_an_independent_reader_with_the_right_counts_and_fields() {
     }
     let d = tempfile::tempdir().unwrap();
     let out = run_small(d.path(), SMALL, &["-q"]);
-    let files = [out.join("particles/particles_00000.vtp"), out.join("particles/particles_00012.vtp")];
+    let files = [
+        out.join("particles/particles_00000.vtp"),
+        out.join("particles/particles_00012.vtp"),
+    ];
     let o = std::process::Command::new("python3")
         .arg(root().join("tests/vtk_read.py"))
         .args(&files)
@@ -115,8 +177,22 @@ fn vtk_files_open_in_an_independent_reader_with_the_right_counts_and_fields() {
         assert_eq!(f["points"], n, "{f}");
         assert_eq!(f["verts"], n, "{f}");
         let arrays = f["arrays"].as_array().unwrap();
-        let get = |name: &str| arrays.iter().find(|a| a["name"] == name).unwrap_or_else(|| panic!("no {name} in {f}"));
-        for name in ["temperature", "ice_volume", "virtual_water", "mass", "phase", "latent_heat", "air_faces", "id"] {
+        let get = |name: &str| {
+            arrays
+                .iter()
+                .find(|a| a["name"] == name)
+                .unwrap_or_else(|| panic!("no {name} in {f}"))
+        };
+        for name in [
+            "temperature",
+            "ice_volume",
+            "virtual_water",
+            "mass",
+            "phase",
+            "latent_heat",
+            "air_faces",
+            "id",
+        ] {
             assert_eq!(get(name)["tuples"], n, "{name}");
             assert_eq!(get(name)["components"], 1, "{name}");
         }
@@ -124,9 +200,18 @@ fn vtk_files_open_in_an_independent_reader_with_the_right_counts_and_fields() {
         assert_eq!(get("position")["components"], 3);
         // The cube spans 0 .. 0.02 m in y.
         let b = f["bounds"].as_array().unwrap();
-        assert!(b[2].as_f64().unwrap() > 0.0 && b[3].as_f64().unwrap() < 0.02, "{f}");
+        assert!(
+            b[2].as_f64().unwrap() > 0.0 && b[3].as_f64().unwrap() < 0.02,
+            "{f}"
+        );
     }
-    let t0 = v[0]["arrays"].as_array().unwrap().iter().find(|a| a["name"] == "temperature").unwrap().clone();
+    let t0 = v[0]["arrays"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["name"] == "temperature")
+        .unwrap()
+        .clone();
     assert!((t0["min"].as_f64().unwrap() - 268.15).abs() < 1e-3, "{t0}");
 }
 
@@ -141,4 +226,59 @@ fn default_scene_runs_with_no_arguments_and_says_where_its_output_went() {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(String::from_utf8_lossy(&o.stdout).contains("output written to out/default"));
     assert!(d.path().join("out/default/diagnostics.csv").is_file());
+}
+
+#[test]
+fn a_triangle_mesh_opens_in_the_independent_reader() {
+    use icemelt::framework::glam::Vec3;
+    use icemelt::framework::mesh::TriangleMesh;
+    let probe = std::process::Command::new("python3")
+        .args(["-c", "import vtk"])
+        .output();
+    if !probe.is_ok_and(|o| o.status.success()) {
+        assert!(
+            std::env::var_os("ICEMELT_REQUIRE_VTK").is_none(),
+            "ICEMELT_REQUIRE_VTK is set but vtk is missing"
+        );
+        eprintln!("SKIPPED: python3 has no `vtk` package");
+        return;
+    }
+    // A tetrahedron, wound outward.
+    let p = [Vec3::ZERO, Vec3::X, Vec3::Y, Vec3::Z];
+    let mesh = TriangleMesh {
+        positions: p.to_vec(),
+        normals: p
+            .iter()
+            .map(|v| (*v - Vec3::splat(0.25)).normalize())
+            .collect(),
+        triangles: vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+    };
+    assert!((mesh.signed_volume() - 1.0 / 6.0).abs() < 1e-9);
+    let d = tempfile::tempdir().unwrap();
+    let f = d.path().join("tet.vtp");
+    icemelt::framework::exporters::write_mesh_vtp(&f, &mesh).unwrap();
+    let o = std::process::Command::new("python3")
+        .arg(root().join("tests/vtk_read.py"))
+        .arg(&f)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v[0]["points"], 4);
+    assert_eq!(v[0]["polys"], 4);
+    assert_eq!(v[0]["arrays"][0]["name"], "normal");
+    assert_eq!(v[0]["arrays"][0]["components"], 3);
+}
+
+#[test]
+fn scenes_round_trip_through_their_resolved_form() {
+    let reg = icemelt::registry();
+    for name in ["default.ron", "cube.ron", "sphere.ron", "bunny.ron"] {
+        let path = root().join("configs").join(name);
+        let a = icemelt::framework::scene::load_scene(&path, &[], &reg)
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let text = a.resolved_ron();
+        let b = icemelt::framework::scene::load_text(&text, name, root(), &[], &reg).unwrap();
+        assert_eq!(text, b.resolved_ron(), "{name} does not round-trip");
+    }
 }

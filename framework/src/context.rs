@@ -28,10 +28,14 @@ pub struct Time {
     pub dt: f64,
 }
 
+/// A queued particle: its field values and its lattice cell, if any.
+type Spawn = (Vec<(&'static str, Value)>, Option<IVec3>);
+
 /// Structural changes a stage asks for; applied by the scheduler right after the stage.
 #[derive(Debug, Default)]
 pub struct Commands {
-    pub(crate) spawns: Vec<(Vec<(&'static str, Value)>, Option<IVec3>)>,
+    pub(crate) spawns: Vec<Spawn>,
+
     pub(crate) despawns: Vec<usize>,
 }
 

@@ -231,7 +231,13 @@ impl StageType for VtkSurface {
     const PARAMS: &'static [ParamDoc] = &[];
 }
 
+/// Writes a triangle mesh as a `.vtp` file (atomically).
+pub fn write_mesh_vtp(path: &Path, mesh: &TriangleMesh) -> Result<(), StageError> {
+    write_vtp(path, mesh_piece(mesh))
+}
+
 /// Converts a mesh to a VTK piece.
+
 pub fn mesh_piece(m: &TriangleMesh) -> PolyDataPiece {
     let n = m.triangles.len() as u64;
     let mut point = vec![];

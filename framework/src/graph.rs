@@ -271,7 +271,8 @@ pub fn plan(
             via: e.via,
         })
         .collect();
-    edges.sort_by(|a, b| (a.from, a.to).cmp(&(b.from, b.to)));
+    edges.sort_by_key(|e| (e.from, e.to));
+
     edges.dedup_by(|a, b| a.from == b.from && a.to == b.to);
     Ok(Plan {
         stages,

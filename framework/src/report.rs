@@ -85,7 +85,12 @@ impl DiagnosticsCsv {
         }
         let row: Vec<Option<f64>> = self.columns.iter().map(|c| record.get(c)).collect();
         self.rows.push(row);
-        if grew || self.out.is_none() {
+        if let (false, Some(out)) = (grew, self.out.as_mut()) {
+            let last = self.rows.last().expect("pushed");
+            let cells: Vec<String> = last.iter().map(|v| fmt_value(*v)).collect();
+            writeln!(out, "{}", cells.join(","))?;
+            out.flush()?;
+        } else {
             let mut text = self.columns.join(",");
             text.push('\n');
             for r in &self.rows {
@@ -100,13 +105,8 @@ impl DiagnosticsCsv {
             self.out = Some(BufWriter::new(
                 std::fs::OpenOptions::new().append(true).open(&self.path)?,
             ));
-        } else {
-            let out = self.out.as_mut().expect("opened");
-            let last = self.rows.last().expect("pushed");
-            let cells: Vec<String> = last.iter().map(|v| fmt_value(*v)).collect();
-            writeln!(out, "{}", cells.join(","))?;
-            out.flush()?;
         }
+
         Ok(())
     }
 }
@@ -220,7 +220,11 @@ impl RunSummary {
     /// Mean ms per frame by group, in first-appearance order (setup-only stages excluded).
     pub fn groups(&self) -> Vec<(String, f64)> {
         let mut g: Vec<(String, f64)> = vec![];
-        for s in self.stages.iter().filter(|s| s.rate != Rate::Setup.to_string()) {
+        for s in self
+            .stages
+            .iter()
+            .filter(|s| s.rate != Rate::Setup.to_string())
+        {
             match g.iter_mut().find(|(n, _)| *n == s.group) {
                 Some(e) => e.1 += s.mean_ms(),
                 None => g.push((s.group.clone(), s.mean_ms())),

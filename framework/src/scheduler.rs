@@ -153,7 +153,10 @@ impl Simulation {
             match r {
                 Ok(Ok(())) => {}
                 Ok(Err(StageError::Input(msg))) => {
-                    return Err(stage_error(&p.name, StageError::Input(format!("{scene_file}: {msg}"))))
+                    return Err(stage_error(
+                        &p.name,
+                        StageError::Input(format!("{scene_file}: {msg}")),
+                    ))
                 }
                 Ok(Err(e)) => return Err(stage_error(&p.name, e)),
 

@@ -2,7 +2,9 @@
 
 use icemelt_framework::graph::plan;
 use icemelt_framework::registry::{Origin, Registry};
-use icemelt_framework::{GraphError, Key, ParamDoc, Stage, StageCtx, StageError, StageInfo, StageType};
+use icemelt_framework::{
+    GraphError, Key, ParamDoc, Stage, StageCtx, StageError, StageInfo, StageType,
+};
 use serde::{Deserialize, Serialize};
 
 fn leak(s: &str) -> &'static str {
@@ -85,7 +87,11 @@ fn registry_with(effects: &[&str], outputs: &[&str]) -> Registry {
 }
 
 fn report(reads: &[&str]) -> Box<dyn Stage> {
-    Box::new(Report { reads: v(reads), output: Some("report".into()), ..Default::default() })
+    Box::new(Report {
+        reads: v(reads),
+        output: Some("report".into()),
+        ..Default::default()
+    })
 }
 
 fn names(p: &icemelt_framework::graph::Plan) -> Vec<String> {
@@ -97,11 +103,26 @@ fn resources_order_producer_before_consumer_and_fields_keep_scene_order() {
     let r = registry_with(&[], &["report"]);
     // C consumes a resource that D (listed later) produces: D must move before C.
     let stages: Vec<Box<dyn Stage>> = vec![
-        Box::new(A { writes: v(&["f:t"]), ..Default::default() }),
-        Box::new(C { reads: v(&["r:mesh"]), writes: v(&["f:img"]), ..Default::default() }),
-        Box::new(D { reads: v(&["f:t"]), writes: v(&["r:mesh"]), ..Default::default() }),
+        Box::new(A {
+            writes: v(&["f:t"]),
+            ..Default::default()
+        }),
+        Box::new(C {
+            reads: v(&["r:mesh"]),
+            writes: v(&["f:img"]),
+            ..Default::default()
+        }),
+        Box::new(D {
+            reads: v(&["f:t"]),
+            writes: v(&["r:mesh"]),
+            ..Default::default()
+        }),
         // Field hazard against scene order: B reads t, listed after A: stays after A.
-        Box::new(B { reads: v(&["f:t"]), writes: v(&["f:u"]), ..Default::default() }),
+        Box::new(B {
+            reads: v(&["f:t"]),
+            writes: v(&["f:u"]),
+            ..Default::default()
+        }),
         report(&["f:img", "f:u"]),
     ];
     let p = plan(stages, &[], &[], &r).unwrap();
@@ -113,8 +134,14 @@ fn resources_order_producer_before_consumer_and_fields_keep_scene_order() {
 fn independent_stages_keep_scene_order() {
     let r = registry_with(&[], &["report"]);
     let stages: Vec<Box<dyn Stage>> = vec![
-        Box::new(B { writes: v(&["f:b"]), ..Default::default() }),
-        Box::new(A { writes: v(&["f:a"]), ..Default::default() }),
+        Box::new(B {
+            writes: v(&["f:b"]),
+            ..Default::default()
+        }),
+        Box::new(A {
+            writes: v(&["f:a"]),
+            ..Default::default()
+        }),
         report(&["f:a", "f:b"]),
     ];
     let p = plan(stages, &[], &[], &r).unwrap();
@@ -125,12 +152,23 @@ fn independent_stages_keep_scene_order() {
 fn a_resource_cycle_is_an_error_that_names_it() {
     let r = registry_with(&[], &["report"]);
     let stages: Vec<Box<dyn Stage>> = vec![
-        Box::new(A { reads: v(&["r:x"]), writes: v(&["r:y"]), ..Default::default() }),
-        Box::new(B { reads: v(&["r:y"]), writes: v(&["r:x"]), ..Default::default() }),
+        Box::new(A {
+            reads: v(&["r:x"]),
+            writes: v(&["r:y"]),
+            ..Default::default()
+        }),
+        Box::new(B {
+            reads: v(&["r:y"]),
+            writes: v(&["r:x"]),
+            ..Default::default()
+        }),
         report(&["r:x", "r:y"]),
     ];
     let err = plan(stages, &[], &[], &r).err().expect("cycle");
-    assert_eq!(err, GraphError::Cycle(vec!["A".into(), "B".into(), "A".into()]));
+    assert_eq!(
+        err,
+        GraphError::Cycle(vec!["A".into(), "B".into(), "A".into()])
+    );
     assert_eq!(err.to_string(), "stage ordering has a cycle: A -> B -> A");
 }
 
@@ -139,8 +177,16 @@ fn a_field_feedback_loop_is_not_a_cycle() {
     // State carried from step to step: heat reads mass, melting writes mass; fine in scene order.
     let r = registry_with(&[], &["report"]);
     let stages: Vec<Box<dyn Stage>> = vec![
-        Box::new(A { reads: v(&["f:mass"]), writes: v(&["f:heat"]), ..Default::default() }),
-        Box::new(B { reads: v(&["f:heat"]), writes: v(&["f:mass"]), ..Default::default() }),
+        Box::new(A {
+            reads: v(&["f:mass"]),
+            writes: v(&["f:heat"]),
+            ..Default::default()
+        }),
+        Box::new(B {
+            reads: v(&["f:heat"]),
+            writes: v(&["f:mass"]),
+            ..Default::default()
+        }),
         report(&["f:mass"]),
     ];
     let p = plan(stages, &[], &[], &r).unwrap();
@@ -151,24 +197,44 @@ fn a_field_feedback_loop_is_not_a_cycle() {
 fn no_images_requested_builds_no_renderer_and_nothing_that_only_feeds_it() {
     let r = registry_with(&["drops"], &["report", "images"]);
     let stages: Vec<Box<dyn Stage>> = vec![
-        Box::new(A { writes: v(&["f:t"]), ..Default::default() }),
+        Box::new(A {
+            writes: v(&["f:t"]),
+            ..Default::default()
+        }),
         // A BVH builder that only feeds the renderer.
-        Box::new(B { reads: v(&["f:t"]), writes: v(&["r:bvh"]), ..Default::default() }),
-        Box::new(C { reads: v(&["r:bvh"]), output: Some("images".into()), ..Default::default() }),
+        Box::new(B {
+            reads: v(&["f:t"]),
+            writes: v(&["r:bvh"]),
+            ..Default::default()
+        }),
+        Box::new(C {
+            reads: v(&["r:bvh"]),
+            output: Some("images".into()),
+            ..Default::default()
+        }),
         report(&["f:t"]),
     ];
     let p = plan(stages, &[], &[], &r).unwrap();
     assert_eq!(names(&p), ["A", "Report"]);
     assert_eq!(p.dropped.len(), 2);
     assert_eq!(p.dropped[0].name, "B");
-    assert!(p.dropped[0].reason.contains("read by no live stage"), "{}", p.dropped[0].reason);
+    assert!(
+        p.dropped[0].reason.contains("read by no live stage"),
+        "{}",
+        p.dropped[0].reason
+    );
     assert_eq!(p.dropped[1].reason, "output 'images' is not requested");
 }
 
 #[test]
 fn without_the_drops_effect_no_fluid_stage_runs() {
     let r = registry_with(&["drops", "melting"], &["report"]);
-    let fluid = |e: &str| D { reads: v(&["f:x"]), writes: v(&["f:x"]), effect: Some(e.into()), ..Default::default() };
+    let fluid = |e: &str| D {
+        reads: v(&["f:x"]),
+        writes: v(&["f:x"]),
+        effect: Some(e.into()),
+        ..Default::default()
+    };
     let stages: Vec<Box<dyn Stage>> = vec![Box::new(fluid("drops")), report(&["f:x"])];
     let p = plan(stages, &["melting".into()], &[], &r).unwrap();
     assert_eq!(names(&p), ["Report"]);

@@ -14,17 +14,11 @@ use crate::fields::*;
 use crate::heat::{deposit, ENERGY_ABSORBED};
 
 /// Newton heat exchange between the air and the exposed faces of ice particles.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AirHeat {
     /// Heat-transfer coefficient, W/(m^2 K); `None` takes the scene's `air.coefficient`.
     pub coefficient: Option<f32>,
-}
-
-impl Default for AirHeat {
-    fn default() -> Self {
-        AirHeat { coefficient: None }
-    }
 }
 
 impl StageType for AirHeat {

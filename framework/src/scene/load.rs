@@ -160,7 +160,10 @@ pub fn apply_override(root: &mut Json, spec: &str) -> Result<(), String> {
         .ok_or_else(|| format!("expected key.path=value, got '{spec}'"))?;
     if let Ok(x) = raw.trim().parse::<f64>() {
         if !x.is_finite() {
-            return Err(format!("the value must be a finite number; got {}", raw.trim()));
+            return Err(format!(
+                "the value must be a finite number; got {}",
+                raw.trim()
+            ));
         }
     }
     let value: Json = match ron_options().from_str::<Json>(raw.trim()) {
