@@ -169,3 +169,35 @@ impl Error {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn input_errors_are_exit_2_and_internal_ones_exit_1() {
+        let io = || std::io::Error::other("disk full");
+        assert!(Error::Scene(SceneError::Many(vec![])).is_bad_input());
+        assert!(Error::Graph(GraphError::Cycle(vec![])).is_bad_input());
+        assert!(Error::Output {
+            path: "x".into(),
+            message: "m".into()
+        }
+        .is_bad_input());
+        assert!(Error::Stage {
+            stage: "S".into(),
+            source: StageError::input("bad mesh")
+        }
+        .is_bad_input());
+        assert!(!Error::Stage {
+            stage: "S".into(),
+            source: StageError::Other("bug".into())
+        }
+        .is_bad_input());
+        assert!(!Error::Io {
+            path: "x".into(),
+            source: io()
+        }
+        .is_bad_input());
+    }
+}

@@ -237,7 +237,6 @@ pub fn write_mesh_vtp(path: &Path, mesh: &TriangleMesh) -> Result<(), StageError
 }
 
 /// Converts a mesh to a VTK piece.
-
 pub fn mesh_piece(m: &TriangleMesh) -> PolyDataPiece {
     let n = m.triangles.len() as u64;
     let mut point = vec![];
