@@ -83,3 +83,18 @@ pub fn column(t: &(Vec<String>, Vec<Vec<f64>>), name: &str) -> Vec<f64> {
             .unwrap_or_else(|| panic!("no column {name} in {:?}", t.0));
     t.1.iter().map(|r| r[i]).collect()
 }
+
+/// Whether the independent VTK reader (Python `vtk`) can run. Without it the caller skips,
+/// saying so, unless `ICEMELT_REQUIRE_VTK` is set (as in CI), where its absence fails the test.
+pub fn vtk_reader_available() -> bool {
+    let probe = Command::new("python3").args(["-c", "import vtk"]).output();
+    if probe.is_ok_and(|o| o.status.success()) {
+        return true;
+    }
+    assert!(
+        std::env::var_os("ICEMELT_REQUIRE_VTK").is_none(),
+        "ICEMELT_REQUIRE_VTK is set but python3 cannot import vtk (pip install vtk)"
+    );
+    eprintln!("SKIPPED: python3 has no `vtk` package (pip install vtk); .ci/run installs it and sets ICEMELT_REQUIRE_VTK");
+    false
+}

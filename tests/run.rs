@@ -145,15 +145,7 @@ fn one_and_two_threads_give_identical_outputs() {
 
 #[test]
 fn vtk_files_open_in_an_independent_reader_with_the_right_counts_and_fields() {
-    let probe = std::process::Command::new("python3")
-        .args(["-c", "import vtk"])
-        .output();
-    if !probe.is_ok_and(|o| o.status.success()) {
-        assert!(
-            std::env::var_os("ICEMELT_REQUIRE_VTK").is_none(),
-            "ICEMELT_REQUIRE_VTK is set but python3 cannot import vtk (pip install vtk)"
-        );
-        eprintln!("SKIPPED: python3 has no `vtk` package (pip install vtk); .ci/run installs it and sets ICEMELT_REQUIRE_VTK");
+    if !vtk_reader_available() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
@@ -232,15 +224,7 @@ fn default_scene_runs_with_no_arguments_and_says_where_its_output_went() {
 fn a_triangle_mesh_opens_in_the_independent_reader() {
     use icemelt::framework::glam::Vec3;
     use icemelt::framework::mesh::TriangleMesh;
-    let probe = std::process::Command::new("python3")
-        .args(["-c", "import vtk"])
-        .output();
-    if !probe.is_ok_and(|o| o.status.success()) {
-        assert!(
-            std::env::var_os("ICEMELT_REQUIRE_VTK").is_none(),
-            "ICEMELT_REQUIRE_VTK is set but vtk is missing"
-        );
-        eprintln!("SKIPPED: python3 has no `vtk` package");
+    if !vtk_reader_available() {
         return;
     }
     // A tetrahedron, wound outward.
