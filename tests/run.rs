@@ -266,3 +266,32 @@ fn scenes_round_trip_through_their_resolved_form() {
         assert_eq!(text, b.resolved_ron(), "{name} does not round-trip");
     }
 }
+
+#[test]
+fn the_printed_summary_has_the_table_2_layout() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("scene.ron");
+    std::fs::write(&p, SMALL).unwrap();
+    let o = run(&[
+        "run",
+        p.to_str().unwrap(),
+        "--out",
+        d.path().join("r").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let s = String::from_utf8_lossy(&o.stdout);
+    assert!(s.contains("| scene | # ice_particles | # water_particles | heat transfer (ms) | phase transition (ms) | total (ms) |"), "{s}");
+    let header = s
+        .lines()
+        .find(|l| l.starts_with("| stage |"))
+        .expect("per-stage table");
+    let row = s
+        .lines()
+        .find(|l| l.starts_with("| AirHeat |"))
+        .expect("AirHeat row");
+    assert_eq!(
+        header.matches('|').count(),
+        row.matches('|').count(),
+        "{header}\n{row}"
+    );
+}

@@ -311,9 +311,9 @@ impl RunSummary {
         let _ = writeln!(out);
         let _ = writeln!(
             out,
-            "| stage | group | rate | mean ms | median ms | runs | skipped |"
+            "| stage | group | rate | init ms | mean ms | median ms | runs | skipped |"
         );
-        let _ = writeln!(out, "|---|---|---|---:|---:|---:|---:|");
+        let _ = writeln!(out, "|---|---|---|---:|---:|---:|---:|---:|");
         for s in &self.stages {
             let reasons = if s.skipped.is_empty() {
                 String::new()
