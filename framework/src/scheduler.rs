@@ -200,7 +200,10 @@ impl Simulation {
         }
     }
 
-    fn run_stage(&mut self, i: usize, time: Time) -> Result<(), Error> {
+    /// Calls stage `i` (`run`, or `finish` at the end) with its context, catching panics at
+    /// the boundary and applying its queued commands. Returns the wall time in ms, or `None`
+    /// when the stage had nothing to do.
+    fn call_stage(&mut self, i: usize, time: Time, finish: bool) -> Result<Option<f64>, Error> {
         let Simulation {
             plan,
             store,
@@ -226,15 +229,20 @@ impl Simulation {
             commands,
             time,
         };
-        match p.stage.activity(&ctx) {
-            Activity::Skip(reason) => {
+        if !finish {
+            if let Activity::Skip(reason) = p.stage.activity(&ctx) {
                 *stats[i].skipped.entry(reason.to_string()).or_insert(0) += 1;
-                return Ok(());
+                return Ok(None);
             }
-            Activity::Run => {}
         }
         let t0 = Instant::now();
-        let r = catch_unwind(AssertUnwindSafe(|| p.stage.run(&mut ctx)));
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            if finish {
+                p.stage.finish(&mut ctx)
+            } else {
+                p.stage.run(&mut ctx)
+            }
+        }));
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         match r {
             Ok(Ok(())) => {}
@@ -246,18 +254,25 @@ impl Simulation {
                 ))
             }
         }
-        let s = &mut stats[i];
+        if !commands.is_empty() {
+            commands.apply(store).map_err(|e| stage_error(&p.name, e))?;
+        }
+        Ok(Some(ms))
+    }
+
+    fn run_stage(&mut self, i: usize, time: Time) -> Result<(), Error> {
+        let Some(ms) = self.call_stage(i, time, false)? else {
+            return Ok(());
+        };
+        let s = &mut self.stats[i];
         s.runs += 1;
-        // Frame 0 (initial outputs) and finish are not timed into any frame.
+        // Frame 0 (initial outputs) is not timed into any frame.
         if time.frame > 0 {
             let f = time.frame as usize;
             if s.frame_ms.len() < f {
                 s.frame_ms.resize(f, 0.0);
             }
             s.frame_ms[f - 1] += ms;
-        }
-        if !commands.is_empty() {
-            commands.apply(store).map_err(|e| stage_error(&p.name, e))?;
         }
         Ok(())
     }
@@ -365,33 +380,7 @@ impl Simulation {
     pub fn finish(&mut self) -> Result<RunSummary, Error> {
         let time = self.time(0, 0.0);
         for i in 0..self.plan.stages.len() {
-            let Simulation {
-                plan,
-                store,
-                resources,
-                scene,
-                paths,
-                ledger,
-                record,
-                commands,
-                ..
-            } = self;
-            let p = &mut plan.stages[i];
-            let mut ctx = StageCtx {
-                name: &p.name,
-                info: &p.info,
-                store,
-                resources,
-                scene,
-                paths,
-                ledger,
-                record,
-                commands,
-                time,
-            };
-            p.stage
-                .finish(&mut ctx)
-                .map_err(|e| stage_error(&p.name, e))?;
+            self.call_stage(i, time, true)?;
         }
         let summary = self.summary();
         if self.csv.is_some() {
