@@ -10,6 +10,7 @@ use icemelt_framework::{
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::compensated;
 use crate::fields::*;
 use crate::heat::{deposit, ENERGY_ABSORBED};
 
@@ -66,8 +67,16 @@ impl Stage for AirHeat {
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .reads(&[AIR_FACES.name, MASS.name, OBJECT.name, PHASE.name])
-            .updates(&[TEMPERATURE.name, LATENT_HEAT.name])
-            .fields(&[AIR_FACES, MASS, OBJECT, PHASE, TEMPERATURE, LATENT_HEAT])
+            .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
+            .fields(&[
+                AIR_FACES,
+                MASS,
+                OBJECT,
+                PHASE,
+                TEMPERATURE,
+                TEMPERATURE_LO,
+                LATENT_HEAT,
+            ])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -108,15 +117,24 @@ impl Stage for AirHeat {
                 (ctx.read::<u32>(OBJECT.name)?, ctx.read::<u32>(PHASE.name)?);
             let (faces, mass, object, phase) = (&*faces_col, &*mass_col, &*object_col, &*phase_col);
             let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
+            let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
             let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
             let chunk = 4096;
-            let partial: Vec<f64> = temp
-                .par_chunks_mut(chunk)
-                .zip(latent.par_chunks_mut(chunk))
+            let partial: Vec<f64> = (
+                temp.par_chunks_mut(chunk),
+                temp_lo.par_chunks_mut(chunk),
+                latent.par_chunks_mut(chunk),
+            )
+                .into_par_iter()
                 .enumerate()
-                .map(|(ci, (ts, es))| {
+                .map(|(ci, (ts, tls, es))| {
                     let mut sum = 0.0;
-                    for (k, (t, e)) in ts.iter_mut().zip(es.iter_mut()).enumerate() {
+                    for (k, ((t, tl), e)) in ts
+                        .iter_mut()
+                        .zip(tls.iter_mut())
+                        .zip(es.iter_mut())
+                        .enumerate()
+                    {
                         let p = ci * chunk + k;
                         if phase[p] != ICE || faces[p] == 0 {
                             continue;
@@ -126,8 +144,8 @@ impl Stage for AirHeat {
                         let c = mat.specific_heat as f64;
                         let tm = mat.melting_point as f64;
                         let g = h * face * faces[p] as f64;
-                        let q = newton_heat(g, m * c, *t as f64, ta, tm, dt);
-                        deposit(q, m, c, tm, t, e);
+                        let q = newton_heat(g, m * c, compensated::value(*t, *tl), ta, tm, dt);
+                        deposit(q, m, c, tm, t, tl, e);
                         sum += q;
                     }
                     sum

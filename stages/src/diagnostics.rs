@@ -62,6 +62,7 @@ impl Diagnostics {
         let water_lo = ctx.read::<f32>(VIRTUAL_WATER_LO.name)?;
         let mass = ctx.read::<f32>(MASS.name)?;
         let temp = ctx.read::<f32>(TEMPERATURE.name)?;
+        let temp_lo = ctx.read::<f32>(TEMPERATURE_LO.name)?;
         let latent = ctx.read::<f32>(LATENT_HEAT.name)?;
         let object = ctx.read::<u32>(OBJECT.name)?;
         let mut t = Totals {
@@ -69,7 +70,7 @@ impl Diagnostics {
             ..Default::default()
         };
         for p in 0..phase.len() {
-            let tp = temp[p] as f64;
+            let tp = compensated::value(temp[p], temp_lo[p]);
             t.t_range = (t.t_range.0.min(tp), t.t_range.1.max(tp));
             if phase[p] == ICE {
                 let mat = &objects[object[p] as usize].material;
@@ -111,6 +112,7 @@ impl Stage for Diagnostics {
                 VIRTUAL_WATER_LO.name,
                 MASS.name,
                 TEMPERATURE.name,
+                TEMPERATURE_LO.name,
                 LATENT_HEAT.name,
                 OBJECT.name,
             ])
@@ -122,6 +124,7 @@ impl Stage for Diagnostics {
                 VIRTUAL_WATER_LO,
                 MASS,
                 TEMPERATURE,
+                TEMPERATURE_LO,
                 LATENT_HEAT,
                 OBJECT,
             ])

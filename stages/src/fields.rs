@@ -65,3 +65,11 @@ pub const VIRTUAL_WATER_LO: FieldSpec = FieldSpec::f32(
     "rounding carry of virtual_water (Z = hi + lo)",
     0.0,
 );
+/// Low part of the temperature (T = temperature + temperature_lo), K: small heat increments
+/// near the melting point are below an f32 ulp of T and would otherwise be rounded away.
+pub const TEMPERATURE_LO: FieldSpec = FieldSpec::f32(
+    "temperature_lo",
+    "K",
+    "rounding carry of temperature (T = hi + lo)",
+    0.0,
+);

@@ -7,6 +7,7 @@
 
 pub mod air_heat;
 pub mod compensated;
+pub mod conduction;
 pub mod constants;
 pub mod diagnostics;
 pub mod exposure;
@@ -22,6 +23,8 @@ use icemelt_framework::registry::{Origin, Registry, RegistryError};
 pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<voxelize::Voxelize>(Origin::Builtin)?;
     r.register::<air_heat::AirHeat>(Origin::Builtin)?;
+    r.register::<conduction::Conduction>(Origin::Builtin)?;
+
     r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
     r.register::<diagnostics::Diagnostics>(Origin::Builtin)?;
     Ok(())

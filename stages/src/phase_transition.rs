@@ -53,6 +53,7 @@ impl Stage for PhaseTransition {
             .updates(&[
                 LATENT_HEAT.name,
                 TEMPERATURE.name,
+                TEMPERATURE_LO.name,
                 ICE_VOLUME.name,
                 ICE_VOLUME_LO.name,
                 MASS.name,
@@ -66,6 +67,7 @@ impl Stage for PhaseTransition {
                 PHASE,
                 LATENT_HEAT,
                 TEMPERATURE,
+                TEMPERATURE_LO,
                 ICE_VOLUME,
                 ICE_VOLUME_LO,
                 MASS,
@@ -97,6 +99,7 @@ impl Stage for PhaseTransition {
             let (object, phase) = (&*object_col, &*phase_col);
             let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
             let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
+            let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
             let mut volume = ctx.write::<f32>(ICE_VOLUME.name)?;
             let mut volume_lo = ctx.write::<f32>(ICE_VOLUME_LO.name)?;
             let mut mass = ctx.write::<f32>(MASS.name)?;
@@ -186,6 +189,7 @@ impl Stage for PhaseTransition {
                             c,
                             tm,
                             &mut temp[q],
+                            &mut temp_lo[q],
                             &mut latent[q],
                         );
                     }

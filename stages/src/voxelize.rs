@@ -72,6 +72,7 @@ impl Stage for Voxelize {
                 VELOCITY,
                 MASS,
                 TEMPERATURE,
+                TEMPERATURE_LO,
                 LATENT_HEAT,
                 ICE_VOLUME,
                 ICE_VOLUME_LO,
