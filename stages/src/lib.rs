@@ -15,6 +15,7 @@ pub mod fields;
 pub mod heat;
 pub mod phase_transition;
 pub mod solid;
+pub mod virtual_water_transfer;
 pub mod voxelize;
 
 use icemelt_framework::registry::{Origin, Registry, RegistryError};
@@ -26,6 +27,8 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<conduction::Conduction>(Origin::Builtin)?;
 
     r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
+    r.register::<virtual_water_transfer::VirtualWaterTransfer>(Origin::Builtin)?;
+
     r.register::<diagnostics::Diagnostics>(Origin::Builtin)?;
     Ok(())
 }
