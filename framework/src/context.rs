@@ -264,6 +264,11 @@ impl<'a> StageCtx<'a> {
         self.time.dt
     }
 
+    /// Step length in thermal time (`dt * thermal_speedup`), s: what heat stages integrate over.
+    pub fn thermal_dt(&self) -> f64 {
+        self.time.dt * self.scene.thermal_speedup
+    }
+
     /// A seed for this stage and step, derived from the scene seed, the stage name, the frame
     /// and the substep: the same on every run and every thread count. `stream` separates
     /// independent random streams of one stage.

@@ -159,7 +159,6 @@ impl Simulation {
                     ))
                 }
                 Ok(Err(e)) => return Err(stage_error(&p.name, e)),
-
                 Err(panic) => {
                     return Err(stage_error(
                         &p.name,
@@ -168,7 +167,9 @@ impl Simulation {
                 }
             }
         }
-        Ok(())
+        // The report of the initial state (frame 0): conservation is measured against it.
+        self.record.clear();
+        self.run_outputs(true, true, false)
     }
 
     /// Prepares the run directory (refusing a non-empty directory that is not an icemelt run),
@@ -277,19 +278,32 @@ impl Simulation {
         Ok(())
     }
 
-    /// Runs the output stages: report stages every frame, the others on output frames.
-    fn outputs(&mut self, initial: bool) -> Result<(), Error> {
+    /// Runs the output stages of frame 0, or of the frame just simulated: report stages every
+    /// frame, file outputs on output frames. `report` / `files` choose which kinds run.
+    fn run_outputs(&mut self, initial: bool, report: bool, files: bool) -> Result<(), Error> {
         let last = self.frame == self.scene.frames;
         let every = self.scene.output_every;
         let is_output_frame = initial || self.frame % every == 0 || last;
         for i in 0..self.plan.stages.len() {
             let info = &self.plan.stages[i].info;
             let Some(o) = info.output else { continue };
-            if o == REPORT || is_output_frame {
+            let wanted = if o == REPORT {
+                report
+            } else {
+                files && is_output_frame
+            };
+            if wanted {
                 let time = self.time(0, if initial { 0.0 } else { self.scene.frame_time });
                 self.run_stage(i, time)?;
             }
         }
+        Ok(())
+    }
+
+    /// Outputs of a frame, then its row of the report.
+    fn outputs(&mut self, initial: bool) -> Result<(), Error> {
+        // Frame 0's report stages already ran at the end of `init`.
+        self.run_outputs(initial, !initial, true)?;
         self.record.set("frame", self.frame as f64, false);
         self.record.set("time_s", self.t, false);
         self.record.set("particles", self.store.len() as f64, false);

@@ -100,7 +100,7 @@ impl Stage for AirHeat {
         let scene = ctx.scene();
         let h = self.coefficient.unwrap_or(scene.air.coefficient) as f64;
         let ta = scene.air.temperature as f64;
-        let dt = ctx.dt();
+        let dt = ctx.thermal_dt();
         let face = {
             let lat = ctx.lattice()?.ok_or_else(|| {
                 StageError::Other("AirHeat needs the ice lattice (Voxelize)".into())

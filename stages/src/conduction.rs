@@ -182,7 +182,7 @@ impl Stage for Conduction {
         if !min_ratio.is_finite() {
             return Ok(());
         }
-        let dt = ctx.dt();
+        let dt = ctx.thermal_dt();
         let limit = self.safety as f64 * min_ratio;
         let steps = ((dt / limit).ceil() as u64).clamp(1, self.max_substeps as u64);
         let h = dt / steps as f64;

@@ -10,6 +10,7 @@ use crate::compensated;
 use crate::constants::{C_WATER, RHO_WATER};
 use crate::fields::*;
 use crate::heat::{sensible, ENERGY_ABSORBED, ENERGY_RELEASED, LATENT_CONVERTED, WATER_RELEASED};
+use crate::water_emission::WATER_BIRTH_TEMPERATURE;
 
 /// Per-frame mass and energy totals, particle counts and temperature range.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -88,7 +89,8 @@ impl Diagnostics {
             } else {
                 t.water_particles += 1;
                 t.water_particle_kg += mass[p] as f64;
-                t.heat_j += sensible(mass[p] as f64, C_WATER, 273.15, tp) + latent[p] as f64;
+                t.heat_j += sensible(mass[p] as f64, C_WATER, WATER_BIRTH_TEMPERATURE as f64, tp)
+                    + latent[p] as f64;
             }
         }
         if phase.is_empty() {

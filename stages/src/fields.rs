@@ -73,3 +73,20 @@ pub const TEMPERATURE_LO: FieldSpec = FieldSpec::f32(
     "rounding carry of temperature (T = hi + lo)",
     0.0,
 );
+/// Time since a water particle was created, s.
+pub const AGE: FieldSpec =
+    FieldSpec::f32("age", "s", "time since a water particle was created", 0.0);
+/// Acceleration from interaction stages (ice-water attraction, ...), applied by the fluid
+/// solver in its substeps, m/s^2.
+pub const EXTERNAL_ACCEL: FieldSpec = FieldSpec::vec3(
+    "external_acceleration",
+    "m/s^2",
+    "acceleration from interaction stages, applied by the fluid solver",
+);
+/// SPH density of a water particle, kg/m^3.
+pub const DENSITY: FieldSpec = FieldSpec::f32(
+    "density",
+    "kg/m^3",
+    "SPH density of a water particle",
+    1000.0,
+);

@@ -13,10 +13,15 @@ pub mod diagnostics;
 pub mod exposure;
 pub mod fields;
 pub mod heat;
+pub mod ice_water_attraction;
+pub mod neighbours;
 pub mod phase_transition;
 pub mod solid;
+pub mod sph_fluid;
 pub mod virtual_water_transfer;
 pub mod voxelize;
+pub mod water_absorption;
+pub mod water_emission;
 
 use icemelt_framework::registry::{Origin, Registry, RegistryError};
 
@@ -29,7 +34,12 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
     r.register::<virtual_water_transfer::VirtualWaterTransfer>(Origin::Builtin)?;
 
+    r.register::<water_emission::WaterEmission>(Origin::Builtin)?;
+    r.register::<ice_water_attraction::IceWaterAttraction>(Origin::Builtin)?;
+    r.register::<sph_fluid::SphFluid>(Origin::Builtin)?;
+    r.register::<water_absorption::WaterAbsorption>(Origin::Builtin)?;
     r.register::<diagnostics::Diagnostics>(Origin::Builtin)?;
+
     Ok(())
 }
 

@@ -5,7 +5,10 @@
 //! - Type II: to a diagonal particle one level down, `(i+-1, j-1, k)` or `(i, j-1, k+-1)`, when
 //!   the side cell between them (`(i+-1, j, k)` or `(i, j, k+-1)`) is empty, `lambda_II Z_a dt`;
 //! - Type III: straight down to `(i, j-1, k)` when all four side cells are empty,
-//!   `lambda_III Z_a dt`.
+//!   `lambda_III Z_a dt`. Read literally this stops water on a vertical wall (a wall particle
+//!   has ice behind it, and nothing diagonally below in front of it), so the default
+//!   [`Downhill::AnySideOpen`] lets the film run down a wall to the external particle below;
+//!   [`Downhill::AllSidesOpen`] is the paper's literal rule.
 //!
 //! The paper prints `Z_b += lambda Z_b dt` for Types II/III, which creates water; this is the
 //! conserving form `Z_b += lambda Z_a dt` (method.md Sec. 5). The paper also applies its update
@@ -26,6 +29,15 @@ use serde::{Deserialize, Serialize};
 use crate::compensated;
 use crate::fields::*;
 
+/// When Type III (straight down) applies.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Downhill {
+    /// The paper's rule: all four side cells empty (thin columns, icicle tips).
+    AllSidesOpen,
+    /// At least one side cell empty: the particle is on a wall and its film runs down it.
+    AnySideOpen,
+}
+
 /// Types I, II and III of the paper's virtual-water flow.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -36,14 +48,17 @@ pub struct VirtualWaterTransfer {
     pub lambda_ii: f32,
     /// Type III rate (straight down), 1/s.
     pub lambda_iii: f32,
+    /// When Type III applies.
+    pub type_iii: Downhill,
 }
 
 impl Default for VirtualWaterTransfer {
     fn default() -> Self {
         VirtualWaterTransfer {
-            lambda_i: 0.05,
-            lambda_ii: 0.2,
-            lambda_iii: 0.5,
+            lambda_i: 2.0,
+            lambda_ii: 10.0,
+            lambda_iii: 10.0,
+            type_iii: Downhill::AnySideOpen,
         }
     }
 }
@@ -68,6 +83,11 @@ impl StageType for VirtualWaterTransfer {
             unit: "1/s",
             doc: "Type III rate, straight down, >= 0",
         },
+        ParamDoc {
+            name: "type_iii",
+            unit: "-",
+            doc: "AnySideOpen (film runs down walls) or AllSidesOpen (paper's literal rule)",
+        },
     ];
 }
 
@@ -80,6 +100,8 @@ pub struct Rates {
     pub ii: f64,
     /// Type III.
     pub iii: f64,
+    /// Sides that must be open for Type III (4 = the paper's rule, 1 = any).
+    pub iii_open_sides: u32,
 }
 
 impl Rates {
@@ -89,6 +111,10 @@ impl Rates {
             i: (p.lambda_i as f64 * dt).min(0.2),
             ii: (p.lambda_ii as f64 * dt).min(1.0),
             iii: (p.lambda_iii as f64 * dt).min(1.0),
+            iii_open_sides: match p.type_iii {
+                Downhill::AllSidesOpen => 4,
+                Downhill::AnySideOpen => 1,
+            },
         }
     }
 }
@@ -142,7 +168,7 @@ pub fn fluxes(
                     }
                 }
             }
-            if sides_empty == 4 {
+            if sides_empty >= r.iii_open_sides {
                 if let Some(b) = target(c + DOWN) {
                     if r.iii > 0.0 {
                         out.push((a as u32, b, r.iii * za));

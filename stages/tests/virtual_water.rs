@@ -3,7 +3,7 @@
 use icemelt_framework::glam::{IVec3, Vec3};
 use icemelt_framework::lattice::FACES;
 use icemelt_framework::{FieldSpec, Lattice, Store};
-use icemelt_stages::virtual_water_transfer::{fluxes, Rates, VirtualWaterTransfer};
+use icemelt_stages::virtual_water_transfer::{fluxes, Downhill, Rates, VirtualWaterTransfer};
 use proptest::prelude::*;
 
 const N: i32 = 5;
@@ -60,6 +60,7 @@ fn rates(dt: f64) -> Rates {
             lambda_i: 0.3,
             lambda_ii: 0.6,
             lambda_iii: 0.9,
+            type_iii: Downhill::AllSidesOpen,
         },
         dt,
     )

@@ -35,6 +35,12 @@ pub struct Scene {
     /// Substeps per frame for substep-rate stages (default 1).
     #[serde(default = "default_one")]
     pub substeps: u32,
+    /// Heat stages advance `thermal_speedup` seconds of thermal time per second of motion
+    /// (default 1). Ice in room air melts over hours while water moves over milliseconds; a
+    /// speedup shows a whole melt in a run of short frames without changing any material
+    /// constant. Energies in the report are in thermal time.
+    #[serde(default = "default_speedup")]
+    pub thermal_speedup: f64,
     /// Simulation box.
     #[serde(default)]
     pub domain: Domain,
@@ -79,6 +85,9 @@ fn default_frame_time() -> f64 {
 fn default_one() -> u32 {
     1
 }
+fn default_speedup() -> f64 {
+    1.0
+}
 fn default_gravity() -> Vec3 {
     Vec3::new(0.0, -9.81, 0.0)
 }
@@ -101,6 +110,8 @@ impl Scene {
         c.above("frame_time", self.frame_time, 0.0, "s");
         c.range("frame_time", self.frame_time, 0.0, 1e6, "s");
         c.range("substeps", self.substeps as f64, 1.0, 100_000.0, "-");
+        c.range("thermal_speedup", self.thermal_speedup, 1e-6, 1e9, "-");
+
         c.range(
             "output_every",
             self.output_every as f64,

@@ -1,0 +1,104 @@
+//! A uniform grid over points, built by counting sort (deterministic, O(n)), for fixed-radius
+//! neighbour queries in SPH and particle interactions.
+
+use icemelt_framework::glam::{IVec3, Vec3};
+
+/// Points bucketed into cubic cells of edge `cell`.
+pub struct Grid {
+    origin: Vec3,
+    cell: f32,
+    dims: IVec3,
+    start: Vec<u32>,
+    /// Point indices sorted by cell.
+    pub sorted: Vec<u32>,
+}
+
+impl Grid {
+    /// Buckets `points` (all inside `lo .. hi`, others clamped to the border cells).
+    pub fn build(points: &[Vec3], lo: Vec3, hi: Vec3, cell: f32) -> Grid {
+        let dims = (((hi - lo) / cell).ceil().as_ivec3()).max(IVec3::ONE);
+        let ncell = (dims.x * dims.y * dims.z) as usize;
+        let mut g = Grid {
+            origin: lo,
+            cell,
+            dims,
+            start: vec![0; ncell + 1],
+            sorted: vec![0; points.len()],
+        };
+        let keys: Vec<u32> = points.iter().map(|&p| g.key(g.coords(p))).collect();
+        for &k in &keys {
+            g.start[k as usize + 1] += 1;
+        }
+        for i in 0..ncell {
+            g.start[i + 1] += g.start[i];
+        }
+        let mut fill = g.start.clone();
+        for (i, &k) in keys.iter().enumerate() {
+            g.sorted[fill[k as usize] as usize] = i as u32;
+            fill[k as usize] += 1;
+        }
+        g
+    }
+
+    fn coords(&self, p: Vec3) -> IVec3 {
+        ((p - self.origin) / self.cell)
+            .floor()
+            .as_ivec3()
+            .clamp(IVec3::ZERO, self.dims - IVec3::ONE)
+    }
+
+    fn key(&self, c: IVec3) -> u32 {
+        (c.x + self.dims.x * (c.y + self.dims.y * c.z)) as u32
+    }
+
+    /// Calls `f(j)` for every point in the 27 cells around `p` (a superset of those within one
+    /// cell edge), in a fixed order.
+    pub fn for_near(&self, p: Vec3, mut f: impl FnMut(u32)) {
+        let c = self.coords(p);
+        for dz in -1..=1 {
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let q = c + IVec3::new(dx, dy, dz);
+                    if q.cmplt(IVec3::ZERO).any() || q.cmpge(self.dims).any() {
+                        continue;
+                    }
+                    let k = self.key(q) as usize;
+                    for &j in &self.sorted[self.start[k] as usize..self.start[k + 1] as usize] {
+                        f(j);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn finds_the_same_neighbours_as_brute_force() {
+        let mut x = 12345u64;
+        let mut rnd = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x % 10_000) as f32 / 10_000.0
+        };
+        let pts: Vec<Vec3> = (0..500).map(|_| Vec3::new(rnd(), rnd(), rnd())).collect();
+        let g = Grid::build(&pts, Vec3::ZERO, Vec3::ONE, 0.1);
+        for (i, &p) in pts.iter().enumerate().take(50) {
+            let mut near = vec![];
+            g.for_near(p, |j| {
+                if pts[j as usize].distance(p) < 0.1 {
+                    near.push(j)
+                }
+            });
+            near.sort();
+            let brute: Vec<u32> = (0..pts.len() as u32)
+                .filter(|&j| pts[j as usize].distance(p) < 0.1)
+                .collect();
+            assert_eq!(near, brute, "point {i}");
+        }
+    }
+}

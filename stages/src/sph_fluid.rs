@@ -1,0 +1,328 @@
+//! Water-water motion by SPH (method.md Sec. 6; IUDN10 builds on Mueller et al. 2003): poly6
+//! density, a weakly compressible pressure `p = c_s^2 (rho - rho_0)` (no tension), the spiky
+//! pressure gradient and the viscosity Laplacian; gravity; the acceleration that interaction
+//! stages left in `external_acceleration`; collisions with floors, tables, ceilings, the domain
+//! walls and the ice voxels (ice is static, as in the paper). Symplectic Euler with adaptive
+//! substeps limited by CFL and by the largest acceleration; the count is in the report.
+
+use icemelt_framework::glam::Vec3;
+use icemelt_framework::lattice::FACES;
+use icemelt_framework::scene::Facing;
+use icemelt_framework::{
+    Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
+    StageType,
+};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::constants::RHO_WATER;
+use crate::fields::*;
+use crate::neighbours::Grid;
+
+/// SPH water.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SphFluid {
+    /// Support radius as a multiple of the water-particle spacing V_wp^(1/3).
+    pub support: f32,
+    /// Numerical speed of sound c_s, m/s (stiffness c_s^2).
+    pub sound_speed: f32,
+    /// Dynamic-viscosity-like coefficient of the Laplacian term, Pa s.
+    pub viscosity: f32,
+    /// CFL number of the adaptive substeps.
+    pub cfl: f32,
+    /// Most substeps per call; beyond it the call fails with an error naming this parameter.
+    pub max_substeps: u32,
+    /// Fraction of the normal velocity kept after hitting a wall or plane.
+    pub restitution: f32,
+}
+
+impl Default for SphFluid {
+    fn default() -> Self {
+        SphFluid {
+            support: 2.0,
+            sound_speed: 1.0,
+            viscosity: 0.05,
+            cfl: 0.4,
+            max_substeps: 2000,
+            restitution: 0.1,
+        }
+    }
+}
+
+impl StageType for SphFluid {
+    const NAME: &'static str = "SphFluid";
+    const SUMMARY: &'static str =
+        "SPH water (poly6 density, spiky pressure, viscosity), gravity, wall/plane/ice collisions, CFL substeps";
+    const PARAMS: &'static [ParamDoc] = &[
+        ParamDoc {
+            name: "support",
+            unit: "-",
+            doc: "support radius / particle spacing, [1, 4]",
+        },
+        ParamDoc {
+            name: "sound_speed",
+            unit: "m/s",
+            doc: "c_s of the pressure law, (0, 100]",
+        },
+        ParamDoc {
+            name: "viscosity",
+            unit: "Pa s",
+            doc: "viscosity coefficient, [0, 10]",
+        },
+        ParamDoc {
+            name: "cfl",
+            unit: "-",
+            doc: "CFL number, (0, 1]",
+        },
+        ParamDoc {
+            name: "max_substeps",
+            unit: "-",
+            doc: "most substeps per call, 1..=1e6",
+        },
+        ParamDoc {
+            name: "restitution",
+            unit: "-",
+            doc: "normal velocity kept at a collision, [0, 1]",
+        },
+    ];
+}
+
+fn poly6(r2: f32, h: f32) -> f32 {
+    let h2 = h * h;
+    if r2 >= h2 {
+        return 0.0;
+    }
+    315.0 / (64.0 * std::f32::consts::PI * h.powi(9)) * (h2 - r2).powi(3)
+}
+
+#[typetag::serde]
+impl Stage for SphFluid {
+    fn info(&self) -> StageInfo {
+        StageInfo::new("motion of particles")
+            .effect("drops")
+            .rate(Rate::Substep)
+            .read_key(Key::Particles)
+            .reads(&[PHASE.name, MASS.name, EXTERNAL_ACCEL.name])
+            .updates(&[POSITION.name, VELOCITY.name, AGE.name, DENSITY.name])
+            .fields(&[
+                PHASE,
+                MASS,
+                EXTERNAL_ACCEL,
+                POSITION,
+                VELOCITY,
+                AGE,
+                DENSITY,
+            ])
+    }
+
+    fn validate(&self) -> Result<(), Vec<ParamError>> {
+        let mut c = Checks::default();
+        c.range("support", self.support as f64, 1.0, 4.0, "-");
+        c.range("sound_speed", self.sound_speed as f64, 1e-6, 100.0, "m/s");
+        c.range("viscosity", self.viscosity as f64, 0.0, 10.0, "Pa s");
+        c.range("cfl", self.cfl as f64, 1e-6, 1.0, "-");
+        c.range("max_substeps", self.max_substeps as f64, 1.0, 1e6, "-");
+        c.range("restitution", self.restitution as f64, 0.0, 1.0, "-");
+        c.finish()
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        match ctx.read::<u32>(PHASE.name) {
+            Ok(ph) if !ph.contains(&WATER) => Activity::Skip("no water particles"),
+            _ => Activity::Run,
+        }
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let scene = ctx.scene();
+        let lat = ctx
+            .lattice()?
+            .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
+        let g = scene.gravity;
+        let (lo, hi) = (scene.domain.min, scene.domain.max);
+        let water: Vec<usize> = ctx
+            .read::<u32>(PHASE.name)?
+            .iter()
+            .enumerate()
+            .filter(|(_, &p)| p == WATER)
+            .map(|(i, _)| i)
+            .collect();
+        let nw = water.len();
+        let (mass, ext): (Vec<f32>, Vec<Vec3>) = {
+            let (m, e) = (
+                ctx.read::<f32>(MASS.name)?,
+                ctx.read::<Vec3>(EXTERNAL_ACCEL.name)?,
+            );
+            (
+                water.iter().map(|&i| m[i]).collect(),
+                water.iter().map(|&i| e[i]).collect(),
+            )
+        };
+        // Particle spacing from the (largest) water-particle volume.
+        let vmax_particle = mass.iter().fold(0.0f32, |a, &m| a.max(m)) as f64 / RHO_WATER;
+        let spacing = vmax_particle.cbrt() as f32;
+        let h = self.support * spacing;
+        let radius = 0.5 * spacing;
+        let (mut x, mut v): (Vec<Vec3>, Vec<Vec3>) = {
+            let (p, u) = (
+                ctx.read::<Vec3>(POSITION.name)?,
+                ctx.read::<Vec3>(VELOCITY.name)?,
+            );
+            (
+                water.iter().map(|&i| p[i]).collect(),
+                water.iter().map(|&i| u[i]).collect(),
+            )
+        };
+        let mut rho = vec![RHO_WATER as f32; nw];
+        let cs2 = self.sound_speed * self.sound_speed;
+        let rho0 = RHO_WATER as f32;
+        let spiky = -45.0 / (std::f32::consts::PI * h.powi(6));
+        let visc = 45.0 / (std::f32::consts::PI * h.powi(6));
+        let dt_total = ctx.dt() as f32;
+        let planes = scene.planes.clone();
+        let mut t = 0.0f32;
+        let mut steps = 0u32;
+        while t < dt_total {
+            let grid = Grid::build(&x, lo, hi, h);
+            // Neighbour lists once per substep, shared by density and forces.
+            let h2 = h * h;
+            let near: Vec<Vec<u32>> = (0..nw)
+                .into_par_iter()
+                .map(|i| {
+                    let mut l = Vec::with_capacity(48);
+                    grid.for_near(x[i], |j| {
+                        if x[i].distance_squared(x[j as usize]) < h2 {
+                            l.push(j);
+                        }
+                    });
+                    l
+                })
+                .collect();
+            rho.par_iter_mut().enumerate().for_each(|(i, r)| {
+                let s: f32 = near[i]
+                    .iter()
+                    .map(|&j| mass[j as usize] * poly6(x[i].distance_squared(x[j as usize]), h))
+                    .sum();
+                *r = s.max(1e-6);
+            });
+            let acc: Vec<Vec3> = (0..nw)
+                .into_par_iter()
+                .map(|i| {
+                    let pi = cs2 * (rho[i] - rho0).max(0.0);
+                    let mut a = Vec3::ZERO;
+                    for &j in &near[i] {
+                        let j = j as usize;
+                        if j == i {
+                            continue;
+                        }
+                        let d = x[i] - x[j];
+                        let r = d.length();
+                        let pj = cs2 * (rho[j] - rho0).max(0.0);
+                        let dir = if r > 1e-9 { d / r } else { Vec3::Y };
+                        let w = (h - r) * (h - r);
+                        a -= mass[j] * (pi + pj) / (2.0 * rho[j]) * spiky * w * dir / rho[i];
+                        a += self.viscosity * mass[j] * (v[j] - v[i]) / rho[j] * visc * (h - r)
+                            / rho[i];
+                    }
+                    a + g + ext[i]
+                })
+                .collect();
+            let vmax = v.iter().map(|u| u.length()).fold(0.0f32, f32::max);
+            let amax = acc.iter().map(|a| a.length()).fold(0.0f32, f32::max);
+            let mut dt =
+                (self.cfl * h / (self.sound_speed + vmax)).min(0.25 * (h / amax.max(1e-9)).sqrt());
+            dt = dt.min(dt_total - t);
+            if dt <= 0.0 || !dt.is_finite() {
+                break;
+            }
+            steps += 1;
+            if steps > self.max_substeps {
+                return Err(StageError::input(format!(
+                    "SphFluid.max_substeps: the water needs more than {} substeps in a step of {dt_total} s (max speed {vmax:.3} m/s); raise max_substeps, lower sound_speed, or use more scene substeps",
+                    self.max_substeps
+                )));
+            }
+            x.par_iter_mut()
+                .zip(v.par_iter_mut())
+                .zip(acc.par_iter())
+                .for_each(|((xr, vr), ai)| {
+                    let x0 = *xr;
+                    let mut vi = *vr + *ai * dt;
+                    let mut xi = x0 + vi * dt;
+                    // Planes.
+                    for p in &planes {
+                        let inside = p.rect.is_none_or(|(a, b)| {
+                            xi.x >= a.x && xi.x <= b.x && xi.z >= a.y && xi.z <= b.y
+                        });
+                        if !inside {
+                            continue;
+                        }
+                        match p.facing {
+                            Facing::Up if x0.y >= p.height - radius && xi.y < p.height + radius => {
+                                xi.y = p.height + radius;
+                                vi.y = -self.restitution * vi.y.min(0.0);
+                            }
+                            Facing::Down
+                                if x0.y <= p.height + radius && xi.y > p.height - radius =>
+                            {
+                                xi.y = p.height - radius;
+                                vi.y = -self.restitution * vi.y.max(0.0);
+                            }
+                            _ => {}
+                        }
+                    }
+                    // Ice voxels: a particle that ends inside one leaves through its nearest open face.
+                    let c = lat.cell_of_point(xi);
+                    if lat.occupied(c) {
+                        let local = (xi - lat.centre(c)) / lat.spacing;
+                        let mut best: Option<(f32, icemelt_framework::glam::IVec3)> = None;
+                        for d in FACES {
+                            if lat.occupied(c + d) {
+                                continue;
+                            }
+                            let depth = 0.5 - local.dot(d.as_vec3());
+                            if best.is_none_or(|(b, _)| depth < b) {
+                                best = Some((depth, d));
+                            }
+                        }
+                        if let Some((depth, d)) = best {
+                            let n = d.as_vec3();
+                            xi += n * (depth * lat.spacing + 1e-4 * lat.spacing);
+                            let vn = vi.dot(n);
+                            if vn < 0.0 {
+                                vi -= (1.0 + self.restitution) * vn * n;
+                            }
+                        }
+                    }
+                    // Domain walls.
+                    for k in 0..3 {
+                        if xi[k] < lo[k] + radius {
+                            xi[k] = lo[k] + radius;
+                            vi[k] = -self.restitution * vi[k].min(0.0);
+                        } else if xi[k] > hi[k] - radius {
+                            xi[k] = hi[k] - radius;
+                            vi[k] = -self.restitution * vi[k].max(0.0);
+                        }
+                    }
+                    *xr = xi;
+                    *vr = vi;
+                });
+            t += dt;
+        }
+        {
+            let mut p = ctx.write::<Vec3>(POSITION.name)?;
+            let mut u = ctx.write::<Vec3>(VELOCITY.name)?;
+            let mut r = ctx.write::<f32>(DENSITY.name)?;
+            let mut age = ctx.write::<f32>(AGE.name)?;
+            for (k, &i) in water.iter().enumerate() {
+                p[i] = x[k];
+                u[i] = v[k];
+                r[i] = rho[k];
+                age[i] += dt_total;
+            }
+        }
+        ctx.record("sph_substeps", steps as f64);
+        Ok(())
+    }
+}
