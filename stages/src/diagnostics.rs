@@ -161,6 +161,12 @@ impl Stage for Diagnostics {
         ctx.record("energy_absorbed_J", absorbed);
         ctx.record("energy_stored_J", stored);
         ctx.record("energy_balance_J", stored - absorbed);
+        for key in [crate::radiation::EMITTED, crate::radiation::ESCAPED] {
+            let v = ctx.ledger().get(key);
+            if v != 0.0 {
+                ctx.record(key, v);
+            }
+        }
         ctx.record("temperature_min_K", t.t_range.0);
         ctx.record("temperature_max_K", t.t_range.1);
         Ok(())

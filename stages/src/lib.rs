@@ -16,6 +16,8 @@ pub mod heat;
 pub mod ice_water_attraction;
 pub mod neighbours;
 pub mod phase_transition;
+pub mod photons;
+pub mod radiation;
 pub mod solid;
 pub mod sph_fluid;
 pub mod virtual_water_transfer;
@@ -29,6 +31,8 @@ use icemelt_framework::registry::{Origin, Registry, RegistryError};
 pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<voxelize::Voxelize>(Origin::Builtin)?;
     r.register::<air_heat::AirHeat>(Origin::Builtin)?;
+    r.register::<radiation::PanelRadiation>(Origin::Builtin)?;
+    r.register::<radiation::PointRadiation>(Origin::Builtin)?;
     r.register::<conduction::Conduction>(Origin::Builtin)?;
 
     r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
