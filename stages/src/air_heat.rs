@@ -11,6 +11,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::compensated;
+use crate::exposure::staircase_factor;
 use crate::fields::*;
 use crate::heat::{deposit, ENERGY_ABSORBED};
 
@@ -20,17 +21,38 @@ use crate::heat::{deposit, ENERGY_ABSORBED};
 pub struct AirHeat {
     /// Heat-transfer coefficient, W/(m^2 K); `None` takes the scene's `air.coefficient`.
     pub coefficient: Option<f32>,
+    /// How a particle's exposed area is counted.
+    pub area: AreaModel,
+}
+
+/// The exposed area of an external particle.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum AreaModel {
+    /// Voxel faces open to air x face area (IUDN10): a staircase over-counts a curved or
+    /// slanted surface by up to sqrt(3) (1.5 on a sphere).
+    Faces,
+    /// Faces scaled by the staircase factor of the local surface normal, so a sphere or a
+    /// rounded edge takes the heat of its smooth surface.
+    #[default]
+    Normal,
 }
 
 impl StageType for AirHeat {
     const NAME: &'static str = "AirHeat";
     const SUMMARY: &'static str =
         "warm air: Newton exchange on voxel faces exposed to air (IUDN10; method.md Sec. 3)";
-    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
-        name: "coefficient",
-        unit: "W/(m^2 K)",
-        doc: "h_air in [0, 1e6]; None = the scene's air.coefficient",
-    }];
+    const PARAMS: &'static [ParamDoc] = &[
+        ParamDoc {
+            name: "coefficient",
+            unit: "W/(m^2 K)",
+            doc: "h_air in [0, 1e6]; None = the scene's air.coefficient",
+        },
+        ParamDoc {
+            name: "area",
+            unit: "-",
+            doc: "Normal (faces corrected for the staircase) or Faces (IUDN10's face count)",
+        },
+    ];
 }
 
 /// Heat `Q` (J) a particle at `t` takes from air at `ta` over `dt`, with conductance `g = h A`
@@ -108,6 +130,16 @@ impl Stage for AirHeat {
             (lat.spacing as f64).powi(2)
         };
         let objects = &scene.objects;
+        let factor: Vec<f64> = {
+            let lat = ctx.lattice()?.expect("checked above");
+            let faces = ctx.read::<u32>(AIR_FACES.name)?;
+            (0..ctx.len())
+                .map(|p| match (self.area, faces[p], ctx.cell_of(p)) {
+                    (AreaModel::Normal, f, Ok(Some(c))) if f > 0 => staircase_factor(lat, c),
+                    _ => 1.0,
+                })
+                .collect()
+        };
         let total: f64 = {
             let (faces_col, mass_col) = (
                 ctx.read::<u32>(AIR_FACES.name)?,
@@ -143,7 +175,7 @@ impl Stage for AirHeat {
                         let m = mass[p] as f64;
                         let c = mat.specific_heat as f64;
                         let tm = mat.melting_point as f64;
-                        let g = h * face * faces[p] as f64;
+                        let g = h * face * faces[p] as f64 * factor[p];
                         let q = newton_heat(g, m * c, compensated::value(*t, *tl), ta, tm, dt);
                         deposit(q, m, c, tm, t, tl, e);
                         sum += q;

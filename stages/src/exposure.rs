@@ -43,3 +43,27 @@ pub fn classify(
     }
     (open, air)
 }
+
+/// Ratio of true to staircase surface area at cell `c`: a voxel surface with unit normal n has
+/// `|n_x| + |n_y| + |n_z|` times the area of the smooth surface it approximates (1 on a face
+/// aligned with an axis, 1.5 on average over a sphere). The normal is estimated from the ice
+/// occupancy of the 26 neighbours; with no estimate (an isolated voxel) the factor is 1.
+pub fn staircase_factor(lat: &Lattice, c: IVec3) -> f64 {
+    let mut g = Vec3::ZERO;
+    for dz in -1..=1 {
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                let d = IVec3::new(dx, dy, dz);
+                if d != IVec3::ZERO && lat.occupied(c + d) {
+                    g += d.as_vec3() / d.as_vec3().length();
+                }
+            }
+        }
+    }
+    let len = g.length();
+    if len < 1e-3 {
+        return 1.0;
+    }
+    let n = g / len;
+    1.0 / (n.x.abs() + n.y.abs() + n.z.abs()) as f64
+}

@@ -9,6 +9,7 @@ pub mod air_heat;
 pub mod compensated;
 pub mod conduction;
 pub mod constants;
+pub mod contact_heat;
 pub mod diagnostics;
 pub mod exposure;
 pub mod fields;
@@ -34,6 +35,7 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<radiation::PanelRadiation>(Origin::Builtin)?;
     r.register::<radiation::PointRadiation>(Origin::Builtin)?;
     r.register::<conduction::Conduction>(Origin::Builtin)?;
+    r.register::<contact_heat::ContactHeat>(Origin::Builtin)?;
 
     r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
     r.register::<virtual_water_transfer::VirtualWaterTransfer>(Origin::Builtin)?;

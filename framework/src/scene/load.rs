@@ -166,10 +166,7 @@ pub fn apply_override(root: &mut Json, spec: &str) -> Result<(), String> {
             ));
         }
     }
-    let value: Json = match ron_options().from_str::<Json>(raw.trim()) {
-        Ok(v) => v,
-        Err(_) => Json::String(raw.trim().to_string()),
-    };
+    let value = override_value(raw.trim());
     let segs: Vec<&str> = path.trim().split('.').collect();
     if segs.iter().any(|s| s.is_empty()) {
         return Err(format!("empty segment in key path '{path}'"));
@@ -248,4 +245,38 @@ pub fn apply_override(root: &mut Json, spec: &str) -> Result<(), String> {
         }
     }
     Ok(())
+}
+
+/// The JSON form of an override value written in RON. An enum variant with data,
+/// `Name(...)`, becomes `{"Name": ...}` (a one-element tuple is a newtype variant); a bare
+/// word is a unit variant or a string.
+fn override_value(raw: &str) -> Json {
+    let ident_len = raw
+        .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+        .unwrap_or(raw.len());
+    let (name, rest) = raw.split_at(ident_len);
+    if ident_len == raw.len()
+        && name.starts_with(|c: char| c.is_ascii_uppercase())
+        && name != "None"
+    {
+        return Json::String(name.to_string()); // a unit variant
+    }
+    if ident_len > 0
+        && name.starts_with(|c: char| c.is_ascii_uppercase())
+        && rest.trim_start().starts_with('(')
+    {
+        if let Ok(inner) = ron_options().from_str::<Json>(rest.trim()) {
+            let inner = match inner {
+                Json::Array(mut a) if a.len() == 1 => a.pop().expect("one"),
+                other => other,
+            };
+            let mut m = serde_json::Map::new();
+            m.insert(name.to_string(), inner);
+            return Json::Object(m);
+        }
+    }
+    match ron_options().from_str::<Json>(raw) {
+        Ok(v) => v,
+        Err(_) => Json::String(raw.to_string()),
+    }
 }
