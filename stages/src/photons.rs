@@ -32,7 +32,7 @@ pub fn first_hit(lat: &Lattice, o: Vec3, d: Vec3) -> Option<u32> {
     let t1 = (hi - o) * inv;
     let tmin = t0.min(t1).max_element().max(0.0);
     let tmax = t0.max(t1).min_element();
-    if !(tmin <= tmax) {
+    if tmin.partial_cmp(&tmax) != Some(std::cmp::Ordering::Less) && tmin != tmax {
         return None;
     }
     let start = o + d * (tmin + 1e-6 * lat.spacing);
