@@ -124,6 +124,37 @@ fn with_no_heat_nothing_changes_and_stages_are_skipped() {
 }
 
 #[test]
+fn air_at_the_ice_temperature_changes_nothing() {
+    let d = tempfile::tempdir().unwrap();
+    let text = SMALL
+        .replace(
+            "temperature: 303.15, coefficient: 25.0",
+            "temperature: 268.15, coefficient: 25.0",
+        )
+        .replace(
+            "effects: [\"air\", \"melting\"]",
+            "effects: [\"air\", \"conduction\", \"melting\"]",
+        )
+        .replace(
+            "(type: \"AirHeat\"),",
+            "(type: \"AirHeat\"), (type: \"Conduction\"),",
+        );
+    assert!(text.contains("Conduction"));
+    let out = run_small(d.path(), &text, &["-q"]);
+    let t = diagnostics(&out);
+    for c in [
+        "total_mass_kg",
+        "ice_volume_m3",
+        "temperature_min_K",
+        "temperature_max_K",
+        "energy_absorbed_J",
+    ] {
+        let v = column(&t, c);
+        assert!(v.iter().all(|x| *x == v[0]), "{c} changed: {v:?}");
+    }
+}
+
+#[test]
 fn one_and_two_threads_give_identical_outputs() {
     let d1 = tempfile::tempdir().unwrap();
     let d2 = tempfile::tempdir().unwrap();
