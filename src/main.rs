@@ -37,6 +37,24 @@ enum Command {
     },
     /// List every registered stage with its parameters, defaults and units.
     Stages,
+    /// Run the paper's benchmark scenes and print our times beside its Table 2.
+    Bench {
+        /// Frames per scene (default 100; --full runs the paper's 1000).
+        #[arg(long, default_value_t = 100)]
+        frames: u32,
+        /// Run the paper's 1000 frames.
+        #[arg(long)]
+        full: bool,
+        /// Only these benchmarks (cube, sphere, bunny, armadillo), comma-separated.
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<String>,
+        /// Directory of the benchmark scenes.
+        #[arg(long, default_value = "configs")]
+        configs: PathBuf,
+        /// Also write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 #[derive(clap::Args, Default)]
@@ -66,6 +84,13 @@ fn main() -> ExitCode {
         None => run(RunArgs::default()),
         Some(Command::Run(args)) => run(args),
         Some(Command::Check { scene, set }) => check(scene, set),
+        Some(Command::Bench {
+            frames,
+            full,
+            only,
+            configs,
+            json,
+        }) => bench(if full { 1000 } else { frames }, only, configs, json),
         Some(Command::Stages) => {
             print!("{}", describe_stages(&icemelt::registry()));
             Ok(())
@@ -86,6 +111,33 @@ fn main() -> ExitCode {
             ExitCode::from(if bad_input { 2 } else { 1 })
         }
     }
+}
+
+fn bench(frames: u32, only: Vec<String>, configs: PathBuf, json: Option<PathBuf>) -> Result<()> {
+    let mut rows = vec![];
+    let mut records = vec![];
+    for row in icemelt::bench::TABLE_2.iter() {
+        let key = row.scene.trim_end_matches(".ron");
+        if !only.is_empty() && !only.iter().any(|o| o == key) {
+            continue;
+        }
+        eprintln!("bench: {} ({frames} frames)", row.scene);
+        let r = icemelt::bench::run_one(&configs, row, frames)?;
+        records.push(serde_json::json!({
+            "bench": row.name, "scene": row.scene, "frames": frames, "particles": r.particles,
+            "simulation_ms_per_frame": r.summary.simulation_ms(),
+            "groups_ms_per_frame": r.summary.groups().into_iter().collect::<std::collections::BTreeMap<_, _>>(),
+            "average_counts": r.summary.counts.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
+            "paper_ms": row.ms, "paper_water_particles": row.water,
+        }));
+        rows.push(r);
+    }
+    print!("{}", icemelt::bench::table(&rows, frames));
+    if let Some(p) = json {
+        std::fs::write(&p, serde_json::to_string_pretty(&records)?)
+            .with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    Ok(())
 }
 
 fn check(scene: PathBuf, set: Vec<String>) -> Result<()> {
