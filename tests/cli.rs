@@ -59,7 +59,7 @@ fn unknown_keys_are_errors() {
     assert_eq!(code, 2);
     assert!(
         err.contains(
-            "stage 'AirHeat': Unexpected field named `coefficent`, expected `coefficient`"
+            "stage 'AirHeat': Unexpected field named `coefficent`, expected either `coefficient`"
         ),
         "{err}"
     );
