@@ -8,3 +8,5 @@ pub const C_WATER: f64 = 4186.0;
 pub const K_WATER: f64 = 0.56;
 /// Stefan-Boltzmann constant, W/(m^2 K^4).
 pub const SIGMA: f64 = 5.67e-8;
+/// Specific heat capacity of ice, J/(kg K) (frozen water particles).
+pub const C_ICE: f64 = 2100.0;

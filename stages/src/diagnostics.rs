@@ -7,10 +7,10 @@ use icemelt_framework::{Key, ParamDoc, Stage, StageCtx, StageError, StageInfo, S
 use serde::{Deserialize, Serialize};
 
 use crate::compensated;
-use crate::constants::{C_WATER, RHO_WATER};
+use crate::constants::RHO_WATER;
 use crate::fields::*;
 use crate::heat::{sensible, ENERGY_ABSORBED, ENERGY_RELEASED, LATENT_CONVERTED, WATER_RELEASED};
-use crate::water_emission::WATER_BIRTH_TEMPERATURE;
+use crate::ice_water_conduction::water_heat;
 
 /// Per-frame mass and energy totals, particle counts and temperature range.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -89,8 +89,7 @@ impl Diagnostics {
             } else {
                 t.water_particles += 1;
                 t.water_particle_kg += mass[p] as f64;
-                t.heat_j += sensible(mass[p] as f64, C_WATER, WATER_BIRTH_TEMPERATURE as f64, tp)
-                    + latent[p] as f64;
+                t.heat_j += water_heat(mass[p] as f64, tp, latent[p] as f64);
             }
         }
         if phase.is_empty() {

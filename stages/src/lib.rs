@@ -15,6 +15,7 @@ pub mod exposure;
 pub mod fields;
 pub mod heat;
 pub mod ice_water_attraction;
+pub mod ice_water_conduction;
 pub mod neighbours;
 pub mod phase_transition;
 pub mod photons;
@@ -36,6 +37,7 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<radiation::PointRadiation>(Origin::Builtin)?;
     r.register::<conduction::Conduction>(Origin::Builtin)?;
     r.register::<contact_heat::ContactHeat>(Origin::Builtin)?;
+    r.register::<ice_water_conduction::IceWaterConduction>(Origin::Builtin)?;
 
     r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
     r.register::<virtual_water_transfer::VirtualWaterTransfer>(Origin::Builtin)?;

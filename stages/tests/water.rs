@@ -13,7 +13,7 @@ const SCENE: &str = r#"(
     effects: ["air", "conduction", "melting", "surface_water", "drops"],
     stages: [
         (type: "Voxelize", params: (cell: Cells(16))),
-        (type: "AirHeat"), (type: "Conduction"), (type: "PhaseTransition"),
+        (type: "AirHeat"), (type: "Conduction"), (type: "IceWaterConduction"), (type: "PhaseTransition"),
         (type: "VirtualWaterTransfer"), (type: "WaterEmission", params: (volume_fraction: 1.0)),
         (type: "IceWaterAttraction"), (type: "SphFluid"), (type: "WaterAbsorption"),
         (type: "Diagnostics"),
@@ -62,5 +62,60 @@ fn melting_cube_conserves_mass_and_energy_and_stays_sane() {
     assert!(
         water_seen > 10.0,
         "the cube should shed water particles: {water_seen}"
+    );
+}
+
+/// Water poured onto cold ice: the ice warms, the water cools to 273.15 K and freezes
+/// (its latent field goes negative), and the heat balance still closes.
+#[test]
+fn water_on_cold_ice_gives_up_heat_and_freezes() {
+    use icemelt_framework::Value;
+    let text = r#"(
+        frames: 1, frame_time: 0.02, substeps: 1, thermal_speedup: 500.0,
+        domain: (min: (-0.01, 0.0, -0.01), max: (0.01, 0.02, 0.01)),
+        objects: [(shape: Box(size: (0.02, 0.005, 0.02)), center: (0.0, 0.0025, 0.0), temperature: 250.0)],
+        planes: [(height: 0.0)],
+        effects: ["conduction", "melting", "drops"],
+        stages: [(type: "Voxelize", params: (cell: Cells(16))), (type: "IceWaterConduction"),
+                 (type: "PhaseTransition"), (type: "SphFluid"), (type: "Diagnostics")],
+    )"#;
+    let reg = icemelt_stages::registry();
+    let loaded = load_text(text, "cold.ron", ".".into(), &[], &reg).unwrap();
+    let mut s = Simulation::new(loaded, &reg, "models".into()).unwrap();
+    // Water first (no cell), then the ice lattice and the frame-0 report in init.
+    for i in 0..16 {
+        let x = -0.008 + 0.001 * i as f32;
+        s.store
+            .push(
+                &[
+                    ("position", Value::Vec3(Vec3::new(x, 0.0058, 0.0))),
+                    ("mass", Value::F32(1.0e-6)),
+                    ("phase", Value::U32(1)),
+                    ("temperature", Value::F32(283.15)),
+                ],
+                None,
+            )
+            .unwrap();
+    }
+    s.init().unwrap();
+    for _ in 0..20 {
+        let r = s.step().unwrap();
+        let b = r.get("energy_balance_J").unwrap();
+        // 16 drops carry ~0.7 J above the melting point; f32 latent fields round at ~1e-8 J.
+        assert!(b.abs() < 1e-6, "energy balance {b} J");
+    }
+    let phase = s.store.read::<u32>("phase").unwrap();
+    let t = s.store.read::<f32>("temperature").unwrap();
+    let e = s.store.read::<f32>("latent_heat").unwrap();
+    let water: Vec<usize> = (0..phase.len()).filter(|&p| phase[p] == 1).collect();
+    assert_eq!(water.len(), 16);
+    assert!(
+        water.iter().all(|&w| t[w] <= 273.151),
+        "water cooled to the melting point"
+    );
+    assert!(water.iter().any(|&w| e[w] < 0.0), "some water froze");
+    assert!(
+        (0..phase.len()).any(|p| phase[p] == 0 && t[p] > 250.5),
+        "the ice warmed"
     );
 }
