@@ -230,12 +230,17 @@ mod tests {
     #[test]
     fn water_cools_then_freezes_then_thaws_back() {
         let m = 1e-3;
-        let (mut t, mut e) = (275.15f64, 0.0f64);
+        let tm = WATER_BIRTH_TEMPERATURE as f64;
+        let (mut t, mut e) = (tm + 2.0, 0.0f64);
         deposit_water(-m * C_WATER * 2.0, m, &mut t, &mut e);
-        assert!((t - 273.15).abs() < 1e-6 && e == 0.0);
+        assert!((t - tm).abs() < 1e-9 && e == 0.0, "{t} {e}");
         deposit_water(-100.0, m, &mut t, &mut e);
-        assert!((e + 100.0).abs() < 1e-9 && (t - 273.15).abs() < 1e-6);
+        assert!((e + 100.0).abs() < 1e-9 && (t - tm).abs() < 1e-9, "{t} {e}");
         deposit_water(150.0, m, &mut t, &mut e);
-        assert!(e == 0.0 && (t - (273.15 + 50.0 / (m * C_WATER))).abs() < 1e-6);
+        assert!(
+            e.abs() < 1e-12 && (t - (tm + 50.0 / (m * C_WATER))).abs() < 1e-9,
+            "{t} {e}"
+        );
+        assert!((water_heat(m, t, e) - 50.0).abs() < 1e-9);
     }
 }
