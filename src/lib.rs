@@ -9,6 +9,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 pub mod bench;
+pub mod compare;
+pub mod plot;
 
 pub use icemelt_framework as framework;
 pub use icemelt_stages as stages;

@@ -1,4 +1,4 @@
-//! The `icemelt` command line: `run`, `check`, `stages`; no arguments runs the built-in
+//! The `icemelt` command line: `run`, `check`, `compare`, `stages`, `bench`; no arguments runs the built-in
 //! default scene. Exit codes: 0 ok, 2 bad input, 1 internal failure.
 
 use std::io::IsTerminal;
@@ -37,6 +37,8 @@ enum Command {
     },
     /// List every registered stage with its parameters, defaults and units.
     Stages,
+    /// Run two scenes with the same seed and write a side-by-side report (Markdown, JSON, PNG).
+    Compare(CompareArgs),
     /// Run the paper's benchmark scenes and print our times beside its Table 2.
     Bench {
         /// Frames per scene (default 100; --full runs the paper's 1000).
@@ -55,6 +57,32 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+}
+
+#[derive(clap::Args)]
+struct CompareArgs {
+    /// First scene (RON), e.g. the paper's method.
+    a: PathBuf,
+    /// Second scene (RON), e.g. its [IUDN10] twin.
+    b: PathBuf,
+    /// Number of frames for both (overrides the scenes' `frames`).
+    #[arg(long)]
+    frames: Option<u32>,
+    /// Seed for both (default: the first scene's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Report directory (default out/compare/<a>_vs_<b>); the two runs go in subdirectories.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Override a value in both scenes: key.path=value (value in RON), repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// No progress output.
+    #[arg(long, short)]
+    quiet: bool,
 }
 
 #[derive(clap::Args, Default)]
@@ -84,6 +112,7 @@ fn main() -> ExitCode {
         None => run(RunArgs::default()),
         Some(Command::Run(args)) => run(args),
         Some(Command::Check { scene, set }) => check(scene, set),
+        Some(Command::Compare(args)) => compare(args),
         Some(Command::Bench {
             frames,
             full,
@@ -140,6 +169,81 @@ fn bench(frames: u32, only: Vec<String>, configs: PathBuf, json: Option<PathBuf>
     Ok(())
 }
 
+fn compare(args: CompareArgs) -> Result<()> {
+    let threads = args.threads.unwrap_or_else(default_threads);
+    let pool = thread_pool(threads)?;
+    let mut overrides = args.set.clone();
+    if let Some(f) = args.frames {
+        overrides.push(format!("frames={f}"));
+    }
+    let stem = |p: &PathBuf| {
+        p.file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from("out/compare").join(format!("{}_vs_{}", stem(&args.a), stem(&args.b)))
+    });
+    let opts = icemelt::compare::CompareOptions {
+        overrides,
+        seed: args.seed,
+        out_dir: out.clone(),
+        threads,
+    };
+    let quiet = args.quiet;
+    let mut last = (String::new(), 0u32);
+    let cmp = pool.install(|| {
+        icemelt::compare::compare(&args.a, &args.b, &opts, &mut |scene, frame, frames| {
+            let step = (frames / 10).max(1);
+            if !quiet
+                && (frame % step == 0 || frame == frames)
+                && (scene, frame) != (&last.0, last.1)
+            {
+                eprintln!("compare: {scene} frame {frame}/{frames}");
+                last = (scene.to_string(), frame);
+            }
+        })
+    })?;
+    if !quiet {
+        let (a, b) = (&cmp.a.physics, &cmp.b.physics);
+        println!(
+            "{}: {:.1}% of new water at the floor, largest frame loss {:.3}%, {:.2} ms/frame",
+            cmp.a.scene,
+            100.0 * a.share_born_at_floor,
+            100.0 * a.largest_frame_loss,
+            cmp.a.timing.simulation_ms_per_frame
+        );
+        println!(
+            "{}: {:.1}% of new water at the floor, largest frame loss {:.3}%, {:.2} ms/frame",
+            cmp.b.scene,
+            100.0 * b.share_born_at_floor,
+            100.0 * b.largest_frame_loss,
+            cmp.b.timing.simulation_ms_per_frame
+        );
+    }
+    println!("report written to {}", out.join("compare.md").display());
+    Ok(())
+}
+
+fn default_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
+    if threads == 0 {
+        anyhow::bail!(SimError::Output {
+            path: PathBuf::from("--threads"),
+            message: "must be at least 1".into()
+        });
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("cannot start worker threads")
+}
+
 fn check(scene: PathBuf, set: Vec<String>) -> Result<()> {
     let sim = icemelt::prepare(&SceneSource::File(scene), &set, &icemelt::registry())?;
     print!("{}", describe_plan(&sim));
@@ -152,21 +256,8 @@ fn run(args: RunArgs) -> Result<()> {
         .clone()
         .map(SceneSource::File)
         .unwrap_or(SceneSource::BuiltIn);
-    let threads = args.threads.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    });
-    if threads == 0 {
-        anyhow::bail!(SimError::Output {
-            path: PathBuf::from("--threads"),
-            message: "must be at least 1".into()
-        });
-    }
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .context("cannot start worker threads")?;
+    let threads = args.threads.unwrap_or_else(default_threads);
+    let pool = thread_pool(threads)?;
     pool.install(|| run_in_pool(args, source, threads))
 }
 

@@ -187,6 +187,11 @@ impl Simulation {
         self.outputs(true)
     }
 
+    /// The latest frame's diagnostics (after `init`: the initial state, frame 0).
+    pub fn record(&self) -> &FrameRecord {
+        &self.record
+    }
+
     /// The resolved scene text (every default filled in), as written to `scene.ron`.
     pub fn resolved_scene(&self) -> &str {
         &self.resolved

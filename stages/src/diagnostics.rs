@@ -160,6 +160,13 @@ impl Stage for Diagnostics {
         ctx.record("energy_absorbed_J", absorbed);
         ctx.record("energy_stored_J", stored);
         ctx.record("energy_balance_J", stored - absorbed);
+        for key in [
+            crate::births::WATER_BORN,
+            crate::births::WATER_BORN_AT_FLOOR,
+        ] {
+            let v = ctx.ledger().get(key);
+            ctx.record(key, v);
+        }
         for key in [crate::radiation::EMITTED, crate::radiation::ESCAPED] {
             let v = ctx.ledger().get(key);
             if v != 0.0 {

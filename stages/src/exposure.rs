@@ -67,3 +67,22 @@ pub fn staircase_factor(lat: &Lattice, c: IVec3) -> f64 {
     let n = g / len;
     1.0 / (n.x.abs() + n.y.abs() + n.z.abs()) as f64
 }
+
+/// Re-classifies the ice particles next to the cells `removed` (their particles are leaving,
+/// `gone` is true for them), writing their (open, air) faces into `open` and `air`.
+pub fn reclassify_around(
+    lat: &Lattice,
+    removed: &[IVec3],
+    planes: &[Plane],
+    gone: impl Fn(u32) -> bool,
+    open: &mut [u32],
+    air: &mut [u32],
+) {
+    for &c in removed {
+        for d in FACES {
+            if let Some(q) = lat.at(c + d).filter(|&q| !gone(q)) {
+                (open[q as usize], air[q as usize]) = classify(lat, c + d, planes, &gone);
+            }
+        }
+    }
+}

@@ -6,11 +6,13 @@
 //! [`register`].
 
 pub mod air_heat;
+pub mod births;
 pub mod compensated;
 pub mod conduction;
 pub mod constants;
 pub mod contact_heat;
 pub mod diagnostics;
+pub mod direct_conversion;
 pub mod exposure;
 pub mod fields;
 pub mod heat;
@@ -41,6 +43,7 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
 
     r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
     r.register::<virtual_water_transfer::VirtualWaterTransfer>(Origin::Builtin)?;
+    r.register::<direct_conversion::DirectConversion>(Origin::Builtin)?;
 
     r.register::<water_emission::WaterEmission>(Origin::Builtin)?;
     r.register::<ice_water_attraction::IceWaterAttraction>(Origin::Builtin)?;

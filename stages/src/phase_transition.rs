@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::compensated;
 use crate::constants::RHO_WATER;
-use crate::exposure::classify;
+use crate::exposure::reclassify_around;
 use crate::fields::*;
 use crate::heat::{deposit, ENERGY_RELEASED, LATENT_CONVERTED, WATER_RELEASED};
 
@@ -198,18 +198,13 @@ impl Stage for PhaseTransition {
             }
             // Neighbours of removed particles may have become external.
             if !gone.is_empty() {
+                let cells: Vec<_> = gone
+                    .iter()
+                    .filter_map(|&p| ctx.cell_of(p).transpose())
+                    .collect::<Result<_, _>>()?;
                 let mut open = ctx.write::<u32>(OPEN_FACES.name)?;
                 let mut air = ctx.write::<u32>(AIR_FACES.name)?;
-                for &p in &gone {
-                    let Some(c) = ctx.cell_of(p)? else { continue };
-                    for d in FACES {
-                        if let Some(q) = lat.at(c + d).filter(|&q| !is_gone(q)) {
-                            let qc = c + d;
-                            (open[q as usize], air[q as usize]) =
-                                classify(lat, qc, &planes, is_gone);
-                        }
-                    }
-                }
+                reclassify_around(lat, &cells, &planes, is_gone, &mut open, &mut air);
             }
             (converted, released, released_energy, gone)
         };

@@ -180,6 +180,8 @@ impl Stage for WaterEmission {
                 }
             }
         }
+        let spacing = lat.spacing;
+        crate::births::record(ctx, spacing, births.iter().map(|b| b.0));
         for (x, v) in births {
             ctx.spawn(
                 vec![

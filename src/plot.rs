@@ -1,0 +1,167 @@
+//! The comparison plot (PNG, plotters): ice volume (fraction of the initial volume) and
+//! water-particle count against time, both runs in each panel. Labels need a TrueType font:
+//! `ICEMELT_FONT` names one (then only it is tried), else common system locations are; with none the plot is
+//! drawn without text and the report says so.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+use crate::compare::{Comparison, Sample};
+use crate::framework::error::Error;
+
+/// How the plot came out.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Plotted {
+    /// With axis labels, captions and a legend.
+    WithText,
+    /// Lines and axes only: no font was found.
+    NoFont,
+}
+
+/// Fonts tried when `ICEMELT_FONT` is not set.
+const FONT_CANDIDATES: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu-sans-fonts/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    "/usr/share/fonts/liberation-sans/LiberationSans-Regular.ttf",
+    "/Library/Fonts/Arial.ttf",
+    "C:\\Windows\\Fonts\\arial.ttf",
+];
+
+/// Registers a sans-serif font with plotters once per process; whether one was found.
+fn font() -> bool {
+    static FOUND: OnceLock<bool> = OnceLock::new();
+    *FOUND.get_or_init(|| {
+        // ICEMELT_FONT, when set, is the only font tried.
+        let paths: Vec<PathBuf> = match std::env::var_os("ICEMELT_FONT") {
+            Some(p) => vec![PathBuf::from(p)],
+            None => FONT_CANDIDATES.iter().map(PathBuf::from).collect(),
+        };
+        for p in paths {
+            if let Ok(bytes) = std::fs::read(&p) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return true;
+                }
+            }
+        }
+        false
+    })
+}
+
+type Series<'a> = (&'a str, &'a [Sample], RGBColor);
+
+/// Draws the two panels into `path` (written to a temporary name, then renamed).
+pub fn ice_and_water(cmp: &Comparison, path: &Path) -> Result<Plotted, Error> {
+    let text = font();
+    let tmp = path.with_extension("tmp.png");
+    let fail = |e: &dyn std::fmt::Display| Error::Output {
+        path: path.to_path_buf(),
+        message: format!("cannot draw the plot: {e}"),
+    };
+    let series: [Series<'_>; 2] = [
+        (&cmp.a.scene, &cmp.a.series, RGBColor(31, 119, 180)),
+        (&cmp.b.scene, &cmp.b.series, RGBColor(214, 39, 40)),
+    ];
+    {
+        let root = BitMapBackend::new(&tmp, (900, 700)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| fail(&e))?;
+        let panels = root.split_evenly((2, 1));
+        let t_max = series
+            .iter()
+            .filter_map(|s| s.1.last().map(|x| x.time_s))
+            .fold(1e-9, f64::max);
+        let volume = |s: &Sample, v0: f64| s.ice_volume_m3 / v0;
+        let water_max = series
+            .iter()
+            .flat_map(|s| s.1.iter().map(|x| x.water_particles))
+            .fold(1.0, f64::max);
+        panel(
+            &panels[0],
+            text,
+            "ice volume / initial",
+            false,
+            (0.0..t_max, 0.0..1.05),
+            &series,
+            &|s, all| volume(s, all[0].ice_volume_m3.max(f64::MIN_POSITIVE)),
+        )
+        .map_err(|e| fail(&e))?;
+        panel(
+            &panels[1],
+            text,
+            "water particles",
+            true,
+            (0.0..t_max, 0.0..water_max * 1.05),
+            &series,
+            &|s, _| s.water_particles,
+        )
+        .map_err(|e| fail(&e))?;
+        root.present().map_err(|e| fail(&e))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(if text {
+        Plotted::WithText
+    } else {
+        Plotted::NoFont
+    })
+}
+
+/// The y value of a sample, given the whole series.
+type Value<'a> = dyn Fn(&Sample, &[Sample]) -> f64 + 'a;
+
+fn panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    text: bool,
+    y_label: &str,
+    whole: bool,
+    (xr, yr): (std::ops::Range<f64>, std::ops::Range<f64>),
+    series: &[Series<'_>],
+    value: &Value<'_>,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    let mut b = ChartBuilder::on(area);
+    b.margin(12);
+    if text {
+        b.x_label_area_size(40).y_label_area_size(70);
+    } else {
+        b.x_label_area_size(8).y_label_area_size(8);
+    }
+    let mut chart = b.build_cartesian_2d(xr, yr)?;
+    let mut mesh = chart.configure_mesh();
+    let integers = |v: &f64| format!("{v:.0}");
+    if text {
+        mesh.x_desc("time, s").y_desc(y_label);
+        if whole {
+            mesh.y_label_formatter(&integers);
+        }
+    } else {
+        mesh.x_labels(0).y_labels(0);
+    }
+    mesh.draw()?;
+    for &(name, samples, color) in series {
+        let line = chart.draw_series(LineSeries::new(
+            samples.iter().map(|s| (s.time_s, value(s, samples))),
+            color.stroke_width(2),
+        ))?;
+        if text {
+            line.label(name).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        }
+    }
+    if text {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    Ok(())
+}
