@@ -37,12 +37,16 @@ pub struct Commands {
     pub(crate) spawns: Vec<Spawn>,
 
     pub(crate) despawns: Vec<usize>,
+
+    pub(crate) moves: Vec<(usize, IVec3)>,
 }
 
 impl Commands {
-    /// Applies and clears the queued changes: removals first (indices as seen by the stage),
-    /// then insertions in the order they were queued.
+    /// Applies and clears the queued changes: cell moves first and removals next (indices as
+    /// seen by the stage), then insertions in the order they were queued.
     pub(crate) fn apply(&mut self, store: &mut Store) -> Result<(), StageError> {
+        let moves = std::mem::take(&mut self.moves);
+        store.relocate(&moves)?;
         store.remove(&self.despawns);
         self.despawns.clear();
         for (values, cell) in self.spawns.drain(..) {
@@ -52,7 +56,7 @@ impl Commands {
     }
     /// Whether nothing is queued.
     pub fn is_empty(&self) -> bool {
-        self.spawns.is_empty() && self.despawns.is_empty()
+        self.spawns.is_empty() && self.despawns.is_empty() && self.moves.is_empty()
     }
 }
 
@@ -191,6 +195,15 @@ impl<'a> StageCtx<'a> {
     ) -> Result<(), StageError> {
         self.check_write(Key::Particles)?;
         self.commands.spawns.push((values, cell));
+        Ok(())
+    }
+
+    /// Queues moving particle `p` to lattice cell `cell` (applied after this stage, all moves
+    /// at once, before removals). Its position field is the stage's to update. Requires writing
+    /// the particle set.
+    pub fn relocate(&mut self, p: usize, cell: IVec3) -> Result<(), StageError> {
+        self.check_write(Key::Particles)?;
+        self.commands.moves.push((p, cell));
         Ok(())
     }
 

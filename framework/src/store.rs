@@ -291,6 +291,39 @@ impl Store {
         }
     }
 
+    /// Moves lattice particles to other cells, all at once: a target may be a cell that another
+    /// mover leaves. Fails, changing nothing, if a particle has no cell, a target lies outside
+    /// the lattice or holds a particle that stays, or two particles go to one cell. Positions
+    /// are fields and are not touched.
+    pub fn relocate(&mut self, moves: &[(usize, IVec3)]) -> Result<(), StoreError> {
+        if moves.is_empty() {
+            return Ok(());
+        }
+        let lat = self.lattice.as_ref().ok_or(StoreError::NoLattice)?;
+        let moving: std::collections::HashSet<usize> = moves.iter().map(|m| m.0).collect();
+        let mut targets = std::collections::HashSet::with_capacity(moves.len());
+        let mut linear = Vec::with_capacity(moves.len());
+        for &(p, c) in moves {
+            let from = self.cell.get(p).copied().unwrap_or(NONE);
+            let to = lat.linear(c).ok_or(StoreError::CellUnavailable(c))?;
+            let holder = lat.get_linear(to);
+            let stays = holder != NONE && !moving.contains(&(holder as usize));
+            if from == NONE || stays || !targets.insert(to) {
+                return Err(StoreError::CellUnavailable(c));
+            }
+            linear.push((p, from, to));
+        }
+        let lat = self.lattice.as_mut().expect("checked");
+        for &(_, from, _) in &linear {
+            lat.set_linear(from, NONE);
+        }
+        for &(p, _, to) in &linear {
+            lat.set_linear(to, p as u32);
+            self.cell[p] = to;
+        }
+        Ok(())
+    }
+
     /// Checks the lattice map against the per-particle cells (used by tests and debug checks).
     pub fn lattice_consistent(&self) -> bool {
         let Some(lat) = &self.lattice else {
@@ -324,6 +357,41 @@ mod tests {
             .unwrap();
         s.set_lattice(Lattice::new([n, n, n], Vec3::ZERO, 1.0));
         s
+    }
+
+    #[test]
+    fn relocate_moves_a_column_at_once_or_not_at_all() {
+        let mut s = store(4);
+        let cells = [
+            IVec3::new(1, 1, 1),
+            IVec3::new(1, 2, 1),
+            IVec3::new(3, 0, 0),
+        ];
+        for c in cells {
+            s.push(&[], Some(c)).unwrap();
+        }
+        // Particle 0 moves into a free cell, particle 1 into the cell particle 0 leaves.
+        let down = IVec3::NEG_Y;
+        s.relocate(&[(0, cells[0] + down), (1, cells[1] + down)])
+            .unwrap();
+        assert_eq!(s.cell_of(0), Some(cells[0] + down));
+        assert_eq!(s.cell_of(1), Some(cells[0]));
+        assert_eq!(s.lattice().unwrap().at(cells[1]), None);
+        assert!(s.lattice_consistent());
+        // Into a cell that stays occupied, outside the lattice, or two into one: nothing moves.
+        for bad in [
+            vec![(0, IVec3::new(3, 0, 0))],
+            vec![(0, IVec3::new(1, -1, 1))],
+            vec![(0, IVec3::new(2, 2, 2)), (1, IVec3::new(2, 2, 2))],
+        ] {
+            assert!(matches!(
+                s.relocate(&bad),
+                Err(StoreError::CellUnavailable(_))
+            ));
+            assert_eq!(s.cell_of(0), Some(cells[0] + down));
+            assert_eq!(s.cell_of(1), Some(cells[0]));
+            assert!(s.lattice_consistent());
+        }
     }
 
     #[test]

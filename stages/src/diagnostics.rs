@@ -167,7 +167,11 @@ impl Stage for Diagnostics {
             let v = ctx.ledger().get(key);
             ctx.record(key, v);
         }
-        for key in [crate::radiation::EMITTED, crate::radiation::ESCAPED] {
+        for key in [
+            crate::radiation::EMITTED,
+            crate::radiation::ESCAPED,
+            crate::ice_settling::SETTLED_VOXELS,
+        ] {
             let v = ctx.ledger().get(key);
             if v != 0.0 {
                 ctx.record(key, v);

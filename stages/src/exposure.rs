@@ -30,11 +30,20 @@ pub fn classify(
     planes: &[Plane],
     gone: impl Fn(u32) -> bool,
 ) -> (u32, u32) {
+    classify_with(lat, c, planes, |n| lat.at(n).is_some_and(|p| !gone(p)))
+}
+
+/// (open faces, air faces) of cell `c`, where `filled` says which cells hold ice.
+pub fn classify_with(
+    lat: &Lattice,
+    c: IVec3,
+    planes: &[Plane],
+    filled: impl Fn(IVec3) -> bool,
+) -> (u32, u32) {
     let mut open = 0;
     let mut air = 0;
     for d in FACES {
-        let filled = lat.at(c + d).is_some_and(|p| !gone(p));
-        if !filled {
+        if !filled(c + d) {
             open += 1;
             if !face_on_plane(lat, c, d, planes) {
                 air += 1;

@@ -16,6 +16,7 @@ pub mod direct_conversion;
 pub mod exposure;
 pub mod fields;
 pub mod heat;
+pub mod ice_settling;
 pub mod ice_water_attraction;
 pub mod ice_water_conduction;
 pub mod neighbours;
@@ -44,6 +45,7 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<phase_transition::PhaseTransition>(Origin::Builtin)?;
     r.register::<virtual_water_transfer::VirtualWaterTransfer>(Origin::Builtin)?;
     r.register::<direct_conversion::DirectConversion>(Origin::Builtin)?;
+    r.register::<ice_settling::IceSettling>(Origin::Builtin)?;
 
     r.register::<water_emission::WaterEmission>(Origin::Builtin)?;
     r.register::<ice_water_attraction::IceWaterAttraction>(Origin::Builtin)?;
