@@ -184,6 +184,13 @@ impl Simulation {
             .map_err(io(out_dir.join("manifest.json")))?;
         self.csv = Some(DiagnosticsCsv::new(out_dir.join("diagnostics.csv")));
         self.started = Some(Instant::now());
+        // Producers of the initial state's files (a surface mesh, ...).
+        for i in 0..self.plan.stages.len() {
+            let info = &self.plan.stages[i].info;
+            if info.rate == Rate::OutputFrames && info.output.is_none() {
+                self.run_stage(i, self.time(0, 0.0))?;
+            }
+        }
         self.outputs(true)
     }
 
@@ -286,9 +293,7 @@ impl Simulation {
     /// Runs the output stages of frame 0, or of the frame just simulated: report stages every
     /// frame, file outputs on output frames. `report` / `files` choose which kinds run.
     fn run_outputs(&mut self, initial: bool, report: bool, files: bool) -> Result<(), Error> {
-        let last = self.frame == self.scene.frames;
-        let every = self.scene.output_every;
-        let is_output_frame = initial || self.frame % every == 0 || last;
+        let is_output_frame = initial || self.is_output_frame();
         for i in 0..self.plan.stages.len() {
             let info = &self.plan.stages[i].info;
             let Some(o) = info.output else { continue };
@@ -357,6 +362,7 @@ impl Simulation {
             let n = match info.rate {
                 Rate::Frame => 1,
                 Rate::EveryFrames(n) if self.frame % n.max(1) == 0 => n.max(1),
+                Rate::OutputFrames if self.is_output_frame() => 1,
                 _ => continue,
             };
             let time = self.time(0, self.scene.frame_time * n as f64);
@@ -368,6 +374,11 @@ impl Simulation {
         }
         self.outputs(false)?;
         Ok(&self.record)
+    }
+
+    /// Whether the frame just simulated writes its files (every `output_every`, and the last).
+    fn is_output_frame(&self) -> bool {
+        self.frame % self.scene.output_every.max(1) == 0 || self.frame == self.scene.frames
     }
 
     /// Frames simulated so far.

@@ -66,6 +66,9 @@ pub enum Rate {
     Frame,
     /// Every N frames (N >= 1), with N frame times as dt.
     EveryFrames(u32),
+    /// On the frames whose files are written (`output_every`, the last frame, and the initial
+    /// state when the run starts): producers that only feed file outputs, like a surface mesh.
+    OutputFrames,
 }
 
 impl fmt::Display for Rate {
@@ -75,6 +78,7 @@ impl fmt::Display for Rate {
             Rate::Substep => write!(f, "every substep"),
             Rate::Frame => write!(f, "every frame"),
             Rate::EveryFrames(n) => write!(f, "every {n} frames"),
+            Rate::OutputFrames => write!(f, "on output frames"),
         }
     }
 }

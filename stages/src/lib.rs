@@ -11,6 +11,7 @@ pub mod compensated;
 pub mod conduction;
 pub mod constants;
 pub mod contact_heat;
+pub mod density_field;
 pub mod diagnostics;
 pub mod direct_conversion;
 pub mod exposure;
@@ -19,11 +20,13 @@ pub mod heat;
 pub mod ice_settling;
 pub mod ice_water_attraction;
 pub mod ice_water_conduction;
+pub mod marching_cubes;
 pub mod neighbours;
 pub mod phase_transition;
 pub mod photons;
 pub mod radiation;
 pub mod solid;
+pub mod sparse_grid;
 pub mod sph_fluid;
 pub mod virtual_water_transfer;
 pub mod voxelize;
@@ -51,6 +54,8 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<ice_water_attraction::IceWaterAttraction>(Origin::Builtin)?;
     r.register::<sph_fluid::SphFluid>(Origin::Builtin)?;
     r.register::<water_absorption::WaterAbsorption>(Origin::Builtin)?;
+    r.register::<density_field::DensityField>(Origin::Builtin)?;
+    r.register::<marching_cubes::MarchingCubes>(Origin::Builtin)?;
     r.register::<diagnostics::Diagnostics>(Origin::Builtin)?;
 
     Ok(())

@@ -1,0 +1,270 @@
+//! The density field of the ice surface (paper Eq. 4 and Appendix):
+//! `Phi(x) = sqrt( sum_a [ f(X_a) (1 - |x - x_a| / h) ]^2 )` over the ice particles within h,
+//! `X_a = V_a + Z_a` (ice plus virtual water). A lone particle's isosurface at theta is a
+//! sphere of radius `(1 - theta / f(X)) h`; the exact volume-preserving
+//! `f(X) = theta / (1 - (X / V_init)^(1/3) (1 - theta))` (Eq. 7) makes that sphere's volume
+//! proportional to X, the paper's shortcut `f(X) = (X / V_init)^(1/3)` (Eq. 4) only near
+//! X = V_init. The field is sampled on a grid `refine` times finer than the voxels, only in the
+//! cubes within h of an external or partly melted ice particle (where the surface can be),
+//! in parallel.
+
+use std::collections::{HashMap, HashSet};
+
+use icemelt_framework::glam::{IVec3, Vec3};
+use icemelt_framework::{
+    Activity, Checks, Key, Lattice, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError,
+    StageInfo, StageType,
+};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::fields::*;
+use crate::sparse_grid::{SparseGrid, DENSITY_FIELD};
+
+/// The volume function f(X) of Eq. 4.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum VolumeFunction {
+    /// `theta / (1 - (X / V_init)^(1/3) (1 - theta))`: a lone particle's isosurface volume
+    /// is proportional to X (Appendix, Eq. 7).
+    Exact,
+    /// `(X / V_init)^(1/3)`: the paper's Eq. 4, good near X = V_init only.
+    CubeRoot,
+}
+
+/// Largest `(X / V_init)^(1/3) (1 - theta)` the exact f accepts (it has a pole at 1).
+const EXACT_LIMIT: f32 = 0.95;
+
+impl VolumeFunction {
+    /// f for a particle of total volume `x_ratio = X / V_init` at iso-level `theta`.
+    pub fn f(self, x_ratio: f32, theta: f32) -> f32 {
+        let c = x_ratio.max(0.0).cbrt();
+        match self {
+            VolumeFunction::Exact => theta / (1.0 - (c * (1.0 - theta)).min(EXACT_LIMIT)),
+            VolumeFunction::CubeRoot => c,
+        }
+    }
+}
+
+/// Samples Eq. 4 near the ice surface.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DensityField {
+    /// h, in voxel spacings. 1.12 puts the surface of a flat face of full voxels at the voxel
+    /// faces (on average over the face), so a fresh voxelised solid keeps its volume.
+    pub radius: f32,
+    /// theta, the iso-level.
+    pub iso: f32,
+    /// Grid cells per voxel spacing.
+    pub refine: u32,
+    /// f(X).
+    pub volume_function: VolumeFunction,
+}
+
+impl Default for DensityField {
+    fn default() -> Self {
+        DensityField {
+            radius: 1.12,
+            iso: 0.5,
+            refine: 2,
+            volume_function: VolumeFunction::Exact,
+        }
+    }
+}
+
+impl StageType for DensityField {
+    const NAME: &'static str = "DensityField";
+    const SUMMARY: &'static str =
+        "Eq. 4 density field of ice + virtual water, sampled in a narrow band near the surface";
+    const PARAMS: &'static [ParamDoc] = &[
+        ParamDoc {
+            name: "radius",
+            unit: "voxels",
+            doc: "h in voxel spacings, [0.5, 4]",
+        },
+        ParamDoc {
+            name: "iso",
+            unit: "-",
+            doc: "iso-level theta, (0, 1)",
+        },
+        ParamDoc {
+            name: "refine",
+            unit: "-",
+            doc: "grid cells per voxel, 1..=8",
+        },
+        ParamDoc {
+            name: "volume_function",
+            unit: "-",
+            doc: "Exact (volume-preserving, Eq. 7) or CubeRoot (the paper's Eq. 4)",
+        },
+    ];
+}
+
+impl DensityField {
+    /// Samples the field for the particles of a store's columns (by particle index; the
+    /// lattice maps cells to ice particles): every cube within h of an external or partly
+    /// melted ice particle, with the values at its corners.
+    pub fn sample(
+        &self,
+        lat: &Lattice,
+        phase: &[u32],
+        pos: &[Vec3],
+        vol: &[f32],
+        z: &[f32],
+        open: &[u32],
+    ) -> SparseGrid {
+        let v_init = lat.cell_volume();
+        let h = self.radius * lat.spacing;
+        // f(X) per particle (0 for water: it is drawn as metaballs, not by this field).
+        let mut weights = vec![0.0f32; phase.len()];
+        let mut near_surface = vec![];
+        for p in 0..phase.len() {
+            if phase[p] != ICE {
+                continue;
+            }
+            let ratio = (vol[p] + z[p]) / v_init;
+            weights[p] = self.volume_function.f(ratio, self.iso);
+            if open[p] > 0 || ratio < 0.999 {
+                near_surface.push(pos[p]);
+            }
+        }
+        // The narrow band: grid cubes within h of a particle next to the surface.
+        let gs = lat.spacing / self.refine as f32;
+        // Grid points half a cell off the voxel faces, where a fresh solid's surface lies:
+        // a surface on a grid plane would be cut into slivers.
+        let origin = lat.origin + Vec3::splat(0.5 * gs);
+        let g = |x: Vec3| ((x - origin) / gs).floor().as_ivec3();
+        let mut band: HashSet<IVec3> = HashSet::new();
+        for &c in &near_surface {
+            let (lo, hi) = (g(c - Vec3::splat(h)), g(c + Vec3::splat(h)));
+            for k in lo.z..=hi.z {
+                for j in lo.y..=hi.y {
+                    for i in lo.x..=hi.x {
+                        band.insert(IVec3::new(i, j, k));
+                    }
+                }
+            }
+        }
+        let mut cubes: Vec<IVec3> = band.into_iter().collect();
+        cubes.sort_unstable_by_key(|c| (c.z, c.y, c.x));
+        let mut corners: Vec<IVec3> = cubes
+            .iter()
+            .flat_map(|&c| (0..8).map(move |i| c + IVec3::new(i & 1, (i >> 1) & 1, (i >> 2) & 1)))
+            .collect();
+        corners.sort_unstable_by_key(|c| (c.z, c.y, c.x));
+        corners.dedup();
+        let values: HashMap<IVec3, f32> = corners
+            .par_iter()
+            .map(|&q| {
+                (
+                    q,
+                    self.phi(origin + q.as_vec3() * gs, lat, h, pos, &weights),
+                )
+            })
+            .collect();
+        SparseGrid {
+            origin,
+            spacing: gs,
+            iso: self.iso,
+            cubes,
+            values,
+        }
+    }
+
+    /// Phi at `x`: the particles of the lattice cells within h, with their centres and f(X)
+    /// by particle index.
+    fn phi(&self, x: Vec3, lat: &Lattice, h: f32, centres: &[Vec3], weights: &[f32]) -> f32 {
+        let lo = lat.cell_of_point(x - Vec3::splat(h));
+        let hi = lat.cell_of_point(x + Vec3::splat(h));
+        let mut s = 0.0f32;
+        for k in lo.z..=hi.z {
+            for j in lo.y..=hi.y {
+                for i in lo.x..=hi.x {
+                    let Some(a) = lat.at(IVec3::new(i, j, k)) else {
+                        continue;
+                    };
+                    let r = x.distance(centres[a as usize]);
+                    if r < h {
+                        let t = weights[a as usize] * (1.0 - r / h);
+                        s += t * t;
+                    }
+                }
+            }
+        }
+        s.sqrt()
+    }
+}
+
+#[typetag::serde]
+impl Stage for DensityField {
+    fn info(&self) -> StageInfo {
+        StageInfo::new("MC construction")
+            .effect("surface")
+            .rate(Rate::OutputFrames)
+            .read_key(Key::Particles)
+            .reads(&[
+                PHASE.name,
+                POSITION.name,
+                ICE_VOLUME.name,
+                VIRTUAL_WATER.name,
+                OPEN_FACES.name,
+            ])
+            .fields(&[PHASE, POSITION, ICE_VOLUME, VIRTUAL_WATER, OPEN_FACES])
+            .write_key(Key::resource(DENSITY_FIELD))
+    }
+
+    fn validate(&self) -> Result<(), Vec<ParamError>> {
+        let mut c = Checks::default();
+        c.range("radius", self.radius as f64, 0.5, 4.0, "voxels");
+        c.range("iso", self.iso as f64, 1e-3, 0.999, "-");
+        c.range("refine", self.refine as f64, 1.0, 8.0, "-");
+        c.finish()
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        match ctx.lattice() {
+            Ok(Some(_)) => Activity::Run,
+            _ => Activity::Skip("no ice lattice"),
+        }
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let lat = ctx
+            .lattice()?
+            .ok_or_else(|| StageError::Other("DensityField needs the ice lattice".into()))?;
+        let grid = {
+            let (phase, pos, vol, z, open) = (
+                ctx.read::<u32>(PHASE.name)?,
+                ctx.read::<Vec3>(POSITION.name)?,
+                ctx.read::<f32>(ICE_VOLUME.name)?,
+                ctx.read::<f32>(VIRTUAL_WATER.name)?,
+                ctx.read::<u32>(OPEN_FACES.name)?,
+            );
+            self.sample(lat, &phase, &pos, &vol, &z, &open)
+        };
+        ctx.record_count("field_cubes", grid.cubes.len() as f64);
+        ctx.set_resource(DENSITY_FIELD, grid)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f_is_one_at_a_full_voxel_and_the_exact_form_preserves_a_lone_particles_volume() {
+        for vf in [VolumeFunction::Exact, VolumeFunction::CubeRoot] {
+            assert!((vf.f(1.0, 0.5) - 1.0).abs() < 1e-6);
+        }
+        // method.md Sec. 7: X = 2 V_init gives exact 1.351, shortcut 1.260.
+        assert!((VolumeFunction::Exact.f(2.0, 0.5) - 1.351).abs() < 1e-3);
+        assert!((VolumeFunction::CubeRoot.f(2.0, 0.5) - 1.260).abs() < 1e-3);
+        // Lone-particle radius (1 - theta / f) h: its cube is proportional to X.
+        let theta = 0.4;
+        let r = |x: f32| 1.0 - theta / VolumeFunction::Exact.f(x, theta);
+        for x in [0.1f32, 0.5, 1.5, 3.0] {
+            let ratio = (r(x) / r(1.0)).powi(3);
+            assert!((ratio - x).abs() < 1e-4 * x.max(1.0), "X = {x}: {ratio}");
+        }
+    }
+}
