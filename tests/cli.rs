@@ -264,3 +264,44 @@ fn every_shipped_scene_checks() {
     }
     assert!(n >= 2, "configs/ holds the shipped scenes");
 }
+
+#[test]
+fn the_surface_and_the_renderers_are_built_only_when_an_output_asks_for_them() {
+    let check = |outputs: &str| {
+        let o = run(&[
+            "check",
+            "configs/cube.ron",
+            "--set",
+            &format!("outputs={outputs}"),
+        ]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    let order = |text: &str| text.split("dropped:").next().unwrap_or("").to_string();
+    let none = check("[]");
+    let kept = order(&none);
+    assert!(
+        !kept.contains("DensityField") && !kept.contains("MarchingCubes"),
+        "{none}"
+    );
+    assert!(
+        !none.contains("RayTracer") && !none.contains("PovrayExport"),
+        "{none}"
+    );
+    let mesh = order(&check("[\"surface_vtk\"]"));
+    assert!(
+        mesh.contains("MarchingCubes") && !mesh.contains("RayTracer"),
+        "{mesh}"
+    );
+    let images = order(&check("[\"images\"]"));
+    assert!(
+        images.contains("DensityField") && images.contains("RayTracer"),
+        "{images}"
+    );
+    assert!(!images.contains("PovrayExport"), "{images}");
+    let pov = order(&check("[\"povray\"]"));
+    assert!(
+        pov.contains("PovrayExport") && !pov.contains("RayTracer"),
+        "{pov}"
+    );
+}

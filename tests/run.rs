@@ -326,3 +326,80 @@ fn the_printed_summary_has_the_table_2_layout() {
         "{header}\n{row}"
     );
 }
+
+/// A small cube that sheds water within a few frames, with the surface and the POV-Ray export.
+const POV_SCENE: &str = r#"(
+    name: "pov", frames: 30, frame_time: 0.0333333, substeps: 2, thermal_speedup: 800.0,
+    domain: (min: (-0.02, 0.0, -0.02), max: (0.02, 0.04, 0.02)),
+    objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.01, 0.0), temperature: 272.15)],
+    planes: [(height: 0.0)],
+    air: (temperature: 313.15, coefficient: 25.0),
+    effects: ["air", "melting", "surface_water", "drops", "surface"],
+    outputs: ["povray", "surface_vtk"], output_every: 30,
+    stages: [
+        (type: "Voxelize", params: (cell: Cells(16))), (type: "AirHeat"), (type: "PhaseTransition"),
+        (type: "VirtualWaterTransfer"), (type: "WaterEmission", params: (volume_fraction: 0.2, outlets: Anywhere)),
+        (type: "SphFluid"), (type: "DensityField"), (type: "MarchingCubes"), (type: "Diagnostics"),
+    ],
+)"#;
+
+/// The number after `keyword {` in a POV-Ray file, and the lines of that block.
+fn pov_block(text: &str, keyword: &str) -> (usize, usize) {
+    let start = text.find(&format!("{keyword} {{ ")).expect(keyword) + keyword.len() + 3;
+    let rest = &text[start..];
+    let n: usize = rest[..rest.find(',').unwrap()].trim().parse().unwrap();
+    let end = rest.find('}').unwrap();
+    let entries = rest[..end]
+        .lines()
+        .filter(|l| l.trim_start().starts_with('<'))
+        .count();
+    (n, entries)
+}
+
+#[test]
+fn the_povray_export_holds_the_surface_mesh_and_the_water_blob() {
+    let (dir, scene) = scene_file(POV_SCENE);
+    let out = dir.path().join("run");
+    let o = run(&[
+        "run",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(out.join("povray/frame_00030.pov")).unwrap();
+    assert!(text.contains("camera {") && text.contains("light_source {"));
+    let (verts, vlines) = pov_block(&text, "vertex_vectors");
+    let (normals, nlines) = pov_block(&text, "normal_vectors");
+    let (faces, flines) = pov_block(&text, "face_indices");
+    assert!(
+        verts > 100 && faces > 100,
+        "{verts} vertices, {faces} faces"
+    );
+    assert_eq!((vlines, nlines, flines), (verts, normals, faces));
+    assert_eq!(normals, verts);
+    // Every face index names a vertex.
+    let block = &text[text.find("face_indices").unwrap()..];
+    let max_index = block[..block.find('}').unwrap()]
+        .lines()
+        .filter(|l| l.trim_start().starts_with('<'))
+        .flat_map(|l| {
+            l.trim()
+                .trim_matches(|c| c == '<' || c == '>')
+                .split(',')
+                .map(|x| x.parse::<usize>().unwrap())
+                .collect::<Vec<_>>()
+        })
+        .max()
+        .unwrap();
+    assert!(max_index < verts);
+    // One blob component per water particle of that frame.
+    let (header, rows) = diagnostics(&out);
+    let col = header.iter().position(|h| h == "water_particles").unwrap();
+    let water = rows.last().unwrap()[col] as usize;
+    assert!(water > 0, "the scene should have shed water");
+    assert_eq!(text.matches("  sphere {").count(), water);
+    // The same mesh went to VTK.
+    assert!(out.join("surface/surface_00030.vtp").is_file());
+}

@@ -7,6 +7,7 @@
 
 pub mod air_heat;
 pub mod births;
+pub mod bvh;
 pub mod compensated;
 pub mod conduction;
 pub mod constants;
@@ -21,10 +22,13 @@ pub mod ice_settling;
 pub mod ice_water_attraction;
 pub mod ice_water_conduction;
 pub mod marching_cubes;
+pub mod metaballs;
 pub mod neighbours;
 pub mod phase_transition;
 pub mod photons;
+pub mod povray_export;
 pub mod radiation;
+pub mod ray_tracer;
 pub mod solid;
 pub mod sparse_grid;
 pub mod sph_fluid;
@@ -57,6 +61,8 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<density_field::DensityField>(Origin::Builtin)?;
     r.register::<marching_cubes::MarchingCubes>(Origin::Builtin)?;
     r.register::<diagnostics::Diagnostics>(Origin::Builtin)?;
+    r.register::<povray_export::PovrayExport>(Origin::Builtin)?;
+    r.register::<ray_tracer::RayTracer>(Origin::Builtin)?;
 
     Ok(())
 }

@@ -2,6 +2,7 @@
 
 mod load;
 mod stage_list;
+pub mod view;
 pub mod world;
 
 use glam::Vec3;
@@ -9,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 pub use load::{apply_override, load_scene, load_text, parse_scene, resolved_ron, LoadedScene};
 pub use stage_list::StageList;
+pub use view::{Camera, Light, View};
 pub use world::{
     Air, Domain, Facing, Fit, HeatSource, Material, Object, Plane, Shape, SourceShape,
 };
@@ -65,6 +67,9 @@ pub struct Scene {
     /// Outputs wanted besides the run report (`"particles_vtk"`, `"surface_vtk"`, ...).
     #[serde(default)]
     pub outputs: Vec<String>,
+    /// Camera, lights and image size for the renderers (defaults frame the domain).
+    #[serde(default)]
+    pub view: View,
     /// Write outputs every N frames (default 1).
     #[serde(default = "default_one")]
     pub output_every: u32,
@@ -129,6 +134,7 @@ impl Scene {
             );
         }
         self.domain.check(&mut c);
+        self.view.check(&mut c);
         for (i, o) in self.objects.iter().enumerate() {
             o.check(&mut c, &format!("objects[{i}]"), &self.domain);
         }
