@@ -145,3 +145,117 @@ pub fn table(rows: &[BenchRow], frames: u32) -> String {
     }
     s
 }
+
+/// The paper's Table 3 (720 x 720, ms per frame): mesh BVH build, metaball BVH build, tracing,
+/// total; rows in the order of [`TABLE_2`].
+pub const TABLE_3: [[f64; 4]; 4] = [
+    [87.72, 75.83, 258.52, 422.07],
+    [95.75, 70.43, 593.44, 759.62],
+    [84.60, 53.62, 642.01, 780.23],
+    [109.59, 79.33, 1086.67, 1275.59],
+];
+
+/// Rendering times of one benchmark scene.
+pub struct RenderRow {
+    /// The paper's Table-2 row (names the bench).
+    pub paper: &'static PaperRow,
+    /// The paper's Table-3 numbers.
+    pub paper_ms: [f64; 4],
+    /// Frames rendered and timed.
+    pub rendered: usize,
+    /// Medians over the rendered frames: mesh BVH, metaball BVH, tracing, ms.
+    pub ms: [f64; 3],
+    /// Mean triangles and water particles of the rendered frames.
+    pub triangles: f64,
+    /// Mean water particles of the rendered frames.
+    pub water: f64,
+}
+
+/// Simulates `frames` frames of benchmark `index` (of [`TABLE_2`]) and ray traces `renders`
+/// of them at the scene's image size; the images go to a temporary directory that is removed.
+pub fn render_one(
+    configs: &Path,
+    index: usize,
+    frames: u32,
+    renders: u32,
+) -> Result<RenderRow, Error> {
+    let row = &TABLE_2[index];
+    let every = (frames / renders.max(1)).max(1);
+    let overrides = vec![
+        format!("frames={frames}"),
+        "outputs=[\"images\"]".to_string(),
+        format!("output_every={every}"),
+    ];
+    let registry = crate::registry();
+    let mut sim = crate::prepare(
+        &SceneSource::File(configs.join(row.scene)),
+        &overrides,
+        &registry,
+    )?;
+    let dir = std::env::temp_dir().join(format!(
+        "icemelt-bench-{}-{}",
+        std::process::id(),
+        row.scene.trim_end_matches(".ron")
+    ));
+    let manifest = crate::manifest(&sim, &overrides, rayon::current_num_threads());
+    sim.start(&dir, manifest)?;
+    let mut samples: Vec<[f64; 5]> = vec![];
+    let result = sim.run(None, |p| {
+        let r = p.record;
+        if let (Some(a), Some(b), Some(c)) = (
+            r.get("render_mesh_bvh_ms"),
+            r.get("render_metaball_bvh_ms"),
+            r.get("render_trace_ms"),
+        ) {
+            let tris = r.get("triangles").unwrap_or(0.0);
+            let water = r.get("water_particles").unwrap_or(0.0);
+            samples.push([a, b, c, tris, water]);
+        }
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+    result?;
+    let col = |k: usize| samples.iter().map(|s| s[k]).collect::<Vec<_>>();
+    Ok(RenderRow {
+        paper: row,
+        paper_ms: TABLE_3[index],
+        rendered: samples.len(),
+        ms: [
+            crate::framework::report::median(&col(0)),
+            crate::framework::report::median(&col(1)),
+            crate::framework::report::median(&col(2)),
+        ],
+        triangles: crate::framework::report::mean(&col(3)),
+        water: crate::framework::report::mean(&col(4)),
+    })
+}
+
+/// The Table-3 comparison as Markdown.
+pub fn render_table(rows: &[RenderRow], frames: u32) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "Ray tracing, ms per rendered frame, median (paper: 720 x 720 on a GTX 670). ours / paper (ratio); {frames} frames simulated per scene.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| bench | frames rendered | # MC tri. | # water particles | mesh BVH | metaball BVH | tracing | total |"
+    );
+    let _ = writeln!(s, "|---|---:|---:|---:|---:|---:|---:|---:|");
+    for r in rows {
+        let cell = |o: f64, p: f64| format!("{o:.2} / {p:.2} ({:.2}x)", o / p);
+        let total: f64 = r.ms.iter().sum();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:.0} | {:.0} | {} | {} | {} | {} |",
+            r.paper.name,
+            r.rendered,
+            r.triangles,
+            r.water,
+            cell(r.ms[0], r.paper_ms[0]),
+            cell(r.ms[1], r.paper_ms[1]),
+            cell(r.ms[2], r.paper_ms[2]),
+            cell(total, r.paper_ms[3]),
+        );
+    }
+    s
+}

@@ -56,6 +56,10 @@ enum Command {
         /// Also write the rows as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Instead of Table 2: ray trace this many of the frames of each scene and print the
+        /// rendering times beside the paper's Table 3.
+        #[arg(long, value_name = "FRAMES_RENDERED")]
+        render: Option<u32>,
     },
 }
 
@@ -119,7 +123,14 @@ fn main() -> ExitCode {
             only,
             configs,
             json,
-        }) => bench(if full { 1000 } else { frames }, only, configs, json),
+            render,
+        }) => {
+            let frames = if full { 1000 } else { frames };
+            match render {
+                Some(n) => bench_render(frames, n, only, configs),
+                None => bench(frames, only, configs, json),
+            }
+        }
         Some(Command::Stages) => {
             print!("{}", describe_stages(&icemelt::registry()));
             Ok(())
@@ -166,6 +177,20 @@ fn bench(frames: u32, only: Vec<String>, configs: PathBuf, json: Option<PathBuf>
         std::fs::write(&p, serde_json::to_string_pretty(&records)?)
             .with_context(|| format!("cannot write {}", p.display()))?;
     }
+    Ok(())
+}
+
+fn bench_render(frames: u32, renders: u32, only: Vec<String>, configs: PathBuf) -> Result<()> {
+    let mut rows = vec![];
+    for (i, row) in icemelt::bench::TABLE_2.iter().enumerate() {
+        let key = row.scene.trim_end_matches(".ron");
+        if !only.is_empty() && !only.iter().any(|o| o == key) {
+            continue;
+        }
+        eprintln!("bench: {} ({frames} frames, {renders} rendered)", row.scene);
+        rows.push(icemelt::bench::render_one(&configs, i, frames, renders)?);
+    }
+    print!("{}", icemelt::bench::render_table(&rows, frames));
     Ok(())
 }
 
