@@ -8,6 +8,8 @@
 use icemelt_framework::glam::{DVec3, Vec3};
 
 use crate::bvh::{Aabb, Bvh};
+use crate::constants::RHO_WATER;
+use crate::fields::WATER;
 
 /// Metaballs with their hierarchy.
 #[derive(Clone, Debug, Default)]
@@ -19,6 +21,19 @@ pub struct Metaballs {
     /// Iso-level T of the surface, (0, 1).
     pub threshold: f32,
     bvh: Bvh,
+}
+
+/// The water particles of a store as drops: centre (m) and the radius of a sphere of the
+/// particle's volume (m), in particle order.
+pub fn water_drops(phase: &[u32], pos: &[Vec3], mass: &[f32]) -> Vec<(Vec3, f32)> {
+    (0..phase.len())
+        .filter(|&p| phase[p] == WATER)
+        .map(|p| {
+            let vol = mass[p] as f64 / RHO_WATER;
+            let r = (3.0 * vol / (4.0 * std::f64::consts::PI)).cbrt() as f32;
+            (pos[p], r)
+        })
+        .collect()
 }
 
 /// Support radius that gives a lone ball of surface radius `r` at threshold `t`.

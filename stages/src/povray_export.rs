@@ -18,8 +18,8 @@ use icemelt_framework::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::constants::RHO_WATER;
 use crate::fields::*;
+use crate::metaballs::water_drops;
 
 /// Index of refraction of ice.
 pub const IOR_ICE: f32 = 1.31;
@@ -160,21 +160,11 @@ impl Stage for PovrayExport {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
-        let drops: Vec<(Vec3, f32)> = {
-            let (phase, pos, mass) = (
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<Vec3>(POSITION.name)?,
-                ctx.read::<f32>(MASS.name)?,
-            );
-            (0..phase.len())
-                .filter(|&p| phase[p] == WATER)
-                .map(|p| {
-                    let vol = mass[p] as f64 / RHO_WATER;
-                    let r = (3.0 * vol / (4.0 * std::f64::consts::PI)).cbrt() as f32;
-                    (pos[p], r)
-                })
-                .collect()
-        };
+        let drops = water_drops(
+            &ctx.read::<u32>(PHASE.name)?,
+            &ctx.read::<Vec3>(POSITION.name)?,
+            &ctx.read::<f32>(MASS.name)?,
+        );
         let text = if ctx.has_resource(SURFACE_MESH) {
             let mesh = ctx.resource::<TriangleMesh>(SURFACE_MESH)?;
             scene_text(ctx, Some(&mesh), &drops, self.threshold)

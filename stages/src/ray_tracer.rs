@@ -19,9 +19,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::bvh::{hit_triangle, Aabb, Bvh};
-use crate::constants::RHO_WATER;
 use crate::fields::*;
-use crate::metaballs::{support_radius, Metaballs};
+use crate::metaballs::{support_radius, water_drops, Metaballs};
 use crate::povray_export::{IOR_ICE, IOR_WATER};
 
 /// Renders PNG frames of the ice and water.
@@ -444,24 +443,17 @@ impl Projection {
     }
 }
 
-/// The water particles as metaballs: centres, support radii, threshold.
+/// The water particles as metaballs: centres and support radii.
 fn water_balls(ctx: &StageCtx<'_>, threshold: f32) -> Result<(Vec<Vec3>, Vec<f32>), StageError> {
-    let (phase, pos, mass) = (
-        ctx.read::<u32>(PHASE.name)?,
-        ctx.read::<Vec3>(POSITION.name)?,
-        ctx.read::<f32>(MASS.name)?,
+    let drops = water_drops(
+        &ctx.read::<u32>(PHASE.name)?,
+        &ctx.read::<Vec3>(POSITION.name)?,
+        &ctx.read::<f32>(MASS.name)?,
     );
-    let mut c = vec![];
-    let mut r = vec![];
-    for p in 0..phase.len() {
-        if phase[p] == WATER {
-            let vol = mass[p] as f64 / RHO_WATER;
-            let req = (3.0 * vol / (4.0 * std::f64::consts::PI)).cbrt() as f32;
-            c.push(pos[p]);
-            r.push(support_radius(req, threshold));
-        }
-    }
-    Ok((c, r))
+    Ok(drops
+        .into_iter()
+        .map(|(c, r)| (c, support_radius(r, threshold)))
+        .unzip())
 }
 
 #[typetag::serde]
