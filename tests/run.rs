@@ -335,7 +335,7 @@ const POV_SCENE: &str = r#"(
     planes: [(height: 0.0)],
     air: (temperature: 313.15, coefficient: 25.0),
     effects: ["air", "melting", "surface_water", "drops", "surface"],
-    outputs: ["povray", "surface_vtk"], output_every: 30,
+    outputs: ["povray", "surface_vtk", "surface_obj"], output_every: 30,
     stages: [
         (type: "Voxelize", params: (cell: Cells(16))), (type: "AirHeat"), (type: "PhaseTransition"),
         (type: "VirtualWaterTransfer"), (type: "WaterEmission", params: (volume_fraction: 0.2, outlets: Anywhere)),
@@ -357,7 +357,7 @@ fn pov_block(text: &str, keyword: &str) -> (usize, usize) {
 }
 
 #[test]
-fn the_povray_export_holds_the_surface_mesh_and_the_water_blob() {
+fn the_povray_and_obj_exports_hold_the_surface_mesh_and_the_water_blob() {
     let (dir, scene) = scene_file(POV_SCENE);
     let out = dir.path().join("run");
     let o = run(&[
@@ -400,6 +400,18 @@ fn the_povray_export_holds_the_surface_mesh_and_the_water_blob() {
     let water = rows.last().unwrap()[col] as usize;
     assert!(water > 0, "the scene should have shed water");
     assert_eq!(text.matches("  sphere {").count(), water);
-    // The same mesh went to VTK.
+    // The same mesh went to VTK and to OBJ; tobj reads the OBJ back with the same counts.
     assert!(out.join("surface/surface_00030.vtp").is_file());
+    let (models, _) = tobj::load_obj(
+        out.join("surface_obj/surface_00030.obj"),
+        &tobj::LoadOptions {
+            triangulate: true,
+            ..Default::default()
+        },
+    )
+    .expect("tobj reads the OBJ");
+    let m = &models[0].mesh;
+    assert_eq!(m.positions.len() / 3, verts);
+    assert_eq!(m.indices.len() / 3, faces);
+    assert_eq!(m.normals.len() / 3, verts);
 }

@@ -23,6 +23,7 @@ use crate::stage::{Activity, Key, ParamDoc, Stage, StageInfo, StageType};
 pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<VtkParticles>(Origin::Framework)?;
     r.register::<VtkSurface>(Origin::Framework)?;
+    r.register::<ObjSurface>(Origin::Framework)?;
     Ok(())
 }
 
@@ -290,5 +291,67 @@ impl Stage for VtkSurface {
             piece,
             &mut self.collection,
         )
+    }
+}
+
+/// Writes the surface mesh resource as Wavefront OBJ (positions, normals, triangles), one file
+/// per output frame under `surface_obj/`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObjSurface {}
+
+impl StageType for ObjSurface {
+    const NAME: &'static str = "ObjSurface";
+    const SUMMARY: &'static str =
+        "Wavefront OBJ of the surface mesh (positions, normals, triangles)";
+    const PARAMS: &'static [ParamDoc] = &[];
+}
+
+/// The OBJ text of a mesh (1-based indices; `f a//a ...` when normals are present).
+pub fn mesh_obj(m: &TriangleMesh) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::from("# icemelt surface mesh, m\n");
+    for p in &m.positions {
+        let _ = writeln!(s, "v {} {} {}", p.x, p.y, p.z);
+    }
+    let with_normals = m.normals.len() == m.positions.len() && !m.normals.is_empty();
+    if with_normals {
+        for n in &m.normals {
+            let _ = writeln!(s, "vn {} {} {}", n.x, n.y, n.z);
+        }
+    }
+    for t in &m.triangles {
+        let [a, b, c] = t.map(|i| i + 1);
+        if with_normals {
+            let _ = writeln!(s, "f {a}//{a} {b}//{b} {c}//{c}");
+        } else {
+            let _ = writeln!(s, "f {a} {b} {c}");
+        }
+    }
+    s
+}
+
+#[typetag::serde]
+impl Stage for ObjSurface {
+    fn info(&self) -> StageInfo {
+        StageInfo::new(OUTPUT_GROUP)
+            .read_key(Key::resource(SURFACE_MESH))
+            .output("surface_obj")
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        if ctx.has_resource(SURFACE_MESH) {
+            Activity::Run
+        } else {
+            Activity::Skip("no surface mesh produced yet")
+        }
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let text = mesh_obj(&*ctx.resource::<TriangleMesh>(SURFACE_MESH)?);
+        let dir: PathBuf = ctx.paths().out_dir.join("surface_obj");
+        std::fs::create_dir_all(&dir).map_err(|e| StageError::io(&dir, e))?;
+        let path = dir.join(format!("surface_{:05}.obj", ctx.time().frame));
+        crate::atomic::write_atomic(&path, text.as_bytes()).map_err(|e| StageError::io(&path, e))
     }
 }
