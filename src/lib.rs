@@ -26,9 +26,27 @@ pub const DEFAULT_SCENE: &str = include_str!("../configs/default.ron");
 /// How the default scene is named in messages.
 pub const DEFAULT_SCENE_LABEL: &str = "<built-in default scene>";
 
-/// Every stage this build knows: the framework's and the built-in ones.
+/// Every stage known: the framework's, the built-in ones, and those of the plugins loaded
+/// with [`load_plugins`].
 pub fn registry() -> Registry {
-    stages::registry()
+    let mut r = stages::registry();
+    framework::plugin::register_loaded(&mut r)
+        .expect("plugins were checked for clashes when they were loaded");
+    r
+}
+
+/// Loads plugins: each spec is a path to a library, or a bare name looked up on
+/// `ICEMELT_PLUGIN_PATH` (`lib<name>.so` in its directories). Returns their names. A scene
+/// cannot load a plugin by itself: only the user, through this call (`--plugin`), can.
+pub fn load_plugins(specs: &[String]) -> Result<Vec<String>, Error> {
+    let search = std::env::var("ICEMELT_PLUGIN_PATH").ok();
+    let mut names = vec![];
+    for spec in specs {
+        let path = framework::plugin::resolve(spec, search.as_deref())?;
+        let mut r = registry();
+        names.push(framework::plugin::load(&path, &mut r)?);
+    }
+    Ok(names)
 }
 
 /// Directory holding mesh files: `ICEMELT_MODELS`, default `models/`.

@@ -19,6 +19,10 @@ use indicatif::{ProgressBar, ProgressStyle};
     about = "Particle-based ice-melting simulation with virtual water (Lii & Wong 2014)"
 )]
 struct Cli {
+    /// Load a stage plugin: a path to its library, or a name found on ICEMELT_PLUGIN_PATH
+    /// (repeatable; scenes can then name its stages).
+    #[arg(long = "plugin", value_name = "PATH|NAME", global = true)]
+    plugins: Vec<String>,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -112,7 +116,27 @@ struct RunArgs {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command {
+    let result = icemelt::load_plugins(&cli.plugins)
+        .map_err(anyhow::Error::from)
+        .and_then(|_| dispatch(cli.command));
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let bad_input = e
+                .downcast_ref::<SimError>()
+                .is_some_and(SimError::is_bad_input);
+            match e.downcast_ref::<SimError>() {
+                // Our messages carry their causes already.
+                Some(sim) => eprintln!("error: {sim}"),
+                None => eprintln!("error: {e:#}"),
+            }
+            ExitCode::from(if bad_input { 2 } else { 1 })
+        }
+    }
+}
+
+fn dispatch(command: Option<Command>) -> Result<()> {
+    match command {
         None => run(RunArgs::default()),
         Some(Command::Run(args)) => run(args),
         Some(Command::Check { scene, set }) => check(scene, set),
@@ -134,21 +158,6 @@ fn main() -> ExitCode {
         Some(Command::Stages) => {
             print!("{}", describe_stages(&icemelt::registry()));
             Ok(())
-        }
-    };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            let bad_input = e
-                .downcast_ref::<SimError>()
-                .is_some_and(SimError::is_bad_input);
-            match e.downcast_ref::<SimError>() {
-                // Our messages carry their causes already.
-                Some(sim) => eprintln!("error: {sim}"),
-                None => eprintln!("error: {e:#}"),
-            }
-
-            ExitCode::from(if bad_input { 2 } else { 1 })
         }
     }
 }

@@ -130,6 +130,9 @@ pub enum Error {
     /// Bad scene.
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// A plugin was refused.
+    #[error(transparent)]
+    Plugin(#[from] crate::plugin::PluginError),
     /// Bad graph.
     #[error(transparent)]
     Graph(#[from] GraphError),
@@ -163,7 +166,7 @@ impl Error {
     /// Whether this error is the user's input (exit code 2) rather than an internal failure.
     pub fn is_bad_input(&self) -> bool {
         match self {
-            Error::Scene(_) | Error::Graph(_) | Error::Output { .. } => true,
+            Error::Scene(_) | Error::Graph(_) | Error::Output { .. } | Error::Plugin(_) => true,
             Error::Stage { source, .. } => matches!(source, StageError::Input(_)),
             Error::Io { .. } => false,
         }

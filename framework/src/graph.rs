@@ -13,7 +13,7 @@
 use std::collections::{BTreeSet, BinaryHeap};
 
 use crate::error::GraphError;
-use crate::registry::Registry;
+use crate::registry::{Origin, Registry};
 use crate::stage::{Key, Stage, StageInfo};
 
 /// The output that is always produced: the run report (diagnostics and timings).
@@ -29,6 +29,18 @@ pub struct Planned {
     pub info: StageInfo,
     /// The stage.
     pub stage: Box<dyn Stage>,
+    /// Where its type comes from (built-in, framework, a plugin).
+    pub origin: Origin,
+}
+
+impl Planned {
+    /// The stage's name, with its plugin when it comes from one (for messages).
+    pub fn label(&self) -> String {
+        match &self.origin {
+            Origin::Plugin(p) => format!("{} (plugin {p})", self.name),
+            _ => self.name.clone(),
+        }
+    }
 }
 
 /// A stage removed before the run, and why.
@@ -136,11 +148,16 @@ pub fn plan(
                 reason: format!("output '{o}' is not requested"),
             });
         } else {
+            let origin = registry
+                .get(&name)
+                .map(|e| e.origin.clone())
+                .unwrap_or(Origin::Builtin);
             kept.push(Planned {
                 index,
                 name,
                 info,
                 stage,
+                origin,
             });
         }
     }
@@ -160,6 +177,7 @@ pub fn plan(
                 name: e.name.into(),
                 info: stage.info(),
                 stage,
+                origin: e.origin.clone(),
             });
         }
     }

@@ -14,6 +14,7 @@ pub mod field;
 pub mod graph;
 pub mod lattice;
 pub mod mesh;
+pub mod plugin;
 pub mod registry;
 pub mod report;
 pub mod resources;

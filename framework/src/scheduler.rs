@@ -148,20 +148,20 @@ impl Simulation {
                 ledger,
             };
             let t0 = Instant::now();
-            let r = catch_unwind(AssertUnwindSafe(|| p.stage.init(&mut setup)));
+            let r = catch_unwind(AssertUnwindSafe(|| p.stage.init_caught(&mut setup)));
             st.init_ms = t0.elapsed().as_secs_f64() * 1e3;
             match r {
                 Ok(Ok(())) => {}
                 Ok(Err(StageError::Input(msg))) => {
                     return Err(stage_error(
-                        &p.name,
+                        &p.label(),
                         StageError::Input(format!("{scene_file}: {msg}")),
                     ))
                 }
-                Ok(Err(e)) => return Err(stage_error(&p.name, e)),
+                Ok(Err(e)) => return Err(stage_error(&p.label(), e)),
                 Err(panic) => {
                     return Err(stage_error(
-                        &p.name,
+                        &p.label(),
                         StageError::Other(format!("panicked in init: {}", panic_message(panic))),
                     ))
                 }
@@ -251,24 +251,26 @@ impl Simulation {
         let t0 = Instant::now();
         let r = catch_unwind(AssertUnwindSafe(|| {
             if finish {
-                p.stage.finish(&mut ctx)
+                p.stage.finish_caught(&mut ctx)
             } else {
-                p.stage.run(&mut ctx)
+                p.stage.run_caught(&mut ctx)
             }
         }));
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         match r {
             Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(stage_error(&p.name, e)),
+            Ok(Err(e)) => return Err(stage_error(&p.label(), e)),
             Err(panic) => {
                 return Err(stage_error(
-                    &p.name,
+                    &p.label(),
                     StageError::Other(format!("panicked: {}", panic_message(panic))),
                 ))
             }
         }
         if !commands.is_empty() {
-            commands.apply(store).map_err(|e| stage_error(&p.name, e))?;
+            commands
+                .apply(store)
+                .map_err(|e| stage_error(&p.label(), e))?;
         }
         Ok(Some(ms))
     }

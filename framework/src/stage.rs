@@ -218,6 +218,39 @@ pub trait Stage: Send {
     fn finish(&mut self, _ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         Ok(())
     }
+
+    /// [`Stage::init`] with a panic turned into an error. Do not override: as a provided
+    /// method it is compiled with the stage's type, so for a stage from a plugin it catches
+    /// the panic inside the plugin, whose runtime is not the host's (a panic unwinding across
+    /// the library boundary would abort the process).
+    fn init_caught(&mut self, setup: &mut SetupCtx<'_>) -> Result<(), StageError> {
+        caught("panicked in init", || self.init(setup))
+    }
+
+    /// [`Stage::run`] with a panic turned into an error (see [`Stage::init_caught`]).
+    fn run_caught(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        caught("panicked", || self.run(ctx))
+    }
+
+    /// [`Stage::finish`] with a panic turned into an error (see [`Stage::init_caught`]).
+    fn finish_caught(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        caught("panicked in finish", || self.finish(ctx))
+    }
+}
+
+/// Runs `f`, turning a panic into `StageError::Other("<what>: <message>")`.
+fn caught(what: &str, f: impl FnOnce() -> Result<(), StageError>) -> Result<(), StageError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(p) => {
+            let msg = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(StageError::Other(format!("{what}: {msg}")))
+        }
+    }
 }
 
 /// A parameter value that is out of range.

@@ -1,0 +1,382 @@
+//! Dynamic stage plugins. A plugin is a `cdylib` crate that depends on this framework and
+//! calls [`export_plugin!`]: that exports one C-ABI static, `ICEMELT_PLUGIN`, holding the
+//! plugin interface version, the rustc and framework versions it was built with, its name and
+//! its registration function. The host reads the interface version first and the two version
+//! strings next, all plain data, and refuses the library before any of its code runs unless all
+//! three match its own; only then does it call the registration function, which adds the
+//! plugin's stages to the same [`Registry`] the built-ins use. Loaded libraries are never
+//! unloaded (a stage from one may live until the process ends).
+//!
+//! The contract: a plugin is built by the same rustc against the same icemelt-framework version
+//! as the host (in this workspace, or against the same release); Rust trait objects and
+//! collections then have the same layout on both sides.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use thiserror::Error;
+
+use crate::registry::{Origin, Registry, RegistryError};
+use crate::stage::StageType;
+
+/// Version of the plugin interface ([`PluginDeclaration`] and [`PluginRegistrar`]).
+pub const INTERFACE_VERSION: u32 = 1;
+/// The rustc that built this framework (a plugin must match it exactly).
+pub const RUSTC_VERSION: &str = env!("ICEMELT_RUSTC_VERSION");
+/// This framework's version (a plugin must match it exactly).
+pub const FRAMEWORK_VERSION: &str = env!("CARGO_PKG_VERSION");
+/// Name of the exported declaration.
+pub const SYMBOL: &str = "ICEMELT_PLUGIN";
+
+/// A string in a C-ABI struct.
+#[repr(C)]
+#[derive(Clone, Copy)]
+pub struct StrRef {
+    ptr: *const u8,
+    len: usize,
+}
+
+impl StrRef {
+    /// Wraps a static string.
+    pub const fn new(s: &'static str) -> Self {
+        StrRef {
+            ptr: s.as_ptr(),
+            len: s.len(),
+        }
+    }
+
+    /// The string (lossy if it is not UTF-8).
+    ///
+    /// # Safety
+    /// `ptr`/`len` must describe live bytes (true for a declaration made by [`export_plugin!`]
+    /// in a library that stays loaded).
+    unsafe fn get(&self) -> String {
+        String::from_utf8_lossy(std::slice::from_raw_parts(self.ptr, self.len)).into_owned()
+    }
+}
+
+/// What a plugin exports as `ICEMELT_PLUGIN`. The interface version comes first so that it can
+/// be read whatever the rest looks like.
+#[repr(C)]
+pub struct PluginDeclaration {
+    /// [`INTERFACE_VERSION`] of the framework the plugin was built against.
+    pub interface_version: u32,
+    /// [`RUSTC_VERSION`] of that build.
+    pub rustc_version: StrRef,
+    /// [`FRAMEWORK_VERSION`] of that build.
+    pub framework_version: StrRef,
+    /// The plugin's name, for messages.
+    pub name: StrRef,
+    /// Registers the plugin's stages.
+    pub register: fn(&mut PluginRegistrar<'_>),
+}
+
+// The declaration is immutable static data.
+unsafe impl Sync for PluginDeclaration {}
+
+/// Handed to a plugin's registration function.
+pub struct PluginRegistrar<'a> {
+    registry: &'a mut Registry,
+    origin: Origin,
+    errors: Vec<RegistryError>,
+}
+
+impl PluginRegistrar<'_> {
+    /// Registers stage type `T` under its [`StageType::NAME`].
+    pub fn register<T: StageType>(&mut self) {
+        if let Err(e) = self.registry.register::<T>(self.origin.clone()) {
+            self.errors.push(e);
+        }
+    }
+}
+
+/// Exports a plugin: `export_plugin!("my-plugin", register)` with
+/// `fn register(r: &mut PluginRegistrar<'_>) { r.register::<MyStage>(); }`.
+#[macro_export]
+macro_rules! export_plugin {
+    ($name:expr, $register:path) => {
+        #[no_mangle]
+        pub static ICEMELT_PLUGIN: $crate::plugin::PluginDeclaration =
+            $crate::plugin::PluginDeclaration {
+                interface_version: $crate::plugin::INTERFACE_VERSION,
+                rustc_version: $crate::plugin::StrRef::new($crate::plugin::RUSTC_VERSION),
+                framework_version: $crate::plugin::StrRef::new($crate::plugin::FRAMEWORK_VERSION),
+                name: $crate::plugin::StrRef::new($name),
+                register: $register,
+            };
+    };
+}
+
+/// Why a plugin was refused.
+#[derive(Debug, Error, PartialEq)]
+pub enum PluginError {
+    /// No file at the path.
+    #[error("plugin {path}: no such file")]
+    Missing {
+        /// The path tried.
+        path: PathBuf,
+    },
+    /// A bare plugin name not found on the search path.
+    #[error("plugin '{name}': not found as {tried}; give a path or add its directory to ICEMELT_PLUGIN_PATH")]
+    NotFound {
+        /// The name.
+        name: String,
+        /// The paths tried.
+        tried: String,
+    },
+    /// The dynamic loader refused the file.
+    #[error("plugin {path}: cannot be loaded: {reason}")]
+    Load {
+        /// The path.
+        path: PathBuf,
+        /// The loader's reason.
+        reason: String,
+    },
+    /// The library exports no declaration.
+    #[error("{path} is not an icemelt plugin: it exports no {symbol} (a plugin calls icemelt_framework::export_plugin!)")]
+    NotAPlugin {
+        /// The path.
+        path: PathBuf,
+        /// The symbol looked for.
+        symbol: &'static str,
+    },
+    /// Built for another plugin interface.
+    #[error("plugin {path} was built for plugin interface {found}, this icemelt has interface {expected}; rebuild it against icemelt-framework {framework}")]
+    Interface {
+        /// The path.
+        path: PathBuf,
+        /// Its interface version.
+        found: u32,
+        /// Ours.
+        expected: u32,
+        /// Our framework version.
+        framework: &'static str,
+    },
+    /// Built by another compiler or against another framework.
+    #[error("plugin {path} was built with {what} '{found}', this icemelt with '{expected}'; rebuild it with the same toolchain and framework")]
+    Version {
+        /// The path.
+        path: PathBuf,
+        /// "rustc" or "icemelt-framework".
+        what: &'static str,
+        /// Its version.
+        found: String,
+        /// Ours.
+        expected: String,
+    },
+    /// Its stages clash with registered ones.
+    #[error("plugin {path}: {source}")]
+    Registry {
+        /// The path.
+        path: PathBuf,
+        /// The clash.
+        source: RegistryError,
+    },
+}
+
+/// A plugin that passed the checks.
+struct Loaded {
+    origin: Origin,
+    declaration: &'static PluginDeclaration,
+}
+
+/// Every plugin loaded in this process, in load order; the libraries are kept forever.
+static LOADED: Mutex<Vec<Loaded>> = Mutex::new(vec![]);
+static LIBRARIES: Mutex<Vec<libloading::Library>> = Mutex::new(vec![]);
+
+/// Resolves `spec`: a path (it contains a separator or names an existing file), else a bare
+/// name looked up as `lib<name>.so` / `<name>.dll` / `lib<name>.dylib` in the directories of
+/// `search` (the value of `ICEMELT_PLUGIN_PATH`).
+pub fn resolve(spec: &str, search: Option<&str>) -> Result<PathBuf, PluginError> {
+    let p = Path::new(spec);
+    if spec.contains(std::path::MAIN_SEPARATOR) || spec.contains('/') || p.is_file() {
+        return Ok(p.to_path_buf());
+    }
+    let file = format!(
+        "{}{spec}{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    );
+    let dirs: Vec<PathBuf> = search
+        .map(|s| std::env::split_paths(s).collect())
+        .unwrap_or_default();
+    let tried: Vec<PathBuf> = dirs.iter().map(|d| d.join(&file)).collect();
+    tried
+        .iter()
+        .find(|t| t.is_file())
+        .cloned()
+        .ok_or_else(|| PluginError::NotFound {
+            name: spec.to_string(),
+            tried: if tried.is_empty() {
+                format!("{file} (ICEMELT_PLUGIN_PATH is not set)")
+            } else {
+                tried
+                    .iter()
+                    .map(|t| t.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            },
+        })
+}
+
+/// Checks a declaration's rustc and framework versions against this build's.
+pub fn check_versions(decl: &PluginDeclaration, path: &Path) -> Result<(), PluginError> {
+    // Safety: a declaration's strings point at static data of a loaded library or this binary.
+    let theirs = unsafe { [decl.rustc_version.get(), decl.framework_version.get()] };
+    for ((what, ours), theirs) in [
+        ("rustc", RUSTC_VERSION),
+        ("icemelt-framework", FRAMEWORK_VERSION),
+    ]
+    .into_iter()
+    .zip(theirs)
+    {
+        if theirs != ours {
+            return Err(PluginError::Version {
+                path: path.to_path_buf(),
+                what,
+                found: theirs,
+                expected: ours.to_string(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Loads the plugin at `path`, checks its versions, and registers its stages into `registry`
+/// (which should hold every stage known so far, so clashes are found). Returns its name.
+pub fn load(path: &Path, registry: &mut Registry) -> Result<String, PluginError> {
+    if !path.is_file() {
+        return Err(PluginError::Missing {
+            path: path.to_path_buf(),
+        });
+    }
+    // Safety: loading a library runs its initialisers; the user named this file explicitly.
+    let lib = unsafe { libloading::Library::new(path) }.map_err(|e| PluginError::Load {
+        path: path.to_path_buf(),
+        reason: std::error::Error::source(&e)
+            .map(|s| s.to_string())
+            .unwrap_or_else(|| e.to_string()),
+    })?;
+    let decl: *const PluginDeclaration = unsafe {
+        match lib.get::<*const PluginDeclaration>(SYMBOL.as_bytes()) {
+            Ok(sym) => *sym,
+            Err(_) => {
+                return Err(PluginError::NotAPlugin {
+                    path: path.to_path_buf(),
+                    symbol: SYMBOL,
+                })
+            }
+        }
+    };
+    // Read the interface version alone first: the rest of the layout depends on it.
+    let found = unsafe { std::ptr::read(decl as *const u32) };
+    if found != INTERFACE_VERSION {
+        return Err(PluginError::Interface {
+            path: path.to_path_buf(),
+            found,
+            expected: INTERFACE_VERSION,
+            framework: FRAMEWORK_VERSION,
+        });
+    }
+    let decl: &'static PluginDeclaration = unsafe { &*decl };
+    check_versions(decl, path)?;
+    let name = unsafe { decl.name.get() };
+    let origin = Origin::Plugin(format!("{name} ({})", path.display()));
+    // Register into a copy first, so a clash leaves `registry` as it was.
+    let mut trial = registry.clone();
+    let mut r = PluginRegistrar {
+        registry: &mut trial,
+        origin: origin.clone(),
+        errors: vec![],
+    };
+    (decl.register)(&mut r);
+    if let Some(e) = r.errors.into_iter().next() {
+        return Err(PluginError::Registry {
+            path: path.to_path_buf(),
+            source: e,
+        });
+    }
+    *registry = trial;
+    LIBRARIES.lock().expect("plugin list").push(lib);
+    LOADED.lock().expect("plugin list").push(Loaded {
+        origin,
+        declaration: decl,
+    });
+    Ok(name)
+}
+
+/// Registers the stages of every plugin loaded so far into `registry` (a fresh one).
+pub fn register_loaded(registry: &mut Registry) -> Result<(), RegistryError> {
+    for l in LOADED.lock().expect("plugin list").iter() {
+        let mut r = PluginRegistrar {
+            registry,
+            origin: l.origin.clone(),
+            errors: vec![],
+        };
+        (l.declaration.register)(&mut r);
+        if let Some(e) = r.errors.into_iter().next() {
+            return Err(e);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn nothing(_: &mut PluginRegistrar<'_>) {}
+
+    fn declaration(rustc: &'static str, framework: &'static str) -> PluginDeclaration {
+        PluginDeclaration {
+            interface_version: INTERFACE_VERSION,
+            rustc_version: StrRef::new(rustc),
+            framework_version: StrRef::new(framework),
+            name: StrRef::new("test"),
+            register: nothing,
+        }
+    }
+
+    #[test]
+    fn another_compiler_or_framework_is_refused_with_both_versions_named() {
+        let p = Path::new("libx.so");
+        assert_eq!(
+            check_versions(&declaration(RUSTC_VERSION, FRAMEWORK_VERSION), p),
+            Ok(())
+        );
+        let e = check_versions(&declaration("rustc 1.0.0", FRAMEWORK_VERSION), p).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            format!("plugin libx.so was built with rustc 'rustc 1.0.0', this icemelt with '{RUSTC_VERSION}'; rebuild it with the same toolchain and framework")
+        );
+        let e = check_versions(&declaration(RUSTC_VERSION, "0.0.1"), p).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            format!("plugin libx.so was built with icemelt-framework '0.0.1', this icemelt with '{FRAMEWORK_VERSION}'; rebuild it with the same toolchain and framework")
+        );
+    }
+
+    #[test]
+    fn names_are_looked_up_on_the_search_path() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = format!(
+            "{}dryer{}",
+            std::env::consts::DLL_PREFIX,
+            std::env::consts::DLL_SUFFIX
+        );
+        std::fs::write(dir.path().join(&file), b"x").unwrap();
+        let search = dir.path().to_str().unwrap();
+        assert_eq!(
+            resolve("dryer", Some(search)).unwrap(),
+            dir.path().join(&file)
+        );
+        assert_eq!(
+            resolve("./a/b.so", None).unwrap(),
+            PathBuf::from("./a/b.so")
+        );
+        let e = resolve("nope", Some(search)).unwrap_err().to_string();
+        assert!(e.starts_with("plugin 'nope': not found as "), "{e}");
+        let e = resolve("nope", None).unwrap_err().to_string();
+        assert!(e.contains("(ICEMELT_PLUGIN_PATH is not set)"), "{e}");
+    }
+}

@@ -1,0 +1,276 @@
+//! Dynamic stage plugins: the example plugin built apart, loaded, used in a scene and checked
+//! for its physical effect; every refusal with its exact message.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use common::{run, scene_file, stderr};
+use icemelt::framework::glam::Vec3;
+use icemelt::SceneSource;
+
+/// Builds the plugin crates once, into their own target directory (so the build does not wait
+/// for the lock of the one running these tests); returns the directory of the libraries.
+fn plugin_dir() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let root = common::root();
+        let target = root.join("target").join("plugin-tests");
+        let status = Command::new(env!("CARGO"))
+            .current_dir(&root)
+            .args([
+                "build",
+                "--quiet",
+                "-p",
+                "icemelt-plugin-hair-dryer",
+                "-p",
+                "icemelt-fixture-panicking",
+                "-p",
+                "icemelt-fixture-wrong-interface",
+                "-p",
+                "icemelt-fixture-not-a-plugin",
+                "--target-dir",
+            ])
+            .arg(&target)
+            .status()
+            .expect("cargo runs");
+        assert!(status.success(), "building the plugins failed");
+        target.join("debug")
+    })
+}
+
+fn lib(name: &str) -> PathBuf {
+    plugin_dir().join(format!(
+        "{}{name}{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    ))
+}
+
+/// A 2 cm ice cube (8^3 voxels) in still air at its own temperature, a dryer on the +x axis.
+const DRYER_SCENE: &str = r#"(
+    name: "dryer", frames: 2, frame_time: 0.0333333, substeps: 1, thermal_speedup: 30.0,
+    domain: (min: (-0.04, 0.0, -0.04), max: (0.04, 0.08, 0.04)),
+    objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.01, 0.0), temperature: 263.15)],
+    planes: [(height: 0.0)],
+    air: (temperature: 263.15, coefficient: 10.0),
+    effects: ["air", "conduction", "melting"],
+    stages: [
+        (type: "Voxelize", params: (cell: Size(0.0025))),
+        (type: "AirHeat"),
+        (type: "HairDryer", params: (nozzle: (0.1, 0.01, 0.0), direction: (-1.0, 0.0, 0.0),
+            temperature: 333.15, coefficient: 80.0, falloff: 0.2, half_angle_deg: 25.0)),
+        (type: "Conduction"),
+        (type: "PhaseTransition"),
+        (type: "Diagnostics"),
+    ],
+)"#;
+
+#[test]
+fn the_example_plugin_heats_the_faces_that_face_it_by_its_formula() {
+    let hair_dryer = lib("icemelt_plugin_hair_dryer");
+    icemelt::load_plugins(&[hair_dryer.to_str().unwrap().to_string()]).unwrap();
+    let registry = icemelt::registry();
+    let origin = registry
+        .get("HairDryer")
+        .expect("registered")
+        .origin
+        .to_string();
+    assert!(origin.starts_with("plugin hair-dryer ("), "{origin}");
+    let (_dir, scene) = scene_file(DRYER_SCENE);
+    let mut sim = icemelt::prepare(&SceneSource::File(scene), &[], &registry).unwrap();
+    let (t0, pos0) = (
+        sim.store.read::<f32>("temperature").unwrap().to_vec(),
+        sim.store.read::<Vec3>("position").unwrap().to_vec(),
+    );
+    let record = sim.step().unwrap().clone();
+    // The +x face (the one facing the nozzle) warmed; the -x face did not get heat from the jet
+    // (air is at the ice's temperature, so AirHeat adds nothing; conduction only spreads).
+    let temp = sim.store.read::<f32>("temperature").unwrap().to_vec();
+    let spacing = 0.0025f32;
+    let face = |x: f32| -> f64 {
+        let idx: Vec<usize> = (0..pos0.len())
+            .filter(|&p| (pos0[p].x - x).abs() < 1e-4)
+            .collect();
+        idx.iter().map(|&p| (temp[p] - t0[p]) as f64).sum::<f64>() / idx.len() as f64
+    };
+    let (hot, cold) = (face(0.01 - 0.5 * spacing), face(-0.01 + 0.5 * spacing));
+    assert!(hot > 0.05, "the face towards the dryer warmed by {hot} K");
+    assert!(cold.abs() < 1e-3 * hot, "the far face warmed by {cold} K");
+    // The heat of the first step, from the plugin's formula summed by hand over the 64 faces
+    // that face the nozzle: h0 exp(-r / L) (n . u) A (T_jet - T) dt.
+    let dt = 0.0333333 * 30.0;
+    let area = (spacing as f64).powi(2);
+    let nozzle = Vec3::new(0.1, 0.01, 0.0);
+    let mut expected = 0.0;
+    for (p, x) in pos0.iter().enumerate() {
+        if (x.x - (0.01 - 0.5 * spacing)).abs() > 1e-4 {
+            continue;
+        }
+        let to = nozzle - *x;
+        let r = to.length() as f64;
+        let cos = (to.x / to.length()) as f64;
+        expected += 80.0 * (-r / 0.2).exp() * cos * area * (333.15 - t0[p] as f64) * dt;
+    }
+    let absorbed = record.get("energy_absorbed_J").unwrap();
+    assert!(
+        (absorbed / expected - 1.0).abs() < 1e-3,
+        "absorbed {absorbed} J, expected {expected} J"
+    );
+    let balance = record.get("energy_balance_J").unwrap();
+    assert!(
+        balance.abs() < 1e-6 * absorbed,
+        "energy balance {balance} J"
+    );
+}
+
+#[test]
+fn stages_lists_plugin_stages_with_their_origin_and_names_resolve_on_the_search_path() {
+    let hair_dryer = lib("icemelt_plugin_hair_dryer");
+    let o = run(&["stages", "--plugin", hair_dryer.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        out.contains(&format!(
+            "HairDryer (plugin hair-dryer ({}); effect air; every substep)",
+            hair_dryer.display()
+        )),
+        "{out}"
+    );
+    let o = common::icemelt()
+        .args(["stages", "--plugin", "icemelt_plugin_hair_dryer"])
+        .env("ICEMELT_PLUGIN_PATH", plugin_dir())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("HairDryer (plugin hair-dryer"));
+    // Without --plugin, a scene naming a plugin stage is an unknown stage (a scene cannot load
+    // a library by itself).
+    let (_d, scene) = scene_file(DRYER_SCENE);
+    let o = run(&["check", scene.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("unknown stage 'HairDryer'")
+            && stderr(&o).contains("(a plugin stage needs --plugin)"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+fn refused(plugin: &str) -> String {
+    let o = run(&["stages", "--plugin", plugin]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    stderr(&o)
+}
+
+#[test]
+fn every_refusal_says_what_is_wrong() {
+    assert_eq!(
+        refused("/nonexistent/libnothing.so"),
+        "error: plugin /nonexistent/libnothing.so: no such file\n"
+    );
+    let not = lib("icemelt_fixture_not_a_plugin");
+    assert_eq!(
+        refused(not.to_str().unwrap()),
+        format!(
+            "error: {} is not an icemelt plugin: it exports no ICEMELT_PLUGIN (a plugin calls icemelt_framework::export_plugin!)\n",
+            not.display()
+        )
+    );
+    // The fixture's registration pointer aborts the process if called: exit 2 with this
+    // message proves it was refused from the version number alone.
+    let wrong = lib("icemelt_fixture_wrong_interface");
+    assert_eq!(
+        refused(wrong.to_str().unwrap()),
+        format!(
+            "error: plugin {} was built for plugin interface 999, this icemelt has interface {}; rebuild it against icemelt-framework {}\n",
+            wrong.display(),
+            icemelt::framework::plugin::INTERFACE_VERSION,
+            icemelt::framework::plugin::FRAMEWORK_VERSION
+        )
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("libjunk.so");
+    std::fs::write(&junk, "not a library").unwrap();
+    let msg = refused(junk.to_str().unwrap());
+    assert!(
+        msg.starts_with(&format!(
+            "error: plugin {}: cannot be loaded: ",
+            junk.display()
+        )),
+        "{msg}"
+    );
+    let hair_dryer = lib("icemelt_plugin_hair_dryer");
+    let h = hair_dryer.to_str().unwrap();
+    let o = run(&["stages", "--plugin", h, "--plugin", h]);
+    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(
+        stderr(&o),
+        format!(
+            "error: plugin {h}: two stages are named 'HairDryer': one from plugin hair-dryer ({h}), one from plugin hair-dryer ({h})\n"
+        )
+    );
+    let o = common::icemelt()
+        .args(["stages", "--plugin", "nosuch"])
+        .env("ICEMELT_PLUGIN_PATH", dir.path())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(
+        stderr(&o),
+        format!(
+            "error: plugin 'nosuch': not found as {}; give a path or add its directory to ICEMELT_PLUGIN_PATH\n",
+            dir.path().join("libnosuch.so").display()
+        )
+    );
+}
+
+#[test]
+fn a_panicking_plugin_stage_stops_the_run_naming_it_and_keeps_earlier_outputs() {
+    let panicking = lib("icemelt_fixture_panicking");
+    let (dir, scene) = scene_file(
+        r#"(
+        name: "boom", frames: 6,
+        objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.01, 0.0))],
+        planes: [(height: 0.0)],
+        effects: ["melting"], outputs: ["particles_vtk"],
+        stages: [(type: "Voxelize", params: (cell: Cells(16))), (type: "PanicAt", params: (frame: 3)), (type: "Diagnostics")],
+    )"#,
+    );
+    let out = dir.path().join("run");
+    let o = run(&[
+        "run",
+        scene.to_str().unwrap(),
+        "--plugin",
+        panicking.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    // The plugin's panic hook reports the panic first; the run's error is the last line.
+    let err = stderr(&o);
+    assert_eq!(
+        err.lines().last().unwrap_or(""),
+        format!(
+            "error: stage 'PanicAt (plugin panicking-fixture ({}))' failed: panicked: deliberate failure in frame 3",
+            panicking.display()
+        ),
+        "{err}"
+    );
+    // Frames 0 to 2 are on disk, whole.
+    let (_, rows) = common::diagnostics(&out);
+    assert_eq!(rows.len(), 3, "diagnostics rows of frames 0, 1, 2");
+    for f in 0..3 {
+        let p = out.join(format!("particles/particles_{f:05}.vtp"));
+        let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        assert!(
+            text.trim_end().ends_with("</VTKFile>"),
+            "{} is cut short",
+            p.display()
+        );
+    }
+    assert!(!out.join("particles/particles_00003.vtp").exists());
+}
