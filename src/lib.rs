@@ -35,6 +35,22 @@ pub fn registry() -> Registry {
     r
 }
 
+/// The GPU device chosen by [`use_backend`], handed to every simulation [`prepare`] makes.
+static GPU: std::sync::OnceLock<Option<std::sync::Arc<framework::gpu::Gpu>>> =
+    std::sync::OnceLock::new();
+
+/// Chooses the compute backend for this process (once; later calls keep the first choice):
+/// returns the GPU adapter's name when one is used.
+pub fn use_backend(backend: framework::gpu::Backend) -> Result<Option<String>, Error> {
+    if let Some(g) = GPU.get() {
+        return Ok(g.as_ref().map(|g| g.adapter.clone()));
+    }
+    let gpu = framework::gpu::Gpu::open(backend)?.map(std::sync::Arc::new);
+    let name = gpu.as_ref().map(|g| g.adapter.clone());
+    let _ = GPU.set(gpu);
+    Ok(name)
+}
+
 /// Loads plugins: each spec is a path to a library, or a bare name looked up on
 /// `ICEMELT_PLUGIN_PATH` (`lib<name>.so` in its directories). Returns their names. A scene
 /// cannot load a plugin by itself: only the user, through this call (`--plugin`), can.
@@ -91,6 +107,7 @@ pub fn prepare(
 ) -> Result<Simulation, Error> {
     let loaded = load(source, overrides, registry)?;
     let mut sim = Simulation::new(loaded, registry, model_dir())?;
+    sim.set_gpu(GPU.get().cloned().flatten());
     sim.init()?;
     Ok(sim)
 }
@@ -108,6 +125,7 @@ pub fn manifest(sim: &Simulation, overrides: &[String], threads: usize) -> Manif
         threads,
         frames: sim.scene.frames,
         overrides: overrides.to_vec(),
+        gpu_adapter: sim.gpu_adapter().map(str::to_string),
     }
 }
 

@@ -23,6 +23,14 @@ struct Cli {
     /// (repeatable; scenes can then name its stages).
     #[arg(long = "plugin", value_name = "PATH|NAME", global = true)]
     plugins: Vec<String>,
+    /// Compute backend: auto (a GPU adapter if there is one), cpu, or gpu (required).
+    #[arg(
+        long,
+        value_name = "auto|cpu|gpu",
+        default_value = "cpu",
+        global = true
+    )]
+    backend: icemelt::framework::gpu::Backend,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -117,8 +125,14 @@ struct RunArgs {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = icemelt::load_plugins(&cli.plugins)
+        .and_then(|_| icemelt::use_backend(cli.backend))
         .map_err(anyhow::Error::from)
-        .and_then(|_| dispatch(cli.command));
+        .and_then(|adapter| {
+            if let Some(a) = adapter {
+                eprintln!("icemelt: GPU adapter {a}");
+            }
+            dispatch(cli.command)
+        });
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

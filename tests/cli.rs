@@ -305,3 +305,41 @@ fn the_surface_and_the_renderers_are_built_only_when_an_output_asks_for_them() {
         "{pov}"
     );
 }
+
+#[test]
+fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let o = run(&[
+        "run",
+        "--frames",
+        "5",
+        "--backend",
+        "gpu",
+        "--set",
+        "outputs=[]",
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    let err = stderr(&o);
+    if o.status.success() {
+        assert!(err.contains("icemelt: GPU adapter "), "{err}");
+        assert!(out.join("diagnostics.csv").is_file());
+    } else {
+        assert!(
+            std::env::var_os("ICEMELT_REQUIRE_GPU").is_none(),
+            "ICEMELT_REQUIRE_GPU is set but --backend gpu failed: {err}"
+        );
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains("--backend gpu: no GPU adapter found"), "{err}");
+        eprintln!("SKIPPED the GPU run: no adapter here");
+    }
+    let o = run(&["check", "configs/cube.ron", "--backend", "quantum"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("unknown backend 'quantum' (accepted: auto, cpu, gpu)"),
+        "{}",
+        stderr(&o)
+    );
+}

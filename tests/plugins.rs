@@ -11,13 +11,14 @@ use common::{run, scene_file, stderr};
 use icemelt::framework::glam::Vec3;
 use icemelt::SceneSource;
 
-/// Builds the plugin crates once, into their own target directory (so the build does not wait
-/// for the lock of the one running these tests); returns the directory of the libraries.
+/// Builds the plugin crates once (`cargo test` does not build a cdylib member by itself), in
+/// the workspace's target directory so the framework is not compiled twice; returns the
+/// directory of the libraries.
 fn plugin_dir() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let root = common::root();
-        let target = root.join("target").join("plugin-tests");
+        let target = root.join("target");
         let status = Command::new(env!("CARGO"))
             .current_dir(&root)
             .args([

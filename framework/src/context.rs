@@ -117,9 +117,16 @@ pub struct StageCtx<'a> {
     pub(crate) record: &'a mut FrameRecord,
     pub(crate) commands: &'a mut Commands,
     pub(crate) time: Time,
+    pub(crate) gpu: Option<&'a crate::gpu::Gpu>,
 }
 
 impl<'a> StageCtx<'a> {
+    /// The GPU device of this run (`--backend auto` with an adapter, or `gpu`); `None`: use
+    /// the CPU path.
+    pub fn gpu(&self) -> Option<&crate::gpu::Gpu> {
+        self.gpu
+    }
+
     fn check_read(&self, key: Key) -> Result<(), StageError> {
         if self.info.may_read(&key) {
             Ok(())

@@ -133,6 +133,9 @@ pub enum Error {
     /// A plugin was refused.
     #[error(transparent)]
     Plugin(#[from] crate::plugin::PluginError),
+    /// The GPU backend asked for is not available.
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
     /// Bad graph.
     #[error(transparent)]
     Graph(#[from] GraphError),
@@ -166,7 +169,11 @@ impl Error {
     /// Whether this error is the user's input (exit code 2) rather than an internal failure.
     pub fn is_bad_input(&self) -> bool {
         match self {
-            Error::Scene(_) | Error::Graph(_) | Error::Output { .. } | Error::Plugin(_) => true,
+            Error::Scene(_)
+            | Error::Graph(_)
+            | Error::Output { .. }
+            | Error::Plugin(_)
+            | Error::Gpu(_) => true,
             Error::Stage { source, .. } => matches!(source, StageError::Input(_)),
             Error::Io { .. } => false,
         }

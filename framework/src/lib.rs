@@ -11,6 +11,7 @@ pub mod context;
 pub mod error;
 pub mod exporters;
 pub mod field;
+pub mod gpu;
 pub mod graph;
 pub mod lattice;
 pub mod mesh;

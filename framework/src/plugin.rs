@@ -23,8 +23,13 @@ use crate::stage::StageType;
 pub const INTERFACE_VERSION: u32 = 1;
 /// The rustc that built this framework (a plugin must match it exactly).
 pub const RUSTC_VERSION: &str = env!("ICEMELT_RUSTC_VERSION");
-/// This framework's version (a plugin must match it exactly).
-pub const FRAMEWORK_VERSION: &str = env!("CARGO_PKG_VERSION");
+/// This framework's version and git revision, when built from a checkout (a plugin must match
+/// it exactly: between releases the layout of shared types changes with the source).
+pub const FRAMEWORK_VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    "+",
+    env!("ICEMELT_FRAMEWORK_REV")
+);
 /// Name of the exported declaration.
 pub const SYMBOL: &str = "ICEMELT_PLUGIN";
 

@@ -366,6 +366,8 @@ pub struct Manifest {
     pub frames: u32,
     /// `--set` overrides applied.
     pub overrides: Vec<String>,
+    /// GPU adapter used (`--backend auto|gpu`), if any.
+    pub gpu_adapter: Option<String>,
 }
 
 /// SHA-256 of text, as hex.

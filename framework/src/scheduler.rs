@@ -40,6 +40,7 @@ pub struct Simulation {
     started: Option<Instant>,
     count_values: Vec<(String, Vec<f64>)>,
     resolved: String,
+    gpu: Option<std::sync::Arc<crate::gpu::Gpu>>,
 }
 
 /// What the progress callback sees after each frame.
@@ -123,7 +124,18 @@ impl Simulation {
             started: None,
             count_values: vec![],
             resolved,
+            gpu: None,
         })
+    }
+
+    /// Hands the run a GPU device (stages with a GPU path then use it).
+    pub fn set_gpu(&mut self, gpu: Option<std::sync::Arc<crate::gpu::Gpu>>) {
+        self.gpu = gpu;
+    }
+
+    /// The GPU adapter in use, if any.
+    pub fn gpu_adapter(&self) -> Option<&str> {
+        self.gpu.as_ref().map(|g| g.adapter.as_str())
     }
 
     /// Runs every stage's `init` in plan order (voxelisation, ...). Writes nothing.
@@ -227,10 +239,12 @@ impl Simulation {
             record,
             commands,
             stats,
+            gpu,
             ..
         } = self;
         let p = &mut plan.stages[i];
         let mut ctx = StageCtx {
+            gpu: gpu.as_deref(),
             name: &p.name,
             info: &p.info,
             store,

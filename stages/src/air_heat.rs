@@ -1,8 +1,11 @@
 //! Heat from the surrounding air, IUDN10 style (method.md Sec. 3): Newton exchange
 //! `Q_a = h_air (T_air - T_a) A_exposed dt` with `A_exposed` = voxel face area x faces open to
 //! air. Integrated exactly over the step (exponential approach to the air temperature, then
-//! latent heat at the melting point), so it is stable at any step size.
+//! latent heat at the melting point), so it is stable at any step size. With a GPU
+//! (`--backend auto|gpu`) the per-particle heat is computed by a WGSL kernel
+//! (`shaders/newton_heat.wgsl`, f32) and booked on the CPU as before.
 
+use icemelt_framework::gpu::Gpu;
 use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
     StageType,
@@ -81,6 +84,56 @@ pub fn newton_heat(g: f64, mc: f64, t: f64, ta: f64, tm: f64, dt: f64) -> f64 {
     }
 }
 
+/// The WGSL kernel of [`newton_heat`].
+const NEWTON_HEAT_WGSL: &str = include_str!("shaders/newton_heat.wgsl");
+
+impl AirHeat {
+    /// The heat per particle computed on the GPU (f32), J; `hf` is h times the face area.
+    fn gpu_heat(
+        &self,
+        ctx: &StageCtx<'_>,
+        gpu: &Gpu,
+        factor: &[f64],
+        hf: f64,
+        ta: f64,
+        dt: f64,
+    ) -> Result<Vec<f32>, StageError> {
+        let objects = &ctx.scene().objects;
+        let (faces, mass, object, phase, temp, temp_lo) = (
+            ctx.read::<u32>(AIR_FACES.name)?,
+            ctx.read::<f32>(MASS.name)?,
+            ctx.read::<u32>(OBJECT.name)?,
+            ctx.read::<u32>(PHASE.name)?,
+            ctx.read::<f32>(TEMPERATURE.name)?,
+            ctx.read::<f32>(TEMPERATURE_LO.name)?,
+        );
+        let n = phase.len();
+        let (mut g, mut mc, mut t, mut tm) =
+            (vec![0f32; n], vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+        for p in 0..n {
+            let mat = &objects[object[p] as usize].material;
+            if phase[p] == ICE && faces[p] > 0 {
+                g[p] = (hf * faces[p] as f64 * factor[p]) as f32;
+            }
+            mc[p] = mass[p] * mat.specific_heat;
+            t[p] = compensated::value(temp[p], temp_lo[p]) as f32;
+            tm[p] = mat.melting_point;
+        }
+        let mut params = Vec::with_capacity(16);
+        params.extend_from_slice(&(ta as f32).to_le_bytes());
+        params.extend_from_slice(&(dt as f32).to_le_bytes());
+        params.extend_from_slice(&(n as u32).to_le_bytes());
+        gpu.map_f32(
+            "newton_heat",
+            NEWTON_HEAT_WGSL,
+            &params,
+            &[&g, &mc, &t, &tm],
+            n,
+        )
+        .map_err(|e| StageError::Other(e.to_string()))
+    }
+}
+
 #[typetag::serde]
 impl Stage for AirHeat {
     fn info(&self) -> StageInfo {
@@ -140,6 +193,10 @@ impl Stage for AirHeat {
                 })
                 .collect()
         };
+        let on_gpu = match ctx.gpu() {
+            Some(gpu) => Some(self.gpu_heat(ctx, gpu, &factor, h * face, ta, dt)?),
+            None => None,
+        };
         let total: f64 = {
             let (faces_col, mass_col) = (
                 ctx.read::<u32>(AIR_FACES.name)?,
@@ -175,8 +232,13 @@ impl Stage for AirHeat {
                         let m = mass[p] as f64;
                         let c = mat.specific_heat as f64;
                         let tm = mat.melting_point as f64;
-                        let g = h * face * faces[p] as f64 * factor[p];
-                        let q = newton_heat(g, m * c, compensated::value(*t, *tl), ta, tm, dt);
+                        let q = match &on_gpu {
+                            Some(q) => q[p] as f64,
+                            None => {
+                                let g = h * face * faces[p] as f64 * factor[p];
+                                newton_heat(g, m * c, compensated::value(*t, *tl), ta, tm, dt)
+                            }
+                        };
                         deposit(q, m, c, tm, t, tl, e);
                         sum += q;
                     }
