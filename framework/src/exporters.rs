@@ -273,11 +273,7 @@ impl Stage for VtkSurface {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        if ctx.has_resource(SURFACE_MESH) {
-            Activity::Run
-        } else {
-            Activity::Skip("no surface mesh produced yet")
-        }
+        surface_mesh_ready(ctx)
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
@@ -292,6 +288,28 @@ impl Stage for VtkSurface {
             &mut self.collection,
         )
     }
+}
+
+/// Skips an exporter until a surface mesh exists (the first output frame runs before it).
+pub fn surface_mesh_ready(ctx: &StageCtx<'_>) -> Activity {
+    if ctx.has_resource(SURFACE_MESH) {
+        Activity::Run
+    } else {
+        Activity::Skip("no surface mesh produced yet")
+    }
+}
+
+/// `<run dir>/<dir>/<stem>_<frame:05>.<ext>`, creating the directory: where a per-frame
+/// output file goes.
+pub fn frame_path(
+    ctx: &StageCtx<'_>,
+    dir: &str,
+    stem: &str,
+    ext: &str,
+) -> Result<PathBuf, StageError> {
+    let d = ctx.paths().out_dir.join(dir);
+    std::fs::create_dir_all(&d).map_err(|e| StageError::io(&d, e))?;
+    Ok(d.join(format!("{stem}_{:05}.{ext}", ctx.time().frame)))
 }
 
 /// Writes the surface mesh resource as Wavefront OBJ (positions, normals, triangles), one file
@@ -340,18 +358,12 @@ impl Stage for ObjSurface {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        if ctx.has_resource(SURFACE_MESH) {
-            Activity::Run
-        } else {
-            Activity::Skip("no surface mesh produced yet")
-        }
+        surface_mesh_ready(ctx)
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let text = mesh_obj(&*ctx.resource::<TriangleMesh>(SURFACE_MESH)?);
-        let dir: PathBuf = ctx.paths().out_dir.join("surface_obj");
-        std::fs::create_dir_all(&dir).map_err(|e| StageError::io(&dir, e))?;
-        let path = dir.join(format!("surface_{:05}.obj", ctx.time().frame));
+        let path = frame_path(ctx, "surface_obj", "surface", "obj")?;
         crate::atomic::write_atomic(&path, text.as_bytes()).map_err(|e| StageError::io(&path, e))
     }
 }

@@ -5,10 +5,8 @@
 //! `povray +W720 +H720 +A povray/frame_00100.pov`. POV-Ray is left-handed, so z is mirrored:
 //! the picture matches the scene's right-handed camera.
 
-use std::fmt::Write as _;
-use std::path::PathBuf;
-
 use icemelt_framework::atomic::write_atomic;
+use icemelt_framework::exporters::frame_path;
 use icemelt_framework::glam::Vec3;
 use icemelt_framework::mesh::{TriangleMesh, SURFACE_MESH};
 use icemelt_framework::report::OUTPUT_GROUP;
@@ -17,6 +15,7 @@ use icemelt_framework::{
     Checks, Key, ParamDoc, ParamError, Stage, StageCtx, StageError, StageInfo, StageType,
 };
 use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
 
 use crate::fields::*;
 use crate::metaballs::water_drops;
@@ -171,9 +170,7 @@ impl Stage for PovrayExport {
         } else {
             scene_text(ctx, None, &drops, self.threshold)
         };
-        let dir: PathBuf = ctx.paths().out_dir.join("povray");
-        std::fs::create_dir_all(&dir).map_err(|e| StageError::io(&dir, e))?;
-        let path = dir.join(format!("frame_{:05}.pov", ctx.time().frame));
+        let path = frame_path(ctx, "povray", "frame", "pov")?;
         write_atomic(&path, text.as_bytes()).map_err(|e| StageError::io(&path, e))
     }
 }

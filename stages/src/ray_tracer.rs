@@ -5,9 +5,9 @@
 //! randomness, so a frame is the same on any thread count. `preview: true` traces primary rays
 //! only (opaque shading, no shadows) for quick looks. PNG frames go to `images/`.
 
-use std::path::PathBuf;
 use std::time::Instant;
 
+use icemelt_framework::exporters::frame_path;
 use icemelt_framework::glam::Vec3;
 use icemelt_framework::mesh::{TriangleMesh, SURFACE_MESH};
 use icemelt_framework::report::OUTPUT_GROUP;
@@ -510,9 +510,7 @@ impl Stage for RayTracer {
         ctx.record("render_mesh_bvh_ms", mesh_ms);
         ctx.record("render_metaball_bvh_ms", ball_ms);
         ctx.record("render_trace_ms", trace_ms);
-        let dir: PathBuf = ctx.paths().out_dir.join("images");
-        std::fs::create_dir_all(&dir).map_err(|e| StageError::io(&dir, e))?;
-        let path = dir.join(format!("frame_{:05}.png", ctx.time().frame));
+        let path = frame_path(ctx, "images", "frame", "png")?;
         write_png(&path, w, h, &px)
     }
 }
