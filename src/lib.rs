@@ -207,6 +207,59 @@ pub fn describe_plan(sim: &Simulation) -> String {
     for d in &plan.dropped {
         let _ = writeln!(s, "  stages[{}] {}: {}", d.index, d.name, d.reason);
     }
+    s.push_str(&describe_copies(sim));
+    s
+}
+
+/// Where the stages run and the host-device copies of a steady-state frame, when a GPU is in
+/// use (`--backend auto|gpu`); one line saying so otherwise.
+fn describe_copies(sim: &Simulation) -> String {
+    let mut s = String::new();
+    let Some(adapter) = sim.gpu_adapter() else {
+        let _ = writeln!(
+            s,
+            "\nbackend: CPU (every stage on the host, no copies; --backend gpu shows the device placement and its copies)"
+        );
+        return s;
+    };
+    let on_device: Vec<&str> = sim
+        .plan
+        .stages
+        .iter()
+        .zip(sim.sides())
+        .filter(|(_, side)| **side == framework::residency::Side::Device)
+        .map(|(p, _)| p.name.as_str())
+        .collect();
+    let _ = writeln!(
+        s,
+        "\nbackend: GPU {adapter}; on the device: {}",
+        if on_device.is_empty() {
+            "(none)".to_string()
+        } else {
+            on_device.join(", ")
+        }
+    );
+    let copies = sim.planned_copies();
+    let _ = writeln!(
+        s,
+        "copies in a steady-state frame (at most: structural stages are assumed to change the particle set):"
+    );
+    if copies.is_empty() {
+        let _ = writeln!(s, "  (none)");
+    }
+    for c in copies {
+        let dir = match c.to {
+            framework::residency::Side::Device => "upload  ",
+            framework::residency::Side::Host => "download",
+        };
+        let _ = writeln!(
+            s,
+            "  {dir} before {} ({}): {}",
+            c.before,
+            c.when,
+            c.columns.join(", ")
+        );
+    }
     s
 }
 

@@ -313,9 +313,11 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
     let o = run(&[
         "run",
         "--frames",
-        "5",
+        "40",
         "--backend",
         "gpu",
+        "--set",
+        "thermal_speedup=6000.0",
         "--set",
         "outputs=[]",
         "--out",
@@ -325,7 +327,46 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
     let err = stderr(&o);
     if o.status.success() {
         assert!(err.contains("icemelt: GPU adapter "), "{err}");
-        assert!(out.join("diagnostics.csv").is_file());
+        // The heat stages ran on the device, the copies were counted, mass was conserved.
+        let timings: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap())
+                .unwrap();
+        let side = |name: &str| {
+            timings["stages"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|s| s["name"] == name)
+                .map(|s| s["side"].as_str().unwrap().to_string())
+        };
+        assert_eq!(side("AirHeat").as_deref(), Some("device"));
+        assert_eq!(side("Conduction").as_deref(), Some("device"));
+        assert_eq!(side("SphFluid").as_deref(), Some("host"));
+        assert!(timings["gpu_transfers"]["upload_bytes"].as_u64().unwrap() > 0);
+        let csv = std::fs::read_to_string(out.join("diagnostics.csv")).unwrap();
+        let head: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let col = |k: &str| head.iter().position(|h| *h == k).unwrap();
+        let (drift, water) = (col("mass_drift_rel"), col("water_particles"));
+        let last: Vec<f64> = csv
+            .lines()
+            .last()
+            .unwrap()
+            .split(',')
+            .map(|v| v.parse().unwrap_or(f64::NAN))
+            .collect();
+        assert!(last[drift].abs() < 1e-6, "mass drift {}", last[drift]);
+        assert!(
+            last[water] > 0.0,
+            "the GPU run should melt into water particles"
+        );
+        let o = run(&["check", "configs/cube.ron", "--backend", "gpu"]);
+        let text = stdout(&o);
+        assert!(
+            text.contains("on the device: AirHeat, Conduction")
+                && text.contains("copies in a steady-state frame")
+                && text.contains("download before IceWaterConduction"),
+            "{text}"
+        );
     } else {
         assert!(
             std::env::var_os("ICEMELT_REQUIRE_GPU").is_none(),

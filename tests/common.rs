@@ -29,6 +29,11 @@ pub fn scene_file(text: &str) -> (tempfile::TempDir, PathBuf) {
     (dir, p)
 }
 
+/// stdout as text.
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
 /// stderr as text.
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()

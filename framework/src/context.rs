@@ -10,6 +10,7 @@ use crate::error::StageError;
 use crate::field::{Element, Value};
 use crate::lattice::Lattice;
 use crate::report::FrameRecord;
+use crate::residency::{DeviceStore, Transfers};
 use crate::resources::{Ledger, Resources};
 use crate::scene::Scene;
 use crate::stage::{Key, StageInfo};
@@ -117,14 +118,84 @@ pub struct StageCtx<'a> {
     pub(crate) record: &'a mut FrameRecord,
     pub(crate) commands: &'a mut Commands,
     pub(crate) time: Time,
-    pub(crate) gpu: Option<&'a crate::gpu::Gpu>,
+    pub(crate) device: Option<&'a DeviceStore>,
 }
 
 impl<'a> StageCtx<'a> {
-    /// The GPU device of this run (`--backend auto` with an adapter, or `gpu`); `None`: use
-    /// the CPU path.
+    /// The GPU device when this stage runs on the device side (a GPU is in use and the stage
+    /// declared a device path, [`StageInfo::gpu`]); `None`: use the CPU path.
     pub fn gpu(&self) -> Option<&crate::gpu::Gpu> {
-        self.gpu
+        self.device.map(DeviceStore::gpu)
+    }
+
+    fn device(&self) -> Result<&DeviceStore, StageError> {
+        self.device.ok_or_else(|| {
+            StageError::Other(format!(
+                "'{}' asked for device data on the host side",
+                self.name
+            ))
+        })
+    }
+
+    /// The device mirror of a declared field, bound over its current length (device side
+    /// only; the scheduler uploaded it if it was stale there). Kernels see `f32`, `u32`, or
+    /// three `f32` per vector.
+    pub fn device_binding(&self, field: &str) -> Result<wgpu::BindingResource<'_>, StageError> {
+        self.check_read(Key::field(field))?;
+        let bytes = self
+            .store
+            .with_column(field, |c| c.data.as_bytes().len() as u64)?;
+        let buffer = self
+            .device()?
+            .buffer(field)
+            .ok_or_else(|| StageError::Other(format!("field '{field}' has no device mirror")))?;
+        Ok(wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+            buffer,
+            offset: 0,
+            size: std::num::NonZeroU64::new(bytes.max(4)),
+        }))
+    }
+
+    /// Device mirrors of the structure (requires reading the particle set): the linear lattice
+    /// cell of each particle and the particle of each linear cell, `u32::MAX` for none.
+    pub fn device_structure(&self) -> Result<(&wgpu::Buffer, &wgpu::Buffer), StageError> {
+        self.check_read(Key::Particles)?;
+        self.device()?
+            .structure()
+            .ok_or_else(|| StageError::Other("no device mirror of the lattice".into()))
+    }
+
+    /// Reads device buffers back (first `bytes` of each, one submission), counted in the
+    /// run's transfers: for reductions a stage books on the host.
+    pub fn read_back(&self, buffers: &[(&wgpu::Buffer, u64)]) -> Result<Vec<Vec<u8>>, StageError> {
+        let d = self.device()?;
+        let out = d
+            .gpu()
+            .read_back(buffers)
+            .map_err(|e| StageError::Other(e.to_string()))?;
+        d.count(Transfers {
+            download_bytes: out.iter().map(|b| b.len() as u64).sum(),
+            downloads: out.len() as u64,
+            ..Default::default()
+        });
+        Ok(out)
+    }
+
+    /// Uploads a table or parameter block the stage builds on the host (materials, uniforms),
+    /// counted in the run's transfers.
+    pub fn upload(
+        &self,
+        label: &str,
+        data: &[u8],
+        usage: wgpu::BufferUsages,
+    ) -> Result<wgpu::Buffer, StageError> {
+        let d = self.device()?;
+        d.count(Transfers {
+            upload_bytes: data.len() as u64,
+            uploads: 1,
+            ..Default::default()
+        });
+        Ok(d.gpu().buffer_with(label, data, usage))
     }
 
     fn check_read(&self, key: Key) -> Result<(), StageError> {
@@ -148,15 +219,29 @@ impl<'a> StageCtx<'a> {
         }
     }
 
-    /// Shared access to a declared field.
+    /// Shared access to a declared field's host copy. On the device side only while the host
+    /// copy is fresh (a column the device wrote is read through [`StageCtx::device_binding`]).
     pub fn read<T: Element>(&self, field: &str) -> Result<Ref<'_, [T]>, StageError> {
         self.check_read(Key::field(field))?;
+        if self.device.is_some() && self.store.freshness(field)?.host_stale() {
+            return Err(StageError::Other(format!(
+                "'{}' runs on the device and read the host copy of '{field}', which is stale",
+                self.name
+            )));
+        }
         Ok(self.store.read(field)?)
     }
 
-    /// Exclusive access to a declared written field.
+    /// Exclusive access to a declared written field's host copy (host side only: a device
+    /// stage writes the device mirror).
     pub fn write<T: Element>(&self, field: &str) -> Result<RefMut<'_, [T]>, StageError> {
         self.check_write(Key::field(field))?;
+        if self.device.is_some() {
+            return Err(StageError::Other(format!(
+                "'{}' runs on the device and wrote the host copy of '{field}'",
+                self.name
+            )));
+        }
         Ok(self.store.write(field)?)
     }
 

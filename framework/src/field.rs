@@ -158,6 +158,24 @@ impl ColumnData {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// The raw little-endian bytes (what a device mirror holds: `f32`, `u32`, or three `f32`
+    /// per vector, tightly packed).
+    pub fn as_bytes(&self) -> &[u8] {
+        match self {
+            ColumnData::F32(v) => bytemuck::cast_slice(v),
+            ColumnData::Vec3(v) => bytemuck::cast_slice(v),
+            ColumnData::U32(v) => bytemuck::cast_slice(v),
+        }
+    }
+    /// Overwrites the data from raw bytes of the same length (a download).
+    pub(crate) fn copy_from_bytes(&mut self, bytes: &[u8]) {
+        let dst: &mut [u8] = match self {
+            ColumnData::F32(v) => bytemuck::cast_slice_mut(v),
+            ColumnData::Vec3(v) => bytemuck::cast_slice_mut(v),
+            ColumnData::U32(v) => bytemuck::cast_slice_mut(v),
+        };
+        dst.copy_from_slice(bytes);
+    }
     /// Appends one value; the caller guarantees the kinds match.
     pub(crate) fn push(&mut self, v: Value) {
         match (self, v) {
@@ -191,25 +209,48 @@ impl ColumnData {
     }
 }
 
-/// Where the fresh copy of a column lives. A host write makes the device copy stale and the
-/// other way round; a copy is needed only when a stage on one side reads a stale column.
+/// Where the fresh copy of a column lives. Every write makes a new version of the column; a
+/// side holds the latest version or is stale. A host write makes the device copy stale and
+/// the other way round; a copy is needed only when a stage on one side touches a column that
+/// is stale there (see [`crate::residency`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct Freshness {
-    /// Version of the host copy (bumped on every host write).
+    /// Version held by the host copy.
     pub host: u64,
-    /// Version of the device copy; equal to `host` when both hold the same data.
-    /// `None` while the column has never been uploaded.
+    /// Version held by the device copy; `None` while the column has never been uploaded.
     pub device: Option<u64>,
 }
 
 impl Freshness {
+    /// The newest version on either side.
+    pub fn latest(&self) -> u64 {
+        self.host.max(self.device.unwrap_or(0))
+    }
     /// Records a host write.
     pub fn host_written(&mut self) {
-        self.host += 1;
+        self.host = self.latest() + 1;
+    }
+    /// Records a device write (a kernel wrote the device copy).
+    pub fn device_written(&mut self) {
+        self.device = Some(self.latest() + 1);
     }
     /// Whether a device reader would first need an upload.
     pub fn device_stale(&self) -> bool {
-        self.device != Some(self.host)
+        self.device != Some(self.latest())
+    }
+    /// Whether a host reader would first need a download.
+    pub fn host_stale(&self) -> bool {
+        self.host != self.latest()
+    }
+    /// Records an upload: the device holds the host's version.
+    pub fn uploaded(&mut self) {
+        self.device = Some(self.host);
+    }
+    /// Records a download: the host holds the device's version.
+    pub fn downloaded(&mut self) {
+        if let Some(d) = self.device {
+            self.host = d;
+        }
     }
 }
 

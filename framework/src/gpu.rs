@@ -3,8 +3,9 @@
 //! adapter); `cpu` never opens one; `gpu` requires one. Stages reach it through
 //! `StageCtx::gpu()` and fall back to their CPU path when it is `None`.
 //!
-//! [`Gpu::map_f32`] runs a one-pass WGSL kernel over f32 columns: inputs uploaded, one output
-//! read back. Columns are copied per call for now (no residency yet).
+//! Stages on the device side work on the store's device mirrors ([`crate::residency`]);
+//! this module gives them compiled kernels (cached per label), bind groups, batched
+//! dispatches and batched read-backs. Validation errors become [`GpuError`]s, not panics.
 
 use std::fmt;
 use std::str::FromStr;
@@ -100,8 +101,10 @@ impl Gpu {
         };
         let info = adapter.get_info();
         let name = format!("{} ({:?})", info.name, info.backend);
+        // The adapter's own limits (kernels bind more than WebGPU's default 8 storage buffers).
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("icemelt"),
+            required_limits: adapter.limits(),
             ..Default::default()
         }))
         .map_err(|e| GpuError::Device {
@@ -116,114 +119,160 @@ impl Gpu {
         }))
     }
 
-    /// Runs `wgsl`'s compute entry point `main` (workgroup size 64; compiled once per `label`)
-    /// once per element: binding 0
-    /// is a uniform block (`params`, padded to 16 bytes), bindings 1.. the `inputs` (read-only
-    /// storage arrays of f32, each `n` long), the last binding the output (read-write, `n`
-    /// long). Returns the output.
-    pub fn map_f32(
+    /// The compute pipeline of `wgsl`'s entry point `entry`, compiled once per `label`.
+    pub fn pipeline(
         &self,
         label: &str,
         wgsl: &str,
-        params: &[u8],
-        inputs: &[&[f32]],
-        n: usize,
-    ) -> Result<Vec<f32>, GpuError> {
-        use wgpu::util::DeviceExt;
-        if n == 0 {
-            return Ok(vec![]);
+        entry: &str,
+    ) -> Result<wgpu::ComputePipeline, GpuError> {
+        let key = format!("{label}::{entry}");
+        let mut cache = self.pipelines.lock().expect("kernel cache");
+        if let Some(p) = cache.get(&key) {
+            return Ok(p.clone());
         }
-        let fail = |reason: String| GpuError::Kernel {
-            kernel: label.to_string(),
-            reason,
-        };
         let d = &self.device;
-        // Validation errors (a bad shader, a bad binding) become errors, not panics.
         let scope = d.push_error_scope(wgpu::ErrorFilter::Validation);
-        let pipeline = {
-            let mut cache = self.pipelines.lock().expect("kernel cache");
-            cache
-                .entry(label.to_string())
-                .or_insert_with(|| {
-                    let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
-                        label: Some(label),
-                        source: wgpu::ShaderSource::Wgsl(wgsl.into()),
-                    });
-                    d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                        label: Some(label),
-                        layout: None,
-                        module: &module,
-                        entry_point: Some("main"),
-                        compilation_options: Default::default(),
-                        cache: None,
-                    })
-                })
-                .clone()
-        };
-        let mut padded = params.to_vec();
-        padded.resize(params.len().div_ceil(16).max(1) * 16, 0);
-        let uniform = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("params"),
-            contents: &padded,
-            usage: wgpu::BufferUsages::UNIFORM,
+        let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(label),
+            source: wgpu::ShaderSource::Wgsl(wgsl.into()),
         });
-        let ins: Vec<wgpu::Buffer> = inputs
-            .iter()
-            .map(|col| {
-                d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: Some("input"),
-                    contents: bytemuck::cast_slice(&col[..n]),
-                    usage: wgpu::BufferUsages::STORAGE,
-                })
-            })
-            .collect();
-        let bytes = (n * 4) as u64;
-        let out = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("output"),
-            size: bytes,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
+        let p = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(&key),
+            layout: None,
+            module: &module,
+            entry_point: Some(entry),
+            compilation_options: Default::default(),
+            cache: None,
         });
-        let staging = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("staging"),
-            size: bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut entries = vec![wgpu::BindGroupEntry {
-            binding: 0,
-            resource: uniform.as_entire_binding(),
-        }];
-        for (i, b) in ins.iter().enumerate() {
-            entries.push(wgpu::BindGroupEntry {
-                binding: i as u32 + 1,
-                resource: b.as_entire_binding(),
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(GpuError::Kernel {
+                kernel: key,
+                reason: e.to_string(),
             });
         }
-        entries.push(wgpu::BindGroupEntry {
-            binding: ins.len() as u32 + 1,
-            resource: out.as_entire_binding(),
-        });
-        let group = d.create_bind_group(&wgpu::BindGroupDescriptor {
+        cache.insert(key, p.clone());
+        Ok(p)
+    }
+
+    /// A bind group for group 0 of `pipeline` from (binding number, resource) pairs: exactly
+    /// the bindings its entry point uses (an implicit layout holds no others).
+    pub fn bind(
+        &self,
+        label: &str,
+        pipeline: &wgpu::ComputePipeline,
+        resources: &[(u32, wgpu::BindingResource<'_>)],
+    ) -> Result<wgpu::BindGroup, GpuError> {
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let entries: Vec<wgpu::BindGroupEntry<'_>> = resources
+            .iter()
+            .map(|(i, r)| wgpu::BindGroupEntry {
+                binding: *i,
+                resource: r.clone(),
+            })
+            .collect();
+        let group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(label),
             layout: &pipeline.get_bind_group_layout(0),
             entries: &entries,
         });
-        if let Some(e) = pollster::block_on(scope.pop()) {
-            return Err(fail(e.to_string()));
+        match pollster::block_on(scope.pop()) {
+            Some(e) => Err(GpuError::Kernel {
+                kernel: label.to_string(),
+                reason: e.to_string(),
+            }),
+            None => Ok(group),
         }
-        let mut enc =
-            d.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
+    }
+
+    /// Records the dispatches in one compute pass, in order, and submits them.
+    pub fn dispatch(
+        &self,
+        label: &str,
+        passes: &[(&wgpu::ComputePipeline, &wgpu::BindGroup, u32)],
+    ) -> Result<(), GpuError> {
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(label),
                 timestamp_writes: None,
             });
-            pass.set_pipeline(&pipeline);
-            pass.set_bind_group(0, &group, &[]);
-            pass.dispatch_workgroups((n as u32).div_ceil(64), 1, 1);
+            for (pipeline, group, workgroups) in passes {
+                if *workgroups == 0 {
+                    continue;
+                }
+                pass.set_pipeline(pipeline);
+                pass.set_bind_group(0, Some(*group), &[]);
+                pass.dispatch_workgroups(*workgroups, 1, 1);
+            }
         }
-        enc.copy_buffer_to_buffer(&out, 0, &staging, 0, bytes);
+        self.queue.submit([enc.finish()]);
+        match pollster::block_on(scope.pop()) {
+            Some(e) => Err(GpuError::Kernel {
+                kernel: label.to_string(),
+                reason: e.to_string(),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// A storage buffer of `bytes` (at least 16), usable as a copy source and destination.
+    pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(16).div_ceil(4) * 4,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// A buffer holding `data` (padded to 16 bytes) with `usage` (and copy source and
+    /// destination).
+    pub fn buffer_with(&self, label: &str, data: &[u8], usage: wgpu::BufferUsages) -> wgpu::Buffer {
+        use wgpu::util::DeviceExt;
+        let mut padded = data.to_vec();
+        padded.resize(data.len().div_ceil(16).max(1) * 16, 0);
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: &padded,
+                usage: usage | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+            })
+    }
+
+    /// Copies the first `bytes` of each buffer back to the host, all in one submission.
+    pub fn read_back(&self, buffers: &[(&wgpu::Buffer, u64)]) -> Result<Vec<Vec<u8>>, GpuError> {
+        let fail = |reason: String| GpuError::Kernel {
+            kernel: "read-back".into(),
+            reason,
+        };
+        let sizes: Vec<u64> = buffers.iter().map(|(_, b)| b.div_ceil(4) * 4).collect();
+        let total: u64 = sizes.iter().sum();
+        if total == 0 {
+            return Ok(buffers.iter().map(|_| vec![]).collect());
+        }
+        let d = &self.device;
+        let staging = d.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("read-back"),
+            size: total,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("read-back"),
+        });
+        let mut at = 0;
+        for ((b, _), &size) in buffers.iter().zip(&sizes) {
+            if size > 0 {
+                enc.copy_buffer_to_buffer(b, 0, &staging, at, size);
+            }
+            at += size;
+        }
         self.queue.submit([enc.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
         staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
@@ -238,9 +287,19 @@ impl Gpu {
             .slice(..)
             .get_mapped_range()
             .map_err(|e| fail(e.to_string()))?;
-        let result = bytemuck::cast_slice::<u8, f32>(&view).to_vec();
+        let mut out = Vec::with_capacity(buffers.len());
+        let mut at = 0usize;
+        for ((_, bytes), &size) in buffers.iter().zip(&sizes) {
+            out.push(view[at..at + *bytes as usize].to_vec());
+            at += size as usize;
+        }
         drop(view);
         staging.unmap();
-        Ok(result)
+        Ok(out)
     }
+}
+
+/// Workgroups of `size` invocations covering `n` items.
+pub fn groups(n: usize, size: u32) -> u32 {
+    (n as u32).div_ceil(size)
 }

@@ -116,6 +116,12 @@ impl Lattice {
         self.cells[linear as usize] = particle;
     }
 
+    /// The whole map: particle index per linear cell, or [`NONE`] (what the device mirror of
+    /// the lattice holds).
+    pub fn map(&self) -> &[u32] {
+        &self.cells
+    }
+
     /// Number of occupied cells.
     pub fn occupied_count(&self) -> usize {
         self.cells.iter().filter(|&&p| p != NONE).count()

@@ -18,6 +18,7 @@ pub mod mesh;
 pub mod plugin;
 pub mod registry;
 pub mod report;
+pub mod residency;
 pub mod resources;
 pub mod scene;
 pub mod scheduler;
@@ -34,5 +35,7 @@ pub use stage::{Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageI
 pub use store::Store;
 
 /// Re-exported so stage crates use the same versions.
+pub use bytemuck;
 pub use glam;
 pub use typetag;
+pub use wgpu;

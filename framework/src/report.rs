@@ -129,6 +129,8 @@ pub struct StageStats {
     pub runs: u64,
     /// Calls skipped, by reason.
     pub skipped: BTreeMap<String, u64>,
+    /// Where it ran: `"host"` or `"device"`.
+    pub side: &'static str,
 }
 
 impl StageStats {
@@ -142,6 +144,7 @@ impl StageStats {
             init_ms: 0.0,
             runs: 0,
             skipped: BTreeMap::new(),
+            side: "host",
         }
     }
     /// Total skipped calls.
@@ -193,6 +196,7 @@ struct StageRow<'a> {
     runs: u64,
     skipped: u64,
     skip_reasons: &'a BTreeMap<String, u64>,
+    side: &'a str,
     mean_ms: f64,
     median_ms: f64,
     total_ms: f64,
@@ -211,6 +215,8 @@ pub struct RunSummary {
     pub counts: Vec<(String, f64)>,
     /// Wall time of the whole run, s.
     pub wall_s: f64,
+    /// Host-device copies over the run (`None`: no GPU in use).
+    pub transfers: Option<crate::residency::Transfers>,
 }
 
 /// Group of output stages, excluded from the simulation total.
@@ -256,6 +262,7 @@ impl RunSummary {
                 runs: s.runs,
                 skipped: s.skipped_total(),
                 skip_reasons: &s.skipped,
+                side: s.side,
                 mean_ms: s.mean_ms(),
                 median_ms: s.median_ms(),
                 total_ms: s.frame_ms.iter().sum(),
@@ -271,6 +278,10 @@ impl RunSummary {
             "simulation_ms_per_frame": self.simulation_ms(),
             "groups_ms_per_frame": groups,
             "average_counts": counts,
+            "gpu_transfers": self.transfers,
+            "gpu_bytes_per_frame": self.transfers.map(|t| {
+                (t.upload_bytes + t.download_bytes) as f64 / self.frames.max(1) as f64
+            }),
             "stages": rows,
         }))
         .expect("serialisable")
@@ -311,9 +322,9 @@ impl RunSummary {
         let _ = writeln!(out);
         let _ = writeln!(
             out,
-            "| stage | group | rate | init ms | mean ms | median ms | runs | skipped |"
+            "| stage | group | rate | side | init ms | mean ms | median ms | runs | skipped |"
         );
-        let _ = writeln!(out, "|---|---|---|---:|---:|---:|---:|---:|");
+        let _ = writeln!(out, "|---|---|---|---|---:|---:|---:|---:|---:|");
         for s in &self.stages {
             let reasons = if s.skipped.is_empty() {
                 String::new()
@@ -329,16 +340,29 @@ impl RunSummary {
             };
             let _ = writeln!(
                 out,
-                "| {} | {} | {} | {:.1} | {:.3} | {:.3} | {} | {}{} |",
+                "| {} | {} | {} | {} | {:.1} | {:.3} | {:.3} | {} | {}{} |",
                 s.name,
                 s.group,
                 s.rate,
+                s.side,
                 s.init_ms,
                 s.mean_ms(),
                 s.median_ms(),
                 s.runs,
                 s.skipped_total(),
                 reasons
+            );
+        }
+        if let Some(t) = self.transfers {
+            let per = |b: u64| b as f64 / self.frames.max(1) as f64 / 1024.0;
+            let _ = writeln!(
+                out,
+                "\nGPU copies: {:.1} KiB up and {:.1} KiB down per frame ({} uploads, {} downloads over {} frames)",
+                per(t.upload_bytes),
+                per(t.download_bytes),
+                t.uploads,
+                t.downloads,
+                self.frames
             );
         }
         out

@@ -10,6 +10,7 @@ use crate::error::{Error, GraphError, StageError};
 use crate::graph::{plan, Plan, REPORT};
 use crate::registry::Registry;
 use crate::report::{mean, DiagnosticsCsv, FrameRecord, Manifest, RunSummary, StageStats};
+use crate::residency::{placement, plan_copies, DeviceStore, PlannedCopy, Side, Transfers};
 use crate::resources::{Ledger, Resources};
 use crate::scene::{resolved_ron, LoadedScene, Scene};
 use crate::stage::{Activity, Key, Rate};
@@ -41,6 +42,8 @@ pub struct Simulation {
     count_values: Vec<(String, Vec<f64>)>,
     resolved: String,
     gpu: Option<std::sync::Arc<crate::gpu::Gpu>>,
+    sides: Vec<Side>,
+    device: Option<DeviceStore>,
 }
 
 /// What the progress callback sees after each frame.
@@ -60,6 +63,10 @@ fn stage_error(stage: &str, source: StageError) -> Error {
         stage: stage.to_string(),
         source,
     }
+}
+
+fn gpu_error(e: crate::gpu::GpuError) -> Error {
+    stage_error("residency", StageError::Other(e.to_string()))
 }
 
 fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
@@ -98,11 +105,12 @@ impl Simulation {
                 }
             }
         }
-        let stats = plan
+        let stats: Vec<StageStats> = plan
             .stages
             .iter()
             .map(|p| StageStats::new(&p.name, p.info.group, p.info.rate))
             .collect();
+        let stats_len = stats.len();
         Ok(Simulation {
             scene,
             scene_file: file,
@@ -123,14 +131,60 @@ impl Simulation {
             csv: None,
             started: None,
             count_values: vec![],
+            sides: vec![Side::Host; stats_len],
             resolved,
             gpu: None,
+            device: None,
         })
     }
 
-    /// Hands the run a GPU device (stages with a GPU path then use it).
+    /// Hands the run a GPU device: stages with a device path then run on the device mirrors
+    /// of the store ([`crate::residency`]). Call before the first step.
     pub fn set_gpu(&mut self, gpu: Option<std::sync::Arc<crate::gpu::Gpu>>) {
+        self.sides = self
+            .plan
+            .stages
+            .iter()
+            .map(|p| placement(&p.info, gpu.is_some()))
+            .collect();
+        for (st, side) in self.stats.iter_mut().zip(&self.sides) {
+            st.side = match side {
+                Side::Host => "host",
+                Side::Device => "device",
+            };
+        }
+        self.device = gpu.clone().map(DeviceStore::new);
         self.gpu = gpu;
+    }
+
+    /// Where each planned stage runs, in plan order.
+    pub fn sides(&self) -> &[Side] {
+        &self.sides
+    }
+
+    /// Host-device transfers over the run so far (`None` without a GPU).
+    pub fn transfers(&self) -> Option<Transfers> {
+        self.device.as_ref().map(DeviceStore::total)
+    }
+
+    /// Brings every column written on the device back to the host copy (the end of a run
+    /// does this; call it to read the store between steps of a GPU run).
+    pub fn sync_host(&mut self) -> Result<(), Error> {
+        if let Some(d) = &mut self.device {
+            d.download_all(&self.store).map_err(gpu_error)?;
+        }
+        Ok(())
+    }
+
+    /// The copies a steady-state frame makes with a GPU in use ([`plan_copies`]).
+    pub fn planned_copies(&self) -> Vec<PlannedCopy> {
+        let stages: Vec<(String, &crate::stage::StageInfo, Side)> = self
+            .plan
+            .stages
+            .iter()
+            .map(|p| (p.label(), &p.info, placement(&p.info, true)))
+            .collect();
+        plan_copies(&stages, self.scene.substeps, &self.store.field_names())
     }
 
     /// The GPU adapter in use, if any.
@@ -239,12 +293,21 @@ impl Simulation {
             record,
             commands,
             stats,
-            gpu,
+            sides,
+            device,
             ..
         } = self;
         let p = &mut plan.stages[i];
+        let side = sides[i];
+        // The copies a stage needs are timed with it.
+        let t0 = Instant::now();
+        if let Some(d) = device.as_mut() {
+            d.prepare(store, &p.info, side)
+                .map_err(|e| stage_error(&p.label(), StageError::Other(e.to_string())))?;
+        }
+        let device = device.as_ref();
         let mut ctx = StageCtx {
-            gpu: gpu.as_deref(),
+            device: device.filter(|_| side == Side::Device),
             name: &p.name,
             info: &p.info,
             store,
@@ -262,7 +325,6 @@ impl Simulation {
                 return Ok(None);
             }
         }
-        let t0 = Instant::now();
         let r = catch_unwind(AssertUnwindSafe(|| {
             if finish {
                 p.stage.finish_caught(&mut ctx)
@@ -270,6 +332,11 @@ impl Simulation {
                 p.stage.run_caught(&mut ctx)
             }
         }));
+        if let (Some(d), Side::Device) = (device, side) {
+            d.device_written(store, &p.info);
+            // A device stage's time includes its kernels finishing.
+            let _ = d.gpu().device.poll(wgpu::PollType::wait_indefinitely());
+        }
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         match r {
             Ok(Ok(())) => {}
@@ -333,6 +400,13 @@ impl Simulation {
         self.record.set("frame", self.frame as f64, false);
         self.record.set("time_s", self.t, false);
         self.record.set("particles", self.store.len() as f64, false);
+        if let Some(d) = &self.device {
+            let t = d.take_frame();
+            self.record
+                .set("gpu_upload_bytes", t.upload_bytes as f64, false);
+            self.record
+                .set("gpu_download_bytes", t.download_bytes as f64, false);
+        }
         if !initial {
             for (k, v, count) in self.record.iter() {
                 if !count {
@@ -424,6 +498,7 @@ impl Simulation {
 
     /// Runs every stage's `finish` and writes `timings.json`.
     pub fn finish(&mut self) -> Result<RunSummary, Error> {
+        self.sync_host()?;
         let time = self.time(0, 0.0);
         for i in 0..self.plan.stages.len() {
             self.call_stage(i, time, true)?;
@@ -449,6 +524,7 @@ impl Simulation {
                 .started
                 .map(|s| s.elapsed().as_secs_f64())
                 .unwrap_or(0.0),
+            transfers: self.transfers(),
         }
     }
 

@@ -102,6 +102,9 @@ pub struct StageInfo {
     pub rate: Rate,
     /// Column of the paper's Table 2 / 3 its time is reported under (`"heat transfer"`, ...).
     pub group: &'static str,
+    /// Whether it has a device (GPU) path: with a GPU in use it then runs on the device
+    /// mirrors of the columns it declares ([`crate::residency`]).
+    pub gpu: bool,
 }
 
 impl StageInfo {
@@ -115,7 +118,13 @@ impl StageInfo {
             output: None,
             rate: Rate::Frame,
             group,
+            gpu: false,
         }
+    }
+    /// Declares a device path (see [`StageInfo::gpu`]).
+    pub fn gpu(mut self) -> Self {
+        self.gpu = true;
+        self
     }
     /// Adds read fields.
     pub fn reads(mut self, fields: &[&str]) -> Self {

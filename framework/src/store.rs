@@ -60,6 +60,7 @@ pub struct Store {
     next_id: u64,
     cell: Vec<u32>,
     lattice: Option<Lattice>,
+    structure: u64,
 }
 
 impl Store {
@@ -174,6 +175,36 @@ impl Store {
         Ok(self.column(name)?.borrow().freshness)
     }
 
+    /// Runs `f` on a column's bookkeeping and data (the residency layer: uploads read the
+    /// bytes, downloads overwrite them, kernels mark their writes).
+    pub(crate) fn with_column<R>(
+        &self,
+        name: &str,
+        f: impl FnOnce(&mut Column) -> R,
+    ) -> Result<R, StoreError> {
+        let cell = self.column(name)?;
+        let mut col = cell
+            .try_borrow_mut()
+            .map_err(|_| StoreError::Borrowed(name.into()))?;
+        Ok(f(&mut col))
+    }
+
+    /// Names of all columns, in name order.
+    pub fn field_names(&self) -> Vec<&'static str> {
+        self.columns.keys().copied().collect()
+    }
+
+    /// Version of the particle set and the lattice map: bumped by every insertion, removal,
+    /// cell move and new lattice (device mirrors of the structure follow it).
+    pub fn structure_version(&self) -> u64 {
+        self.structure
+    }
+
+    /// Linear lattice cell of each particle, or [`NONE`] (what the device mirror holds).
+    pub fn particle_cells(&self) -> &[u32] {
+        &self.cell
+    }
+
     /// Stable id of each particle (never reused within a run).
     pub fn ids(&self) -> &[u64] {
         &self.ids
@@ -182,6 +213,7 @@ impl Store {
     /// Installs the lattice. Particles already placed in cells keep their cells only if the
     /// store is empty; call this before adding lattice particles.
     pub fn set_lattice(&mut self, lattice: Lattice) {
+        self.structure += 1;
         self.lattice = Some(lattice);
         for c in &mut self.cell {
             *c = NONE;
@@ -233,6 +265,7 @@ impl Store {
             }
         };
         let index = self.len();
+        self.structure += 1;
         for (name, col) in self.columns.iter_mut() {
             let col = col.get_mut();
             let v = values
@@ -267,6 +300,9 @@ impl Store {
             .collect();
         sorted.sort_unstable();
         sorted.dedup();
+        if !sorted.is_empty() {
+            self.structure += 1;
+        }
         for &i in sorted.iter().rev() {
             let last = self.len() - 1;
             if self.cell[i] != NONE {
@@ -313,6 +349,7 @@ impl Store {
             }
             linear.push((p, from, to));
         }
+        self.structure += 1;
         let lat = self.lattice.as_mut().expect("checked");
         for &(_, from, _) in &linear {
             lat.set_linear(from, NONE);

@@ -2,10 +2,12 @@
 //! `Q_a = h_air (T_air - T_a) A_exposed dt` with `A_exposed` = voxel face area x faces open to
 //! air. Integrated exactly over the step (exponential approach to the air temperature, then
 //! latent heat at the melting point), so it is stable at any step size. With a GPU
-//! (`--backend auto|gpu`) the per-particle heat is computed by a WGSL kernel
-//! (`shaders/newton_heat.wgsl`, f32) and booked on the CPU as before.
+//! (`--backend auto|gpu`) it runs on the device mirrors: `shaders/newton_heat.wgsl` computes,
+//! deposits and sums the heat per workgroup (f32, compensated temperatures), and the host
+//! books the sums in f64.
 
-use icemelt_framework::gpu::Gpu;
+use icemelt_framework::gpu::{groups, Gpu};
+use icemelt_framework::wgpu;
 use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
     StageType,
@@ -14,6 +16,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::compensated;
+use crate::device_tables::{material_table, numbered};
 use crate::exposure::staircase_factor;
 use crate::fields::*;
 use crate::heat::{deposit, ENERGY_ABSORBED};
@@ -84,53 +87,79 @@ pub fn newton_heat(g: f64, mc: f64, t: f64, ta: f64, tm: f64, dt: f64) -> f64 {
     }
 }
 
-/// The WGSL kernel of [`newton_heat`].
-const NEWTON_HEAT_WGSL: &str = include_str!("shaders/newton_heat.wgsl");
+/// The WGSL kernel of [`AirHeat`]'s device path.
+const AIR_HEAT_WGSL: &str = concat!(
+    include_str!("shaders/common.wgsl"),
+    include_str!("shaders/newton_heat.wgsl")
+);
 
 impl AirHeat {
-    /// The heat per particle computed on the GPU (f32), J; `hf` is h times the face area.
-    fn gpu_heat(
+    /// The device path: one kernel computes, deposits and sums the heat on the device
+    /// mirrors (f32 with compensated temperatures); the host books the per-workgroup sums in
+    /// f64. Returns the heat taken, J.
+    fn run_device(
         &self,
         ctx: &StageCtx<'_>,
         gpu: &Gpu,
-        factor: &[f64],
         hf: f64,
         ta: f64,
         dt: f64,
-    ) -> Result<Vec<f32>, StageError> {
-        let objects = &ctx.scene().objects;
-        let (faces, mass, object, phase, temp, temp_lo) = (
-            ctx.read::<u32>(AIR_FACES.name)?,
-            ctx.read::<f32>(MASS.name)?,
-            ctx.read::<u32>(OBJECT.name)?,
-            ctx.read::<u32>(PHASE.name)?,
-            ctx.read::<f32>(TEMPERATURE.name)?,
-            ctx.read::<f32>(TEMPERATURE_LO.name)?,
-        );
-        let n = phase.len();
-        let (mut g, mut mc, mut t, mut tm) =
-            (vec![0f32; n], vec![0f32; n], vec![0f32; n], vec![0f32; n]);
-        for p in 0..n {
-            let mat = &objects[object[p] as usize].material;
-            if phase[p] == ICE && faces[p] > 0 {
-                g[p] = (hf * faces[p] as f64 * factor[p]) as f32;
-            }
-            mc[p] = mass[p] * mat.specific_heat;
-            t[p] = compensated::value(temp[p], temp_lo[p]) as f32;
-            tm[p] = mat.melting_point;
+    ) -> Result<f64, StageError> {
+        let n = ctx.len();
+        let dims = ctx.lattice()?.expect("checked by the caller").dims;
+        let wg = groups(n, 64);
+        let mut params: Vec<u8> = vec![];
+        for v in [ta as f32, dt as f32, hf as f32] {
+            params.extend_from_slice(&v.to_le_bytes());
         }
-        let mut params = Vec::with_capacity(16);
-        params.extend_from_slice(&(ta as f32).to_le_bytes());
-        params.extend_from_slice(&(dt as f32).to_le_bytes());
-        params.extend_from_slice(&(n as u32).to_le_bytes());
-        gpu.map_f32(
-            "newton_heat",
-            NEWTON_HEAT_WGSL,
-            &params,
-            &[&g, &mc, &t, &tm],
-            n,
-        )
-        .map_err(|e| StageError::Other(e.to_string()))
+        for v in [
+            n as u32,
+            dims[0],
+            dims[1],
+            dims[2],
+            (self.area == AreaModel::Normal) as u32,
+        ] {
+            params.extend_from_slice(&v.to_le_bytes());
+        }
+        let uniform = ctx.upload("air_heat params", &params, wgpu::BufferUsages::UNIFORM)?;
+        let materials = ctx.upload(
+            "materials",
+            &material_table(ctx.scene()),
+            wgpu::BufferUsages::STORAGE,
+        )?;
+        let (cells, lattice) = ctx.device_structure()?;
+        let partial = gpu.storage("air_heat partial sums", wg as u64 * 4);
+        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
+        let pipeline = gpu
+            .pipeline("air_heat", AIR_HEAT_WGSL, "main")
+            .map_err(fail)?;
+        let group = gpu
+            .bind(
+                "air_heat",
+                &pipeline,
+                &numbered(vec![
+                    uniform.as_entire_binding(),
+                    ctx.device_binding(AIR_FACES.name)?,
+                    ctx.device_binding(MASS.name)?,
+                    ctx.device_binding(OBJECT.name)?,
+                    ctx.device_binding(PHASE.name)?,
+                    ctx.device_binding(TEMPERATURE.name)?,
+                    ctx.device_binding(TEMPERATURE_LO.name)?,
+                    ctx.device_binding(LATENT_HEAT.name)?,
+                    materials.as_entire_binding(),
+                    cells.as_entire_binding(),
+                    lattice.as_entire_binding(),
+                    partial.as_entire_binding(),
+                ]),
+            )
+            .map_err(fail)?;
+        gpu.dispatch("air_heat", &[(&pipeline, &group, wg)])
+            .map_err(fail)?;
+        let sums = ctx.read_back(&[(&partial, wg as u64 * 4)])?;
+        Ok(icemelt_framework::bytemuck::cast_slice::<u8, f32>(&sums[0])
+            .iter()
+            .map(|&q| q as f64)
+            .sum())
     }
 }
 
@@ -138,6 +167,7 @@ impl AirHeat {
 impl Stage for AirHeat {
     fn info(&self) -> StageInfo {
         StageInfo::new("heat transfer")
+            .gpu()
             .effect("air")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
@@ -182,6 +212,14 @@ impl Stage for AirHeat {
             })?;
             (lat.spacing as f64).powi(2)
         };
+        if ctx.is_empty() {
+            return Ok(());
+        }
+        if let Some(gpu) = ctx.gpu() {
+            let total = self.run_device(ctx, gpu, h * face, ta, dt)?;
+            ctx.ledger_add(ENERGY_ABSORBED, total);
+            return Ok(());
+        }
         let objects = &scene.objects;
         let factor: Vec<f64> = {
             let lat = ctx.lattice()?.expect("checked above");
@@ -192,10 +230,6 @@ impl Stage for AirHeat {
                     _ => 1.0,
                 })
                 .collect()
-        };
-        let on_gpu = match ctx.gpu() {
-            Some(gpu) => Some(self.gpu_heat(ctx, gpu, &factor, h * face, ta, dt)?),
-            None => None,
         };
         let total: f64 = {
             let (faces_col, mass_col) = (
@@ -232,13 +266,8 @@ impl Stage for AirHeat {
                         let m = mass[p] as f64;
                         let c = mat.specific_heat as f64;
                         let tm = mat.melting_point as f64;
-                        let q = match &on_gpu {
-                            Some(q) => q[p] as f64,
-                            None => {
-                                let g = h * face * faces[p] as f64 * factor[p];
-                                newton_heat(g, m * c, compensated::value(*t, *tl), ta, tm, dt)
-                            }
-                        };
+                        let g = h * face * faces[p] as f64 * factor[p];
+                        let q = newton_heat(g, m * c, compensated::value(*t, *tl), ta, tm, dt);
                         deposit(q, m, c, tm, t, tl, e);
                         sum += q;
                     }

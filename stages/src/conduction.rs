@@ -21,8 +21,11 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::compensated;
+use crate::device_tables::material_table;
 use crate::fields::*;
 use crate::heat::deposit_f64;
+use icemelt_framework::gpu::{groups, Gpu};
+use icemelt_framework::wgpu;
 
 /// Lattice heat conduction between ice particles.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -62,6 +65,134 @@ impl StageType for Conduction {
     ];
 }
 
+/// The WGSL kernels of [`Conduction`]'s device path.
+const CONDUCTION_WGSL: &str = concat!(
+    include_str!("shaders/common.wgsl"),
+    include_str!("shaders/conduction.wgsl")
+);
+
+impl Conduction {
+    /// The device path: a pass building each particle's links and the stability limit (atomic
+    /// min, read back: 4 bytes), then one dispatch per internal substep on ping-pong buffers,
+    /// all in one submission. f32 with compensated
+    /// temperatures; the CPU path works in f64.
+    /// Returns the internal substeps taken (`None`: no links).
+    fn run_device(&self, ctx: &StageCtx<'_>, gpu: &Gpu) -> Result<Option<u64>, StageError> {
+        let n = ctx.len();
+        let (dims, dx, v_init) = {
+            let lat = ctx.lattice()?.ok_or_else(|| {
+                StageError::Other("Conduction needs the ice lattice (Voxelize)".into())
+            })?;
+            (lat.dims, lat.spacing, lat.cell_volume())
+        };
+        let params = |h: f32| {
+            let mut b: Vec<u8> = vec![];
+            for v in [h, dx, v_init] {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+            for v in [n as u32, dims[0], dims[1], dims[2], 0] {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+            b
+        };
+        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
+        let uniform = wgpu::BufferUsages::UNIFORM;
+        let storage = wgpu::BufferUsages::STORAGE;
+        let materials = ctx.upload("materials", &material_table(ctx.scene()), storage)?;
+        let (cells, lattice) = ctx.device_structure()?;
+        let wg = groups(n, 64);
+        // Links and the stability limit.
+        let p0 = ctx.upload("conduction params", &params(0.0), uniform)?;
+        let ratio = ctx.upload("ratio", &f32::INFINITY.to_bits().to_le_bytes(), storage)?;
+        let links = gpu.storage("conduction links", n as u64 * 64);
+        let stability = gpu
+            .pipeline("conduction", CONDUCTION_WGSL, "build_links")
+            .map_err(fail)?;
+        let group = gpu
+            .bind(
+                "conduction stability",
+                &stability,
+                &[
+                    (0, p0.as_entire_binding()),
+                    (1, ctx.device_binding(MASS.name)?),
+                    (2, ctx.device_binding(OBJECT.name)?),
+                    (3, ctx.device_binding(PHASE.name)?),
+                    (4, ctx.device_binding(ICE_VOLUME.name)?),
+                    (5, ctx.device_binding(ICE_VOLUME_LO.name)?),
+                    (12, materials.as_entire_binding()),
+                    (13, cells.as_entire_binding()),
+                    (14, lattice.as_entire_binding()),
+                    (15, ratio.as_entire_binding()),
+                    (16, links.as_entire_binding()),
+                ],
+            )
+            .map_err(fail)?;
+        gpu.dispatch("conduction stability", &[(&stability, &group, wg)])
+            .map_err(fail)?;
+        let bits = ctx.read_back(&[(&ratio, 4)])?;
+        let min_ratio = f32::from_le_bytes(bits[0][..4].try_into().expect("4 bytes")) as f64;
+        if !min_ratio.is_finite() {
+            return Ok(None);
+        }
+        let dt = ctx.thermal_dt();
+        let steps = self.substeps(dt, min_ratio);
+        let h = dt / steps as f64;
+        // Substeps: A = the store's mirrors, B = scratch.
+        let p1 = ctx.upload("conduction params", &params(h as f32), uniform)?;
+        let b: Vec<wgpu::Buffer> = (0..3)
+            .map(|_| gpu.storage("conduction scratch", n as u64 * 4))
+            .collect();
+        let a = [
+            ctx.device_binding(TEMPERATURE.name)?,
+            ctx.device_binding(TEMPERATURE_LO.name)?,
+            ctx.device_binding(LATENT_HEAT.name)?,
+        ];
+        let b: Vec<wgpu::BindingResource<'_>> = b.iter().map(|x| x.as_entire_binding()).collect();
+        let step = gpu
+            .pipeline("conduction", CONDUCTION_WGSL, "step")
+            .map_err(fail)?;
+        let copy = gpu
+            .pipeline("conduction", CONDUCTION_WGSL, "copy_back")
+            .map_err(fail)?;
+        fn sets<'b>(
+            from: &[wgpu::BindingResource<'b>],
+            to: &[wgpu::BindingResource<'b>],
+        ) -> Vec<(u32, wgpu::BindingResource<'b>)> {
+            let mut v = vec![];
+            for k in 0..3 {
+                v.push((6 + k as u32, from[k].clone()));
+                v.push((9 + k as u32, to[k].clone()));
+            }
+            v
+        }
+        let step_entries = |from, to| -> Result<wgpu::BindGroup, StageError> {
+            let mut v = vec![(0, p1.as_entire_binding()), (16, links.as_entire_binding())];
+            v.extend(sets(from, to));
+            gpu.bind("conduction step", &step, &v).map_err(fail)
+        };
+        let ab = step_entries(&a, &b)?;
+        let ba = step_entries(&b, &a)?;
+        let mut back = vec![(0, p1.as_entire_binding())];
+        back.extend(sets(&b, &a));
+        let back = gpu.bind("conduction copy", &copy, &back).map_err(fail)?;
+        let mut passes: Vec<(&wgpu::ComputePipeline, &wgpu::BindGroup, u32)> = (0..steps)
+            .map(|s| (&step, if s % 2 == 0 { &ab } else { &ba }, wg))
+            .collect();
+        if steps % 2 == 1 {
+            passes.push((&copy, &back, wg));
+        }
+        gpu.dispatch("conduction", &passes).map_err(fail)?;
+        Ok(Some(steps))
+    }
+
+    /// Internal substeps for a step of `dt` when the tightest particle allows
+    /// `safety * min_ratio` each.
+    fn substeps(&self, dt: f64, min_ratio: f64) -> u64 {
+        let limit = self.safety as f64 * min_ratio;
+        ((dt / limit).ceil() as u64).clamp(1, self.max_substeps as u64)
+    }
+}
+
 /// Neighbour list and conductances of one particle.
 #[derive(Clone, Copy, Default)]
 struct Links {
@@ -74,6 +205,7 @@ struct Links {
 impl Stage for Conduction {
     fn info(&self) -> StageInfo {
         StageInfo::new("heat transfer")
+            .gpu()
             .effect("conduction")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
@@ -115,6 +247,12 @@ impl Stage for Conduction {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        if let Some(gpu) = ctx.gpu() {
+            if let Some(steps) = self.run_device(ctx, gpu)? {
+                ctx.record("conduction_substeps", steps as f64);
+            }
+            return Ok(());
+        }
         let scene = ctx.scene();
         let objects = &scene.objects;
         let lat = ctx.lattice()?.ok_or_else(|| {
@@ -183,8 +321,7 @@ impl Stage for Conduction {
             return Ok(());
         }
         let dt = ctx.thermal_dt();
-        let limit = self.safety as f64 * min_ratio;
-        let steps = ((dt / limit).ceil() as u64).clamp(1, self.max_substeps as u64);
+        let steps = self.substeps(dt, min_ratio);
         let h = dt / steps as f64;
         let (object_col, mass_col) = (ctx.read::<u32>(OBJECT.name)?, ctx.read::<f32>(MASS.name)?);
         let (object, mass): (&[u32], &[f32]) = (&object_col, &mass_col);

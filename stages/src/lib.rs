@@ -13,6 +13,7 @@ pub mod conduction;
 pub mod constants;
 pub mod contact_heat;
 pub mod density_field;
+pub mod device_tables;
 pub mod diagnostics;
 pub mod direct_conversion;
 pub mod exposure;

@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use icemelt_framework::gpu::{Backend, Gpu};
+use icemelt_framework::residency::Side;
 use icemelt_framework::scene::load_text;
 use icemelt_framework::Simulation;
 
@@ -38,39 +39,58 @@ const SCENE: &str = r#"(
              (type: "PhaseTransition"), (type: "Diagnostics")],
 )"#;
 
-fn run(gpu: Option<Arc<Gpu>>) -> (Vec<f32>, Vec<f64>, Vec<f64>) {
+/// Two touching bricks, one at -30 C and one at -1 C, conduction only: heat flows from the
+/// warm brick to the cold one and some of the warm brick reaches the melting point.
+const BRICKS: &str = r#"(
+    frames: 10, frame_time: 0.0333333, substeps: 2, thermal_speedup: 3000.0,
+    domain: (min: (-0.02, 0.0, -0.02), max: (0.02, 0.04, 0.02)),
+    objects: [
+        (shape: Box(size: (0.02, 0.01, 0.02)), center: (0.0, 0.005, 0.0), temperature: 243.15),
+        (shape: Box(size: (0.02, 0.01, 0.02)), center: (0.0, 0.015, 0.0), temperature: 272.15),
+    ],
+    effects: ["conduction"],
+    stages: [(type: "Voxelize", params: (cell: Size(0.002))), (type: "Conduction"), (type: "Diagnostics")],
+)"#;
+
+fn sim(text: &str, gpu: Option<Arc<Gpu>>) -> Simulation {
     let reg = icemelt_stages::registry();
-    let loaded = load_text(SCENE, "gpu.ron", ".".into(), &[], &reg).unwrap();
+    let loaded = load_text(text, "gpu.ron", ".".into(), &[], &reg).unwrap();
     let mut s = Simulation::new(loaded, &reg, "models".into()).unwrap();
     s.set_gpu(gpu);
     s.init().unwrap();
+    s
+}
+
+fn run(gpu: Option<Arc<Gpu>>) -> (Vec<f32>, Vec<f64>, Vec<f64>) {
+    let mut s = sim(SCENE, gpu);
     let (mut absorbed, mut drift) = (vec![], vec![]);
     for _ in 0..20 {
         let r = s.step().unwrap();
         absorbed.push(r.get("energy_absorbed_J").unwrap());
         drift.push(r.get("mass_drift_rel").unwrap());
     }
+    s.sync_host().unwrap();
     let t = s.store.read::<f32>("temperature").unwrap().to_vec();
     (t, absorbed, drift)
 }
 
+fn worst(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max)
+}
+
 #[test]
-fn air_heat_on_the_gpu_matches_the_cpu_and_conserves_mass() {
+fn air_heat_and_conduction_on_the_gpu_match_the_cpu_and_conserve_mass() {
     let Some(g) = gpu() else { return };
     let adapter = g.adapter.clone();
     let (t_cpu, e_cpu, _) = run(None);
     let (t_gpu, e_gpu, drift) = run(Some(g));
-    assert_eq!(t_cpu.len(), t_gpu.len());
     // f32 on the GPU against f64 on the CPU: temperatures within 1 mK, heat within 1e-4.
-    let worst = t_cpu
-        .iter()
-        .zip(&t_gpu)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
-    assert!(
-        worst < 1e-3,
-        "{adapter}: temperatures differ by up to {worst} K"
-    );
+    let w = worst(&t_cpu, &t_gpu);
+    assert!(w < 1e-3, "{adapter}: temperatures differ by up to {w} K");
     for (a, b) in e_cpu.iter().zip(&e_gpu) {
         assert!(
             (a - b).abs() <= 1e-4 * a.abs(),
@@ -81,4 +101,115 @@ fn air_heat_on_the_gpu_matches_the_cpu_and_conserves_mass() {
     for d in drift {
         assert!(d.abs() < 1e-6, "{adapter}: mass drift {d}");
     }
+}
+
+#[test]
+fn conduction_on_the_gpu_matches_the_cpu_and_keeps_the_heat() {
+    let Some(g) = gpu() else { return };
+    let adapter = g.adapter.clone();
+    let mut cpu = sim(BRICKS, None);
+    let mut dev = sim(BRICKS, Some(g));
+    let t0: Vec<f32> = cpu.store.read::<f32>("temperature").unwrap().to_vec();
+    let (mut balance, mut stored0, mut substeps) = (0.0f64, None, 0.0);
+    for _ in 0..10 {
+        cpu.step().unwrap();
+        let r = dev.step().unwrap();
+        // No source: the heat stored (sensible + latent) stays what it was.
+        let stored = r.get("energy_stored_J").unwrap();
+        let s0 = *stored0.get_or_insert(stored);
+        balance = balance.max((stored - s0).abs());
+        substeps += r.get("conduction_substeps").unwrap();
+    }
+    dev.sync_host().unwrap();
+    let (tc, tg) = (
+        cpu.store.read::<f32>("temperature").unwrap().to_vec(),
+        dev.store.read::<f32>("temperature").unwrap().to_vec(),
+    );
+    let moved = worst(&t0, &tc);
+    assert!(
+        moved > 1.0,
+        "heat should flow between the bricks (moved {moved} K)"
+    );
+    // f32 substeps on the device against f64 on the CPU: the rounding of each substep's
+    // fluxes accumulates over the internal substeps (measured on lavapipe: 1.2 mK after 960);
+    // allow 10 mK, 1/3000 of the 29 K range.
+    let w = worst(&tc, &tg);
+    eprintln!("{adapter}: conduction CPU vs GPU: {w} K after {substeps} substeps; stored heat moved by {balance} J");
+    assert!(
+        w < 0.01,
+        "{adapter}: temperatures differ by up to {w} K after {substeps} internal substeps"
+    );
+    let (lc, lg) = (
+        cpu.store.read::<f32>("latent_heat").unwrap().to_vec(),
+        dev.store.read::<f32>("latent_heat").unwrap().to_vec(),
+    );
+    let scale = lc.iter().fold(1e-9f32, |m, &x| m.max(x.abs()));
+    assert!(
+        worst(&lc, &lg) <= 1e-3 * scale,
+        "{adapter}: latent heat differs"
+    );
+    // |sum m c T| is ~1e3 J here; the balance must close to 1e-6 of the heat moved.
+    let heat_moved: f64 = {
+        let m = cpu.store.read::<f32>("mass").unwrap();
+        m.iter()
+            .zip(t0.iter().zip(&tc))
+            .map(|(m, (a, b))| (*m as f64) * 2100.0 * (*a as f64 - *b as f64).abs())
+            .sum::<f64>()
+            / 2.0
+    };
+    assert!(
+        balance < 1e-5 * heat_moved,
+        "{adapter}: stored heat changed by {balance} J with {heat_moved} J moved"
+    );
+}
+
+#[test]
+fn copies_happen_only_where_a_side_reads_a_column_written_on_the_other() {
+    let Some(g) = gpu() else { return };
+    let mut s = sim(SCENE, Some(g));
+    let device: Vec<&str> = s
+        .plan
+        .stages
+        .iter()
+        .zip(s.sides())
+        .filter(|(_, side)| **side == Side::Device)
+        .map(|(p, _)| p.name.as_str())
+        .collect();
+    assert_eq!(device, ["AirHeat", "Conduction"]);
+    // The plan: AirHeat uploads what it touches; PhaseTransition (host) downloads what the
+    // device stages wrote.
+    let copies = s.planned_copies();
+    let before = |stage: &str, to: Side| {
+        copies
+            .iter()
+            .filter(|c| c.before == stage && c.to == to)
+            .flat_map(|c| c.columns.clone())
+            .collect::<Vec<_>>()
+    };
+    let down = before("PhaseTransition", Side::Host);
+    for f in ["temperature", "temperature_lo", "latent_heat"] {
+        assert!(
+            down.iter().any(|c| c == f),
+            "no download of {f}: {copies:?}"
+        );
+    }
+    assert!(before("Conduction", Side::Host).is_empty());
+    assert!(
+        !before("Conduction", Side::Device)
+            .iter()
+            .any(|c| c == "temperature"),
+        "temperature is fresh on the device after AirHeat: {copies:?}"
+    );
+    // The run: frame 1 uploads the mirrors; a later frame moves less, and every frame
+    // reports its bytes.
+    let first = s.step().unwrap().get("gpu_upload_bytes").unwrap();
+    let mut later = f64::INFINITY;
+    for _ in 0..4 {
+        let r = s.step().unwrap();
+        later = later.min(r.get("gpu_upload_bytes").unwrap());
+        assert!(r.get("gpu_download_bytes").unwrap() > 0.0);
+    }
+    assert!(first > 0.0 && later < first, "uploads {first} then {later}");
+    let t = s.transfers().unwrap();
+    assert!(t.uploads > 0 && t.downloads > 0 && t.upload_bytes > 0);
 }

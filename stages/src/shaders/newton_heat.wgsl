@@ -1,18 +1,30 @@
-// AirHeat on the GPU: the heat each particle takes from the air over one step, integrated
-// exactly (stages/src/air_heat.rs::newton_heat, in f32). One invocation per particle.
+// AirHeat on the device (stages/src/air_heat.rs): the heat each exposed ice particle takes
+// from the air over one step, integrated exactly (newton_heat, in f32), deposited into its
+// temperature pair and latent heat (heat.rs), and summed per workgroup in a fixed tree order
+// so that the host books the same total on every run.
 struct Params {
-    ta: f32,  // air temperature, K
-    dt: f32,  // thermal step, s
-    n: u32,   // particles
-    pad: u32,
+    ta: f32,          // air temperature, K
+    dt: f32,          // thermal step, s
+    hf: f32,          // h_air x voxel face area, W/K per face
+    n: u32,           // particles
+    dims: vec3<u32>,  // lattice cells per axis
+    normal_area: u32, // 1: faces scaled by the staircase factor (AreaModel::Normal)
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
-@group(0) @binding(1) var<storage, read> g: array<f32>;   // conductance h A, W/K (0: not exposed)
-@group(0) @binding(2) var<storage, read> mc: array<f32>;  // heat capacity m c, J/K
-@group(0) @binding(3) var<storage, read> t: array<f32>;   // temperature, K
-@group(0) @binding(4) var<storage, read> tm: array<f32>;  // melting point, K
-@group(0) @binding(5) var<storage, read_write> q: array<f32>; // heat taken, J
+@group(0) @binding(1) var<storage, read> air_faces: array<u32>;
+@group(0) @binding(2) var<storage, read> mass: array<f32>;
+@group(0) @binding(3) var<storage, read> object: array<u32>;
+@group(0) @binding(4) var<storage, read> phase: array<u32>;
+@group(0) @binding(5) var<storage, read_write> temp: array<f32>;
+@group(0) @binding(6) var<storage, read_write> temp_lo: array<f32>;
+@group(0) @binding(7) var<storage, read_write> latent: array<f32>;
+@group(0) @binding(8) var<storage, read> materials: array<vec4<f32>>; // c, T_m, k, -
+@group(0) @binding(9) var<storage, read> cells: array<u32>;
+@group(0) @binding(10) var<storage, read> lattice: array<u32>;
+@group(0) @binding(11) var<storage, read_write> partial: array<f32>;  // J per workgroup
+
+var<workgroup> sums: array<f32, 64>;
 
 // 1 - exp(-x), accurate for small x.
 fn one_minus_exp(x: f32) -> f32 {
@@ -22,38 +34,81 @@ fn one_minus_exp(x: f32) -> f32 {
     return 1.0 - exp(-x);
 }
 
+// Heat from air over dt with conductance g (W/K), heat capacity c (J/K), temperature t.
+fn newton_heat(g: f32, c: f32, t: f32, ta: f32, tm: f32, dt: f32) -> f32 {
+    if (g <= 0.0 || dt <= 0.0) {
+        return 0.0;
+    }
+    if (t >= tm && ta >= tm) {
+        return g * (ta - tm) * dt;
+    }
+    let tau = c / g;
+    if (ta > tm && t < tm) {
+        let ts = tau * log((ta - t) / (ta - tm));
+        if (dt <= ts) {
+            return c * (ta - t) * one_minus_exp(dt / tau);
+        }
+        return c * (tm - t) + g * (ta - tm) * (dt - ts);
+    }
+    var goal = ta;
+    if (t > tm) {
+        goal = max(tm, ta);
+    }
+    return c * (goal - t) * one_minus_exp(dt / tau);
+}
+
+// True over staircase area at cell c (exposure.rs::staircase_factor).
+fn staircase(c: vec3<i32>) -> f32 {
+    var g = vec3<f32>(0.0);
+    for (var dz = -1; dz <= 1; dz++) {
+        for (var dy = -1; dy <= 1; dy++) {
+            for (var dx = -1; dx <= 1; dx++) {
+                let d = vec3<i32>(dx, dy, dz);
+                if (any(d != vec3<i32>(0)) && occupant(c + d, P.dims) != NONE) {
+                    let v = vec3<f32>(d);
+                    g += v / length(v);
+                }
+            }
+        }
+    }
+    let len = length(g);
+    if (len < 1e-3) {
+        return 1.0;
+    }
+    let nn = abs(g / len);
+    return 1.0 / (nn.x + nn.y + nn.z);
+}
+
 @compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) id: vec3<u32>) {
+fn main(@builtin(global_invocation_id) id: vec3<u32>,
+        @builtin(local_invocation_index) li: u32,
+        @builtin(workgroup_id) wg: vec3<u32>) {
     let i = id.x;
-    if (i >= P.n) {
-        return;
-    }
-    let G = g[i];
-    if (G <= 0.0 || P.dt <= 0.0) {
-        q[i] = 0.0;
-        return;
-    }
-    let T = t[i];
-    let Tm = tm[i];
-    let Ta = P.ta;
-    let C = mc[i];
-    if (T >= Tm && Ta >= Tm) {
-        q[i] = G * (Ta - Tm) * P.dt;
-        return;
-    }
-    let tau = C / G;
-    if (Ta > Tm && T < Tm) {
-        let ts = tau * log((Ta - T) / (Ta - Tm));
-        if (P.dt <= ts) {
-            q[i] = C * (Ta - T) * one_minus_exp(P.dt / tau);
-        } else {
-            q[i] = C * (Tm - T) + G * (Ta - Tm) * (P.dt - ts);
+    var q = 0.0;
+    if (i < P.n && phase[i] == 0u && air_faces[i] > 0u) {
+        let mat = materials[object[i]];
+        var factor = 1.0;
+        if (P.normal_area == 1u && cells[i] != NONE) {
+            factor = staircase(cell_coords(cells[i], P.dims));
         }
-    } else {
-        var goal = Ta;
-        if (T > Tm) {
-            goal = max(Tm, Ta);
+        let g = P.hf * f32(air_faces[i]) * factor;
+        let c = mass[i] * mat.x;
+        let t = vec2<f32>(temp[i], temp_lo[i]);
+        q = newton_heat(g, c, t.x + t.y, P.ta, mat.y, P.dt);
+        let r = deposit(q, c, mat.y, t, latent[i]);
+        temp[i] = r.x;
+        temp_lo[i] = r.y;
+        latent[i] = r.z;
+    }
+    sums[li] = q;
+    workgroupBarrier();
+    for (var s = 32u; s > 0u; s = s >> 1u) {
+        if (li < s) {
+            sums[li] = sums[li] + sums[li + s];
         }
-        q[i] = C * (goal - T) * one_minus_exp(P.dt / tau);
+        workgroupBarrier();
+    }
+    if (li == 0u) {
+        partial[wg.x] = sums[0];
     }
 }

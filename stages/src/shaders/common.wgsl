@@ -1,0 +1,61 @@
+// Helpers shared by the icemelt kernels (prepended to each kernel's source). A kernel that
+// uses the lattice helpers declares `lattice: array<u32>` (particle per linear cell, NONE for
+// none); WGSL resolves module-scope names in any order.
+
+const NONE: u32 = 0xffffffffu;
+
+// (hi, lo) + x as a renormalised pair (two-sum): the low bits an f32 would drop are kept, as
+// the compensated columns on the CPU do (stages/src/compensated.rs).
+fn pair_add(p: vec2<f32>, x: f32) -> vec2<f32> {
+    let s = p.x + x;
+    let bb = s - p.x;
+    let err = (p.x - (s - bb)) + (x - bb);
+    let lo = p.y + err;
+    let h = s + lo;
+    return vec2<f32>(h, lo - (h - s));
+}
+
+// Heat dq (J) into a particle of heat capacity mc (J/K) and melting point tm (K): sensible
+// heat below tm, latent heat e (J) at it; heat removed takes latent heat back first
+// (stages/src/heat.rs::deposit_f64). Returns (T hi, T lo, e).
+fn deposit(dq: f32, mc: f32, tm: f32, t: vec2<f32>, e: f32) -> vec3<f32> {
+    var tt = t;
+    var ee = e;
+    let below = (tm - tt.x) - tt.y;
+    if (dq >= 0.0) {
+        var room = 0.0;
+        if (below > 0.0) {
+            room = mc * below;
+        }
+        if (dq <= room) {
+            tt = pair_add(tt, dq / mc);
+        } else {
+            if (below > 0.0) {
+                tt = vec2<f32>(tm, 0.0);
+            }
+            ee = ee + (dq - room);
+        }
+    } else {
+        let take = min(-dq, ee);
+        ee = ee - take;
+        let rest = -dq - take;
+        if (rest > 0.0 && mc > 0.0) {
+            tt = pair_add(tt, -rest / mc);
+        }
+    }
+    return vec3<f32>(tt.x, tt.y, ee);
+}
+
+// (i, j, k) of a linear cell on a lattice of `dims` cells.
+fn cell_coords(l: u32, dims: vec3<u32>) -> vec3<i32> {
+    return vec3<i32>(i32(l % dims.x), i32((l / dims.x) % dims.y), i32(l / (dims.x * dims.y)));
+}
+
+// The particle in cell c, or NONE (also outside the lattice).
+fn occupant(c: vec3<i32>, dims: vec3<u32>) -> u32 {
+    if (any(c < vec3<i32>(0)) || any(vec3<u32>(c) >= dims)) {
+        return NONE;
+    }
+    let u = vec3<u32>(c);
+    return lattice[u.x + dims.x * (u.y + dims.y * u.z)];
+}
