@@ -3,6 +3,9 @@
 
 use std::fmt::Write as _;
 use std::path::Path;
+use std::sync::Arc;
+
+use icemelt_framework::gpu::Gpu;
 
 use crate::framework::error::Error;
 use crate::framework::report::RunSummary;
@@ -79,8 +82,20 @@ pub struct BenchRow {
     pub summary: RunSummary,
 }
 
-/// Runs one benchmark scene for `frames` frames with no file outputs.
+/// Runs one benchmark scene for `frames` frames with no file outputs, on the process's backend
+/// ([`crate::use_backend`]).
 pub fn run_one(configs: &Path, row: &'static PaperRow, frames: u32) -> Result<BenchRow, Error> {
+    run_on(configs, row, frames, None)
+}
+
+/// [`run_one`] with the device chosen here: `Some(None)` forces the CPU, `Some(Some(gpu))` the
+/// GPU, `None` keeps the process's backend.
+pub fn run_on(
+    configs: &Path,
+    row: &'static PaperRow,
+    frames: u32,
+    gpu: Option<Option<Arc<Gpu>>>,
+) -> Result<BenchRow, Error> {
     let registry = crate::registry();
     let overrides = vec![format!("frames={frames}"), "outputs=[]".to_string()];
     let mut sim = crate::prepare(
@@ -88,6 +103,9 @@ pub fn run_one(configs: &Path, row: &'static PaperRow, frames: u32) -> Result<Be
         &overrides,
         &registry,
     )?;
+    if let Some(g) = gpu {
+        sim.set_gpu(g);
+    }
     let particles = sim.store.len();
     let summary = sim.run(None, |_| {})?;
     Ok(BenchRow {
@@ -95,6 +113,46 @@ pub fn run_one(configs: &Path, row: &'static PaperRow, frames: u32) -> Result<Be
         particles,
         summary,
     })
+}
+
+/// Per-stage CPU and GPU times of one scene, for the stages with a device path, as Markdown
+/// rows `| bench | stage | CPU ms | GPU ms | GPU / CPU |` (medians per frame), then the
+/// simulation totals (means) with the bytes copied per frame.
+pub fn backend_rows(cpu: &BenchRow, gpu: &BenchRow) -> String {
+    let mut s = String::new();
+    for g in gpu.summary.stages.iter().filter(|st| st.side == "device") {
+        let Some(c) = cpu.summary.stages.iter().find(|st| st.name == g.name) else {
+            continue;
+        };
+        let (a, b) = (c.median_ms(), g.median_ms());
+        let _ = writeln!(
+            s,
+            "| {} | {} | {a:.2} | {b:.2} | {:.2}x |",
+            cpu.paper.name,
+            g.name,
+            b / a.max(1e-9)
+        );
+    }
+    let (a, b) = (cpu.summary.simulation_ms(), gpu.summary.simulation_ms());
+    let copies = gpu
+        .summary
+        .transfers
+        .map(|t| {
+            format!(
+                ", {:.0} KiB copied per frame",
+                (t.upload_bytes + t.download_bytes) as f64
+                    / gpu.summary.frames.max(1) as f64
+                    / 1024.0
+            )
+        })
+        .unwrap_or_default();
+    let _ = writeln!(
+        s,
+        "| {} | simulation total (mean{copies}) | {a:.2} | {b:.2} | {:.2}x |",
+        cpu.paper.name,
+        b / a.max(1e-9)
+    );
+    s
 }
 
 /// The Table-2 comparison as Markdown.

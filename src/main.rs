@@ -72,6 +72,11 @@ enum Command {
         /// rendering times beside the paper's Table 3.
         #[arg(long, value_name = "FRAMES_RENDERED")]
         render: Option<u32>,
+        /// Instead of Table 2: run each scene on the CPU and on the GPU (an adapter is
+        /// required; lavapipe on a machine without one) and print the per-stage times of the
+        /// stages with a device path side by side.
+        #[arg(long)]
+        cpu_vs_gpu: bool,
     },
 }
 
@@ -162,11 +167,13 @@ fn dispatch(command: Option<Command>) -> Result<()> {
             configs,
             json,
             render,
+            cpu_vs_gpu,
         }) => {
             let frames = if full { 1000 } else { frames };
-            match render {
-                Some(n) => bench_render(frames, n, only, configs),
-                None => bench(frames, only, configs, json),
+            match (render, cpu_vs_gpu) {
+                (Some(n), _) => bench_render(frames, n, only, configs),
+                (None, true) => bench_backends(frames, only, configs, json),
+                (None, false) => bench(frames, only, configs, json),
             }
         }
         Some(Command::Stages) => {
@@ -196,6 +203,53 @@ fn bench(frames: u32, only: Vec<String>, configs: PathBuf, json: Option<PathBuf>
         rows.push(r);
     }
     print!("{}", icemelt::bench::table(&rows, frames));
+    if let Some(p) = json {
+        std::fs::write(&p, serde_json::to_string_pretty(&records)?)
+            .with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn bench_backends(
+    frames: u32,
+    only: Vec<String>,
+    configs: PathBuf,
+    json: Option<PathBuf>,
+) -> Result<()> {
+    use icemelt::framework::gpu::{Backend, Gpu};
+    let gpu =
+        std::sync::Arc::new(Gpu::open(Backend::Gpu)?.context("--cpu-vs-gpu needs a GPU adapter")?);
+    let mut text = format!(
+        "CPU ({} threads) vs GPU ({}), median ms per frame over {frames} frames; copies are timed with the stage that needs them.\n\n| bench | stage | CPU ms | GPU ms | GPU / CPU |\n|---|---|---:|---:|---:|\n",
+        rayon::current_num_threads(),
+        gpu.adapter
+    );
+    let mut records = vec![];
+    for row in icemelt::bench::TABLE_2.iter() {
+        let key = row.scene.trim_end_matches(".ron");
+        if !only.is_empty() && !only.iter().any(|o| o == key) {
+            continue;
+        }
+        eprintln!("bench: {} ({frames} frames, CPU then GPU)", row.scene);
+        let cpu = icemelt::bench::run_on(&configs, row, frames, Some(None))?;
+        let dev = icemelt::bench::run_on(&configs, row, frames, Some(Some(gpu.clone())))?;
+        text.push_str(&icemelt::bench::backend_rows(&cpu, &dev));
+        let stages = |r: &icemelt::bench::BenchRow| {
+            r.summary
+                .stages
+                .iter()
+                .map(|s| (s.name.clone(), (s.side, s.median_ms())))
+                .collect::<std::collections::BTreeMap<_, _>>()
+        };
+        records.push(serde_json::json!({
+            "bench": row.name, "frames": frames, "adapter": gpu.adapter,
+            "cpu_stages_median_ms": stages(&cpu), "gpu_stages_median_ms": stages(&dev),
+            "cpu_simulation_ms": cpu.summary.simulation_ms(),
+            "gpu_simulation_ms": dev.summary.simulation_ms(),
+            "gpu_transfers": dev.summary.transfers,
+        }));
+    }
+    print!("{text}");
     if let Some(p) = json {
         std::fs::write(&p, serde_json::to_string_pretty(&records)?)
             .with_context(|| format!("cannot write {}", p.display()))?;

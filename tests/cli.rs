@@ -341,7 +341,9 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
         };
         assert_eq!(side("AirHeat").as_deref(), Some("device"));
         assert_eq!(side("Conduction").as_deref(), Some("device"));
-        assert_eq!(side("SphFluid").as_deref(), Some("host"));
+        assert_eq!(side("SphFluid").as_deref(), Some("device"));
+        assert_eq!(side("IceWaterAttraction").as_deref(), Some("device"));
+        assert_eq!(side("PhaseTransition").as_deref(), Some("host"));
         assert!(timings["gpu_transfers"]["upload_bytes"].as_u64().unwrap() > 0);
         let csv = std::fs::read_to_string(out.join("diagnostics.csv")).unwrap();
         let head: Vec<&str> = csv.lines().next().unwrap().split(',').collect();

@@ -18,8 +18,12 @@ use icemelt_framework::{
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::device_tables::numbered;
 use crate::fields::*;
 use crate::sparse_grid::{SparseGrid, DENSITY_FIELD};
+use icemelt_framework::bytemuck;
+use icemelt_framework::gpu::{groups, Gpu};
+use icemelt_framework::wgpu;
 
 /// The volume function f(X) of Eq. 4.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -112,6 +116,29 @@ impl DensityField {
         z: &[f32],
         open: &[u32],
     ) -> SparseGrid {
+        let band = self.band(lat, phase, pos, vol, z, open);
+        let h = self.radius * lat.spacing;
+        let values: HashMap<IVec3, f32> = band
+            .corners
+            .par_iter()
+            .map(|&q| (q, self.phi(band.grid.point(q), lat, h, pos, &band.weights)))
+            .collect();
+        SparseGrid {
+            values,
+            ..band.grid
+        }
+    }
+
+    /// The narrow band: the cubes and corners to sample and f(X) per particle.
+    fn band(
+        &self,
+        lat: &Lattice,
+        phase: &[u32],
+        pos: &[Vec3],
+        vol: &[f32],
+        z: &[f32],
+        open: &[u32],
+    ) -> Band {
         let v_init = lat.cell_volume();
         let h = self.radius * lat.spacing;
         // f(X) per particle (0 for water: it is drawn as metaballs, not by this field).
@@ -152,22 +179,103 @@ impl DensityField {
             .collect();
         corners.sort_unstable_by_key(|c| (c.z, c.y, c.x));
         corners.dedup();
-        let values: HashMap<IVec3, f32> = corners
-            .par_iter()
-            .map(|&q| {
-                (
-                    q,
-                    self.phi(origin + q.as_vec3() * gs, lat, h, pos, &weights),
-                )
-            })
-            .collect();
-        SparseGrid {
-            origin,
-            spacing: gs,
-            iso: self.iso,
-            cubes,
-            values,
+        Band {
+            grid: SparseGrid {
+                origin,
+                spacing: gs,
+                iso: self.iso,
+                cubes,
+                values: HashMap::new(),
+            },
+            corners,
+            weights,
         }
+    }
+
+    /// The device path: the band on the host, Phi at its corners by a kernel on the device
+    /// mirror of the positions (weights and corners up, values down).
+    fn sample_device(
+        &self,
+        ctx: &StageCtx<'_>,
+        gpu: &Gpu,
+        lat: &Lattice,
+    ) -> Result<SparseGrid, StageError> {
+        let band = {
+            let (phase, vol, z, open) = (
+                ctx.read::<u32>(PHASE.name)?,
+                ctx.read::<f32>(ICE_VOLUME.name)?,
+                ctx.read::<f32>(VIRTUAL_WATER.name)?,
+                ctx.read::<u32>(OPEN_FACES.name)?,
+            );
+            // Positions of ice particles never change on the device (only water moves there),
+            // but the band needs them on the host: the lattice gives every ice centre.
+            let pos: Vec<Vec3> = (0..phase.len())
+                .map(|p| match ctx.cell_of(p) {
+                    Ok(Some(c)) => lat.centre(c),
+                    _ => Vec3::ZERO,
+                })
+                .collect();
+            self.band(lat, &phase, &pos, &vol, &z, &open)
+        };
+        let m = band.corners.len();
+        if m == 0 {
+            return Ok(band.grid);
+        }
+        let g = &band.grid;
+        let mut p: Vec<u8> = vec![];
+        for v in [lat.origin.x, lat.origin.y, lat.origin.z, lat.spacing] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [lat.dims[0], lat.dims[1], lat.dims[2], m as u32] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [
+            g.origin.x,
+            g.origin.y,
+            g.origin.z,
+            g.spacing,
+            self.radius * lat.spacing,
+        ] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        p.extend_from_slice(&[0u8; 12]);
+        let storage = wgpu::BufferUsages::STORAGE;
+        let params = ctx.upload("density params", &p, wgpu::BufferUsages::UNIFORM)?;
+        let corners: Vec<i32> = band.corners.iter().flat_map(|c| [c.x, c.y, c.z]).collect();
+        let corners_buf = ctx.upload("corners", bytemuck::cast_slice(&corners), storage)?;
+        let weights = ctx.upload("weights", bytemuck::cast_slice(&band.weights), storage)?;
+        let values = gpu.storage("density values", m as u64 * 4);
+        let (_, lattice) = ctx.device_structure()?;
+        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
+        let pipeline = gpu.pipeline("density", DENSITY_WGSL, "phi").map_err(fail)?;
+        let group = gpu
+            .bind(
+                "density",
+                &pipeline,
+                &numbered(vec![
+                    params.as_entire_binding(),
+                    corners_buf.as_entire_binding(),
+                    ctx.device_binding(POSITION.name)?,
+                    weights.as_entire_binding(),
+                    lattice.as_entire_binding(),
+                    values.as_entire_binding(),
+                ]),
+            )
+            .map_err(fail)?;
+        gpu.dispatch("density", &[(&pipeline, &group, groups(m, 64))])
+            .map_err(fail)?;
+        let out = ctx.read_back(&[(&values, m as u64 * 4)])?;
+        let vals: &[f32] = bytemuck::cast_slice(&out[0]);
+        let values = band
+            .corners
+            .iter()
+            .copied()
+            .zip(vals.iter().copied())
+            .collect();
+        Ok(SparseGrid {
+            values,
+            ..band.grid
+        })
     }
 
     /// Phi at `x`: the particles of the lattice cells within h, with their centres and f(X)
@@ -194,10 +302,25 @@ impl DensityField {
     }
 }
 
+/// What [`DensityField::band`] finds: the grid without values, the corners to sample in
+/// (z, y, x) order, and f(X) per particle.
+struct Band {
+    grid: SparseGrid,
+    corners: Vec<IVec3>,
+    weights: Vec<f32>,
+}
+
+/// The WGSL kernel of [`DensityField`]'s device path.
+const DENSITY_WGSL: &str = concat!(
+    include_str!("shaders/common.wgsl"),
+    include_str!("shaders/density.wgsl")
+);
+
 #[typetag::serde]
 impl Stage for DensityField {
     fn info(&self) -> StageInfo {
         StageInfo::new("MC construction")
+            .gpu()
             .effect("surface")
             .rate(Rate::OutputFrames)
             .read_key(Key::Particles)
@@ -231,6 +354,12 @@ impl Stage for DensityField {
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("DensityField needs the ice lattice".into()))?;
+        if let Some(gpu) = ctx.gpu() {
+            let grid = self.sample_device(ctx, gpu, lat)?;
+            ctx.record_count("field_cubes", grid.cubes.len() as f64);
+            ctx.set_resource(DENSITY_FIELD, grid)?;
+            return Ok(());
+        }
         let grid = {
             let (phase, pos, vol, z, open) = (
                 ctx.read::<u32>(PHASE.name)?,

@@ -31,3 +31,91 @@ pub fn numbered(resources: Vec<BindingResource<'_>>) -> Vec<(u32, BindingResourc
         .map(|(i, r)| (i as u32, r))
         .collect()
 }
+
+/// The kernels of `shaders/grid.wgsl` and the bindings each uses (30: grid parameters, 31:
+/// the points as `vec4<f32>`, 32-35: keys, counts, cell starts, sorted indices), in the order
+/// they run.
+pub const GRID_KERNELS: [(&str, &[u32]); 5] = [
+    ("grid_clear", &[30, 33]),
+    ("grid_count", &[30, 31, 32, 33]),
+    ("grid_scan", &[30, 33, 34]),
+    ("grid_scatter", &[30, 32, 33, 35]),
+    ("grid_sort", &[30, 34, 35]),
+];
+
+/// The buffers of a device neighbour grid (`shaders/grid.wgsl`) over `n` points.
+pub struct DeviceGrid {
+    /// Grid parameters (binding 30).
+    pub params: icemelt_framework::wgpu::Buffer,
+    /// Cell key per point, counts/cursors, cell starts, sorted point indices (32-35).
+    pub buffers: [icemelt_framework::wgpu::Buffer; 4],
+    /// Cells.
+    pub ncell: u32,
+    /// Points.
+    pub n: usize,
+}
+
+impl DeviceGrid {
+    /// Cells of edge `cell` (m) over `lo..hi`, as [`crate::neighbours::Grid`] lays them out.
+    pub fn new(
+        ctx: &icemelt_framework::StageCtx<'_>,
+        gpu: &icemelt_framework::gpu::Gpu,
+        lo: icemelt_framework::glam::Vec3,
+        hi: icemelt_framework::glam::Vec3,
+        cell: f32,
+        n: usize,
+    ) -> Result<Self, icemelt_framework::StageError> {
+        let dims = ((hi - lo) / cell)
+            .ceil()
+            .as_uvec3()
+            .max(icemelt_framework::glam::UVec3::ONE);
+        let ncell = dims.x * dims.y * dims.z;
+        let mut p: Vec<u8> = vec![];
+        for v in [lo.x, lo.y, lo.z, cell] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [dims.x, dims.y, dims.z, n as u32, ncell, 0, 0, 0] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        let params = ctx.upload(
+            "grid params",
+            &p,
+            icemelt_framework::wgpu::BufferUsages::UNIFORM,
+        )?;
+        let cells = (ncell as u64 + 1) * 4;
+        let buffers = [
+            gpu.storage("grid keys", n as u64 * 4),
+            gpu.storage("grid counts", cells),
+            gpu.storage("grid starts", cells),
+            gpu.storage("grid sorted", n as u64 * 4),
+        ];
+        Ok(DeviceGrid {
+            params,
+            buffers,
+            ncell,
+            n,
+        })
+    }
+
+    /// Bindings 30 and 32-35 (the caller adds 31, its points).
+    pub fn bindings(&self) -> Vec<(u32, BindingResource<'_>)> {
+        let mut v = vec![(30, self.params.as_entire_binding())];
+        for (i, b) in self.buffers.iter().enumerate() {
+            v.push((32 + i as u32, b.as_entire_binding()));
+        }
+        v
+    }
+
+    /// Workgroups of each of [`GRID_KERNELS`].
+    pub fn workgroups(&self) -> [u32; 5] {
+        use icemelt_framework::gpu::groups;
+        let (n, c) = (self.n, self.ncell as usize);
+        [
+            groups(c + 1, 64),
+            groups(n, 64),
+            1,
+            groups(n, 64),
+            groups(c, 64),
+        ]
+    }
+}

@@ -13,8 +13,11 @@ use icemelt_framework::{
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::device_tables::{DeviceGrid, GRID_KERNELS};
 use crate::fields::*;
 use crate::neighbours::Grid;
+use icemelt_framework::gpu::{groups, Gpu};
+use icemelt_framework::wgpu;
 
 /// Attraction of water particles to ice and to each other.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -61,10 +64,111 @@ impl StageType for IceWaterAttraction {
     ];
 }
 
+/// The WGSL kernels of [`IceWaterAttraction`]'s device path.
+const ATTRACTION_WGSL: &str = concat!(
+    include_str!("shaders/common.wgsl"),
+    include_str!("shaders/grid.wgsl"),
+    include_str!("shaders/attraction.wgsl")
+);
+
+impl IceWaterAttraction {
+    /// Pull strengths (k_ice, k_water, m^2/s^2), reach r (m) and the distance floor (m^2).
+    fn constants(&self, ctx: &StageCtx<'_>, dx: f32) -> (f32, f32, f32, f32) {
+        let gmag = ctx.scene().gravity.length().max(1e-6);
+        (
+            self.ice_strength * gmag * dx,
+            self.water_strength * gmag * dx,
+            self.radius * dx,
+            (0.5 * dx) * (0.5 * dx),
+        )
+    }
+
+    /// The device path: gather the water positions, build the grid, one kernel for the pull.
+    fn run_device(&self, ctx: &StageCtx<'_>, gpu: &Gpu) -> Result<(), StageError> {
+        let lat = ctx
+            .lattice()?
+            .ok_or_else(|| StageError::Other("IceWaterAttraction needs the ice lattice".into()))?;
+        let (k_ice, k_water, r, floor_d2) = self.constants(ctx, lat.spacing);
+        let water: Vec<u32> = ctx
+            .read::<u32>(PHASE.name)?
+            .iter()
+            .enumerate()
+            .filter(|(_, &p)| p == WATER)
+            .map(|(i, _)| i as u32)
+            .collect();
+        let nw = water.len();
+        let mut p: Vec<u8> = vec![];
+        for v in [lat.origin.x, lat.origin.y, lat.origin.z, lat.spacing] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [lat.dims[0], lat.dims[1], lat.dims[2], nw as u32] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [k_ice, k_water, r, floor_d2] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [self.radius.ceil() as u32, 0, 0, 0] {
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        let storage = wgpu::BufferUsages::STORAGE;
+        let params = ctx.upload("attraction params", &p, wgpu::BufferUsages::UNIFORM)?;
+        let water_buf = ctx.upload(
+            "water",
+            icemelt_framework::bytemuck::cast_slice(&water),
+            storage,
+        )?;
+        let wx = gpu.storage("attraction points", nw as u64 * 16);
+        let scene = ctx.scene();
+        let grid = DeviceGrid::new(ctx, gpu, scene.domain.min, scene.domain.max, r, nw)?;
+        let (_, lattice) = ctx.device_structure()?;
+        let mut all = vec![
+            (0, params.as_entire_binding()),
+            (1, water_buf.as_entire_binding()),
+            (2, ctx.device_binding(POSITION.name)?),
+            (3, ctx.device_binding(EXTERNAL_ACCEL.name)?),
+            (4, lattice.as_entire_binding()),
+            (8, wx.as_entire_binding()),
+            (31, wx.as_entire_binding()),
+        ];
+        all.extend(grid.bindings());
+        let kernels: Vec<(&str, &[u32], u32)> =
+            std::iter::once(("gather", &[0, 1, 2, 8][..], groups(nw, 64)))
+                .chain(
+                    GRID_KERNELS
+                        .iter()
+                        .zip(grid.workgroups())
+                        .map(|((n, b), w)| (*n, *b, w)),
+                )
+                .chain(std::iter::once((
+                    "attract",
+                    &[0, 1, 2, 3, 4, 8, 30, 34, 35][..],
+                    groups(nw, 64),
+                )))
+                .collect();
+        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
+        let mut built = vec![];
+        for (entry, used, wg) in &kernels {
+            let pipeline = gpu
+                .pipeline("attraction", ATTRACTION_WGSL, entry)
+                .map_err(fail)?;
+            let entries: Vec<_> = all
+                .iter()
+                .filter(|(b, _)| used.contains(b))
+                .cloned()
+                .collect();
+            let group = gpu.bind(entry, &pipeline, &entries).map_err(fail)?;
+            built.push((pipeline, group, *wg));
+        }
+        let passes: Vec<_> = built.iter().map(|(p, g, w)| (p, g, *w)).collect();
+        gpu.dispatch("attraction", &passes).map_err(fail)
+    }
+}
+
 #[typetag::serde]
 impl Stage for IceWaterAttraction {
     fn info(&self) -> StageInfo {
         StageInfo::new("motion of particles")
+            .gpu()
             .effect("drops")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
@@ -104,17 +208,15 @@ impl Stage for IceWaterAttraction {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        if let Some(gpu) = ctx.gpu() {
+            return self.run_device(ctx, gpu);
+        }
         let scene = ctx.scene();
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("IceWaterAttraction needs the ice lattice".into()))?;
         let dx = lat.spacing;
-        let r = self.radius * dx;
-        let gmag = scene.gravity.length().max(1e-6);
-        let (k_ice, k_water) = (
-            self.ice_strength * gmag * dx,
-            self.water_strength * gmag * dx,
-        );
+        let (k_ice, k_water, r, floor_d2) = self.constants(ctx, dx);
         let reach = self.radius.ceil() as i32;
         let (phase_col, pos_col) = (
             ctx.read::<u32>(PHASE.name)?,
@@ -124,7 +226,6 @@ impl Stage for IceWaterAttraction {
         let water: Vec<usize> = (0..phase.len()).filter(|&i| phase[i] == WATER).collect();
         let wx: Vec<Vec3> = water.iter().map(|&i| pos[i]).collect();
         let grid = Grid::build(&wx, scene.domain.min, scene.domain.max, r);
-        let floor_d2 = (0.5 * dx) * (0.5 * dx);
         let acc: Vec<Vec3> = (0..water.len())
             .into_par_iter()
             .map(|k| {

@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use icemelt_framework::glam::Vec3;
 use icemelt_framework::gpu::{Backend, Gpu};
 use icemelt_framework::residency::Side;
 use icemelt_framework::scene::load_text;
@@ -212,4 +213,209 @@ fn copies_happen_only_where_a_side_reads_a_column_written_on_the_other() {
     assert!(first > 0.0 && later < first, "uploads {first} then {later}");
     let t = s.transfers().unwrap();
     assert!(t.uploads > 0 && t.downloads > 0 && t.upload_bytes > 0);
+}
+
+/// A 12 mm ice cube on a floor and a block of 216 water particles falling onto it, pulled by
+/// the ice-water attraction (`ATTRACTION` is replaced by the stage or by nothing).
+const SPLASH: &str = r#"(
+    frames: 6, frame_time: 0.0333333, substeps: 2,
+    domain: (min: (-0.02, 0.0, -0.02), max: (0.02, 0.05, 0.02)),
+    objects: [(shape: Box(size: (0.012, 0.012, 0.012)), center: (0.0, 0.006, 0.0), temperature: 263.15)],
+    planes: [(height: 0.0)],
+    effects: ["drops"], outputs: ["particles_vtk"], output_every: 1000,
+    stages: [(type: "Voxelize", params: (cell: Cells(8))), ATTRACTION (type: "SphFluid"),
+             (type: "Diagnostics")],
+)"#;
+
+/// Runs [`SPLASH`]; `nudge` (m) moves the first particle's start along (1, 1, 1).
+fn splash(
+    gpu: Option<Arc<Gpu>>,
+    frames: usize,
+    attraction: bool,
+    nudge: f32,
+) -> (Vec<Vec3>, Vec<f32>, f64, Vec<Vec3>) {
+    use icemelt_framework::Value;
+    let stage = if attraction {
+        r#"(type: "IceWaterAttraction"),"#
+    } else {
+        ""
+    };
+    let mut s = sim(&SPLASH.replace("ATTRACTION", stage), gpu);
+    let spacing = 0.0015f32;
+    for i in 0..6 {
+        for j in 0..6 {
+            for k in 0..6 {
+                let x = Vec3::new(i as f32 - 2.5, j as f32, k as f32 - 2.5) * spacing
+                    + Vec3::new(0.002, 0.02, 0.001)
+                    + Vec3::splat(if i + j + k == 0 { nudge } else { 0.0 });
+                s.store
+                    .push(
+                        &[
+                            ("phase", Value::U32(1)),
+                            ("mass", Value::F32(1000.0 * spacing.powi(3))),
+                            ("position", Value::Vec3(x)),
+                        ],
+                        None,
+                    )
+                    .unwrap();
+            }
+        }
+    }
+    let mut substeps = 0.0;
+    for _ in 0..frames {
+        substeps += s.step().unwrap().get("sph_substeps").unwrap();
+    }
+    s.sync_host().unwrap();
+    let phase = s.store.read::<u32>("phase").unwrap().to_vec();
+    let pick = |col: Vec<Vec3>| -> Vec<Vec3> {
+        col.into_iter()
+            .zip(&phase)
+            .filter(|(_, &p)| p == 1)
+            .map(|(x, _)| x)
+            .collect()
+    };
+    let x = pick(s.store.read::<Vec3>("position").unwrap().to_vec());
+    let rho: Vec<f32> = s
+        .store
+        .read::<f32>("density")
+        .unwrap()
+        .iter()
+        .zip(&phase)
+        .filter(|(_, &p)| p == 1)
+        .map(|(r, _)| *r)
+        .collect();
+    let ext = pick(
+        s.store
+            .read::<Vec3>("external_acceleration")
+            .unwrap()
+            .to_vec(),
+    );
+    let lat = s.store.lattice().unwrap();
+    let in_ice = x
+        .iter()
+        .filter(|p| lat.occupied(lat.cell_of_point(**p)))
+        .count();
+    assert_eq!(in_ice, 0, "water particles inside ice voxels");
+    (x, rho, substeps, ext)
+}
+
+#[test]
+fn sph_on_the_gpu_matches_the_cpu() {
+    let Some(g) = gpu() else { return };
+    let adapter = g.adapter.clone();
+    // Two frames: the block falls freely and starts to hit the ice; after that the contact
+    // makes the flow chaotic and f32 rounding differences grow.
+    let (xc, rc, sc, _) = splash(None, 2, false, 0.0);
+    let (xg, rg, sg, _) = splash(Some(g), 2, false, 0.0);
+    assert_eq!(xc.len(), 216);
+    let dx = xc
+        .iter()
+        .zip(&xg)
+        .map(|(a, b)| a.distance(*b))
+        .fold(0.0f32, f32::max);
+    let drho = rc
+        .iter()
+        .zip(&rg)
+        .map(|(a, b)| (a - b).abs() / a)
+        .fold(0.0f32, f32::max);
+    eprintln!(
+        "{adapter}: SPH CPU vs GPU after {sc} / {sg} substeps: positions {dx} m, densities {drho}"
+    );
+    assert_eq!(sc, sg, "{adapter}: substep counts differ");
+    assert!(dx < 1e-5, "{adapter}: positions differ by up to {dx} m");
+    assert!(
+        drho < 1e-3,
+        "{adapter}: densities differ by up to {drho} (relative)"
+    );
+}
+
+#[test]
+fn attraction_on_the_gpu_matches_the_cpu_and_the_coupled_flow_stays_sane() {
+    let Some(g) = gpu() else { return };
+    let adapter = g.adapter.clone();
+    // One frame: the pull of the first substeps is the same to f32 rounding.
+    let (_, _, _, ec) = splash(None, 1, true, 0.0);
+    let (_, _, _, eg) = splash(Some(g.clone()), 1, true, 0.0);
+    let scale = ec.iter().map(|a| a.length()).fold(0.0f32, f32::max);
+    let dext = ec
+        .iter()
+        .zip(&eg)
+        .map(|(a, b)| a.distance(*b))
+        .fold(0.0f32, f32::max)
+        / scale;
+    assert!(
+        scale > 1.0,
+        "the attraction should act (largest {scale} m/s^2)"
+    );
+    assert!(
+        dext < 1e-3,
+        "{adapter}: attraction differs by {dext} of the largest"
+    );
+    // Longer, the 1/d pull makes the splash chaotic: on the CPU alone, moving one particle's
+    // start by 0.1 um moves the block's centre of mass by about 1.7 mm after 4 frames. So the
+    // coupled GPU run is held to the invariants (finite, inside the domain, out of the ice
+    // voxels: checked in `splash`) and its centre of mass to within 3x that spread of the
+    // CPU's.
+    let (xc, ..) = splash(None, 4, true, 0.0);
+    let (xn, ..) = splash(None, 4, true, 1e-7);
+    let (xg, ..) = splash(Some(g), 4, true, 0.0);
+    let centre = |x: &[Vec3]| x.iter().copied().sum::<Vec3>() / x.len() as f32;
+    for p in &xg {
+        assert!(p.is_finite(), "{adapter}: non-finite position");
+        assert!(
+            p.y >= 0.0 && p.y <= 0.05 && p.x.abs() <= 0.02 && p.z.abs() <= 0.02,
+            "{p}"
+        );
+    }
+    let d = centre(&xc).distance(centre(&xg));
+    let spread = centre(&xc).distance(centre(&xn));
+    eprintln!("{adapter}: coupled flow, centres of mass {d} m apart after 4 frames (CPU spread {spread} m)");
+    assert!(
+        spread > 0.0 && d < 3.0 * spread.max(1e-4),
+        "{adapter}: centres of mass {d} m apart, CPU spread {spread} m"
+    );
+}
+
+#[test]
+fn density_field_on_the_gpu_matches_the_cpu() {
+    use icemelt_stages::sparse_grid::SparseGrid;
+    let Some(g) = gpu() else { return };
+    let adapter = g.adapter.clone();
+    let text = SCENE
+        .replace(
+            r#"effects: ["air", "conduction", "melting"],"#,
+            r#"effects: ["air", "conduction", "melting", "surface"], outputs: ["surface_vtk"], output_every: 1,"#,
+        )
+        .replace(
+            r#"(type: "Diagnostics")"#,
+            r#"(type: "DensityField"), (type: "MarchingCubes"), (type: "Diagnostics")"#,
+        );
+    let field = |gpu| {
+        let mut s = sim(&text, gpu);
+        for _ in 0..8 {
+            s.step().unwrap();
+        }
+        let f = s
+            .resources
+            .get::<SparseGrid>("density_field")
+            .unwrap()
+            .clone();
+        f
+    };
+    let (a, b) = (field(None), field(Some(g)));
+    assert_eq!(a.cubes, b.cubes, "{adapter}: different bands");
+    assert!(a.values.len() > 1000);
+    let worst = a
+        .values
+        .iter()
+        .map(|(k, v)| (v - b.values[k]).abs())
+        .fold(0.0f32, f32::max);
+    eprintln!(
+        "{adapter}: density field CPU vs GPU at {} corners: {worst}",
+        a.values.len()
+    );
+    assert!(
+        worst < 1e-4,
+        "{adapter}: field values differ by up to {worst}"
+    );
 }
