@@ -125,12 +125,16 @@ pub fn backend_rows(cpu: &BenchRow, gpu: &BenchRow) -> String {
             continue;
         };
         let (a, b) = (c.median_ms(), g.median_ms());
+        // A stage the CPU skipped on most frames has a median of 0: no ratio.
+        let ratio = if a >= 0.01 {
+            format!("{:.2}x", b / a)
+        } else {
+            "-".into()
+        };
         let _ = writeln!(
             s,
-            "| {} | {} | {a:.2} | {b:.2} | {:.2}x |",
-            cpu.paper.name,
-            g.name,
-            b / a.max(1e-9)
+            "| {} | {} | {a:.2} | {b:.2} | {ratio} |",
+            cpu.paper.name, g.name
         );
     }
     let (a, b) = (cpu.summary.simulation_ms(), gpu.summary.simulation_ms());

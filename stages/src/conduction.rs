@@ -76,7 +76,7 @@ impl Conduction {
     /// min, read back: 4 bytes), then one dispatch per internal substep on ping-pong buffers,
     /// all in one submission. f32 with compensated
     /// temperatures; the CPU path works in f64.
-    /// Returns the internal substeps taken (`None`: no links).
+    /// Returns the internal substeps taken (`None`: no links, or a uniform temperature).
     fn run_device(&self, ctx: &StageCtx<'_>, gpu: &Gpu) -> Result<Option<u64>, StageError> {
         let n = ctx.len();
         let (dims, dx, v_init) = {
@@ -103,7 +103,12 @@ impl Conduction {
         let wg = groups(n, 64);
         // Links and the stability limit.
         let p0 = ctx.upload("conduction params", &params(0.0), uniform)?;
-        let ratio = ctx.upload("ratio", &f32::INFINITY.to_bits().to_le_bytes(), storage)?;
+        let inf = f32::INFINITY.to_bits();
+        let ratio = ctx.upload(
+            "ratio and range",
+            icemelt_framework::bytemuck::cast_slice(&[inf, inf, 0u32]),
+            storage,
+        )?;
         let links = gpu.storage("conduction links", n as u64 * 64);
         let stability = gpu
             .pipeline("conduction", CONDUCTION_WGSL, "build_links")
@@ -122,6 +127,7 @@ impl Conduction {
                     (12, materials.as_entire_binding()),
                     (13, cells.as_entire_binding()),
                     (14, lattice.as_entire_binding()),
+                    (6, ctx.device_binding(TEMPERATURE.name)?),
                     (15, ratio.as_entire_binding()),
                     (16, links.as_entire_binding()),
                 ],
@@ -129,9 +135,10 @@ impl Conduction {
             .map_err(fail)?;
         gpu.dispatch("conduction stability", &[(&stability, &group, wg)])
             .map_err(fail)?;
-        let bits = ctx.read_back(&[(&ratio, 4)])?;
-        let min_ratio = f32::from_le_bytes(bits[0][..4].try_into().expect("4 bytes")) as f64;
-        if !min_ratio.is_finite() {
+        let back = ctx.read_back(&[(&ratio, 12)])?;
+        let bits: &[u32] = icemelt_framework::bytemuck::cast_slice(&back[0]);
+        let min_ratio = f32::from_bits(bits[0]) as f64;
+        if !min_ratio.is_finite() || bits[1] == bits[2] {
             return Ok(None);
         }
         let dt = ctx.thermal_dt();

@@ -14,9 +14,13 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::constants::SIGMA;
+use crate::device_tables::material_table;
 use crate::fields::*;
 use crate::heat::{deposit, ENERGY_ABSORBED};
 use crate::photons::{cosine_direction, sphere_direction, trace};
+use icemelt_framework::bytemuck;
+use icemelt_framework::gpu::{groups, Gpu};
+use icemelt_framework::wgpu;
 
 /// Ledger key: radiant energy emitted by the sources, J.
 pub const EMITTED: &str = "radiation_emitted_J";
@@ -65,6 +69,7 @@ macro_rules! radiation_stage {
         impl Stage for $name {
             fn info(&self) -> StageInfo {
                 StageInfo::new("heat transfer")
+                    .gpu()
                     .effect("radiation")
                     .rate(Rate::Substep)
                     .read_key(Key::Particles)
@@ -112,7 +117,21 @@ macro_rules! radiation_stage {
                     .filter(|(_, s)| matches!(s.shape, $matches))
                     .collect();
                 for (i, s) in sources {
-                    radiate(ctx, i, &s, self.photons, self.absorptivity as f64)?;
+                    if let Some(gpu) = ctx.gpu() {
+                        let (absorbed, total) = radiate_device(
+                            ctx,
+                            gpu,
+                            i,
+                            &s,
+                            self.photons,
+                            self.absorptivity as f64,
+                        )?;
+                        ctx.ledger_add(ENERGY_ABSORBED, absorbed);
+                        ctx.ledger_add(EMITTED, total);
+                        ctx.ledger_add(ESCAPED, total - absorbed);
+                    } else {
+                        radiate(ctx, i, &s, self.photons, self.absorptivity as f64)?;
+                    }
                 }
                 Ok(())
             }
@@ -133,6 +152,139 @@ radiation_stage!(
     SourceShape::Point { .. }
 );
 
+/// Energy a source emits in a step of `dt` thermal seconds, J.
+fn emitted(s: &HeatSource, dt: f64) -> f64 {
+    match &s.shape {
+        SourceShape::Panel { size, .. } => {
+            s.emissivity as f64
+                * SIGMA
+                * (s.temperature as f64).powi(4)
+                * (size.x * size.y) as f64
+                * dt
+        }
+        SourceShape::Point { power, .. } => *power as f64 * dt,
+    }
+}
+
+/// The WGSL kernels of the device path.
+const PHOTONS_WGSL: &str = concat!(
+    include_str!("shaders/common.wgsl"),
+    include_str!("shaders/photons.wgsl")
+);
+
+/// The device path of one source for one step: photons traced and counted per particle on
+/// the device (integer atomics: exact), heat deposited there; the ice-hit count comes back
+/// (8 bytes) so the ledger books `hits x E_p x absorptivity` exactly. Returns (absorbed,
+/// emitted), J.
+fn radiate_device(
+    ctx: &StageCtx<'_>,
+    gpu: &Gpu,
+    index: usize,
+    s: &HeatSource,
+    n: u32,
+    absorptivity: f64,
+) -> Result<(f64, f64), StageError> {
+    let total = emitted(s, ctx.thermal_dt());
+    let e_p = total / n as f64;
+    let lat = ctx
+        .lattice()?
+        .ok_or_else(|| StageError::Other("radiation needs the ice lattice".into()))?;
+    let seed = ctx.seed((index as u64) << 32);
+    let (kind, center, normal, size) = match &s.shape {
+        SourceShape::Panel {
+            center,
+            normal,
+            size,
+        } => (0u32, *center, normal.normalize(), *size),
+        SourceShape::Point { position, .. } => (
+            1,
+            *position,
+            icemelt_framework::glam::Vec3::Y,
+            icemelt_framework::glam::Vec2::ZERO,
+        ),
+    };
+    let mut p: Vec<u8> = vec![];
+    let mut f = |v: f32| p.extend_from_slice(&v.to_le_bytes());
+    f(lat.origin.x);
+    f(lat.origin.y);
+    f(lat.origin.z);
+    f(lat.spacing);
+    let words =
+        |p: &mut Vec<u8>, v: &[u32]| v.iter().for_each(|w| p.extend_from_slice(&w.to_le_bytes()));
+    words(&mut p, &[lat.dims[0], lat.dims[1], lat.dims[2], n]);
+    for v in [center.x, center.y, center.z] {
+        p.extend_from_slice(&v.to_le_bytes());
+    }
+    words(&mut p, &[kind]);
+    for v in [normal.x, normal.y, normal.z] {
+        p.extend_from_slice(&v.to_le_bytes());
+    }
+    words(&mut p, &[seed as u32]);
+    for v in [size.x, size.y] {
+        p.extend_from_slice(&v.to_le_bytes());
+    }
+    words(&mut p, &[(seed >> 32) as u32, ctx.len() as u32]);
+    p.extend_from_slice(&((e_p * absorptivity) as f32).to_le_bytes());
+    words(&mut p, &[0, 0, 0]);
+    let params = ctx.upload("photon params", &p, wgpu::BufferUsages::UNIFORM)?;
+    let materials = ctx.upload(
+        "materials",
+        &material_table(ctx.scene()),
+        wgpu::BufferUsages::STORAGE,
+    )?;
+    let hits = gpu.storage("photon hits", ctx.len() as u64 * 4);
+    let totals = gpu.storage("photon totals", 8);
+    let (_, lattice) = ctx.device_structure()?;
+    let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
+    let trace_k = gpu
+        .pipeline("photons", PHOTONS_WGSL, "trace")
+        .map_err(fail)?;
+    let deposit_k = gpu
+        .pipeline("photons", PHOTONS_WGSL, "deposit_hits")
+        .map_err(fail)?;
+    let g1 = gpu
+        .bind(
+            "photon trace",
+            &trace_k,
+            &[
+                (0, params.as_entire_binding()),
+                (1, lattice.as_entire_binding()),
+                (2, hits.as_entire_binding()),
+                (3, totals.as_entire_binding()),
+            ],
+        )
+        .map_err(fail)?;
+    let g2 = gpu
+        .bind(
+            "photon deposit",
+            &deposit_k,
+            &[
+                (0, params.as_entire_binding()),
+                (2, hits.as_entire_binding()),
+                (3, totals.as_entire_binding()),
+                (4, ctx.device_binding(MASS.name)?),
+                (5, ctx.device_binding(OBJECT.name)?),
+                (6, ctx.device_binding(PHASE.name)?),
+                (7, ctx.device_binding(TEMPERATURE.name)?),
+                (8, ctx.device_binding(TEMPERATURE_LO.name)?),
+                (9, ctx.device_binding(LATENT_HEAT.name)?),
+                (10, materials.as_entire_binding()),
+            ],
+        )
+        .map_err(fail)?;
+    gpu.dispatch(
+        "photons",
+        &[
+            (&trace_k, &g1, groups(n as usize, 64).min(65_535)),
+            (&deposit_k, &g2, groups(ctx.len(), 64)),
+        ],
+    )
+    .map_err(fail)?;
+    let back = ctx.read_back(&[(&totals, 8)])?;
+    let counts: &[u32] = bytemuck::cast_slice(&back[0]);
+    Ok((counts[0] as f64 * e_p * absorptivity, total))
+}
+
 /// Emits, traces and deposits the photons of one source for one step.
 fn radiate(
     ctx: &mut StageCtx<'_>,
@@ -142,16 +294,7 @@ fn radiate(
     absorptivity: f64,
 ) -> Result<(), StageError> {
     let dt = ctx.thermal_dt();
-    let total = match &s.shape {
-        SourceShape::Panel { size, .. } => {
-            s.emissivity as f64
-                * SIGMA
-                * (s.temperature as f64).powi(4)
-                * (size.x * size.y) as f64
-                * dt
-        }
-        SourceShape::Point { power, .. } => *power as f64 * dt,
-    };
+    let total = emitted(s, dt);
     let e_p = total / n as f64;
     let seeds: Vec<u64> = (0..n.div_ceil(crate::photons::BATCH) as u64)
         .map(|b| ctx.seed(((index as u64) << 32) | b))

@@ -306,7 +306,10 @@ fn sph_on_the_gpu_matches_the_cpu() {
     // Two frames: the block falls freely and starts to hit the ice; after that the contact
     // makes the flow chaotic and f32 rounding differences grow.
     let (xc, rc, sc, _) = splash(None, 2, false, 0.0);
-    let (xg, rg, sg, _) = splash(Some(g), 2, false, 0.0);
+    let (xg, rg, sg, _) = splash(Some(g.clone()), 2, false, 0.0);
+    // Deterministic: the grid's cells are sorted, the maxima are exact, sums run in order.
+    let (xg2, rg2, ..) = splash(Some(g), 2, false, 0.0);
+    assert!(xg == xg2 && rg == rg2, "{adapter}: two GPU runs differ");
     assert_eq!(xc.len(), 216);
     let dx = xc
         .iter()
@@ -418,4 +421,67 @@ fn density_field_on_the_gpu_matches_the_cpu() {
         worst < 1e-4,
         "{adapter}: field values differ by up to {worst}"
     );
+}
+
+/// A 16-cell cube under a radiant panel and beside a point heater, radiation only.
+const RADIANT: &str = r#"(
+    frames: 6, frame_time: 0.0333333, substeps: 2, thermal_speedup: 300.0, seed: 7,
+    domain: (min: (-0.04, 0.0, -0.04), max: (0.04, 0.08, 0.04)),
+    objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.01, 0.0), temperature: 263.15)],
+    planes: [(height: 0.0)],
+    sources: [
+        (shape: Panel(center: (0.0, 0.05, 0.0), normal: (0.0, -1.0, 0.0), size: (0.04, 0.04)),
+         temperature: 600.0, emissivity: 0.9),
+        (shape: Point(position: (0.03, 0.01, 0.0), power: 20.0)),
+    ],
+    effects: ["radiation"],
+    stages: [(type: "Voxelize", params: (cell: Cells(16))), (type: "PanelRadiation"),
+             (type: "PointRadiation"), (type: "Diagnostics")],
+)"#;
+
+#[test]
+fn photon_tracing_on_the_gpu_keeps_the_budget_and_matches_the_cpu_statistically() {
+    let Some(g) = gpu() else { return };
+    let adapter = g.adapter.clone();
+    let run = |gpu: Option<Arc<Gpu>>| {
+        let mut s = sim(RADIANT, gpu);
+        let mut rows = vec![];
+        for _ in 0..6 {
+            let r = s.step().unwrap();
+            rows.push((
+                r.get("energy_absorbed_J").unwrap(),
+                r.get("energy_stored_J").unwrap(),
+            ));
+        }
+        s.sync_host().unwrap();
+        let led = (
+            s.ledger.get("radiation_emitted_J"),
+            s.ledger.get("radiation_escaped_J"),
+        );
+        let t = s.store.read::<f32>("temperature").unwrap().to_vec();
+        (rows, led, t)
+    };
+    let (cpu, led_c, _) = run(None);
+    let (dev, led_g, t1) = run(Some(g.clone()));
+    let (_, _, t2) = run(Some(g));
+    // The budget: absorbed + escaped = emitted, and the same emission as the CPU.
+    let (absorbed, stored) = *dev.last().unwrap();
+    assert!(
+        ((absorbed + led_g.1) - led_g.0).abs() <= 1e-9 * led_g.0,
+        "{adapter}: budget"
+    );
+    assert!((led_c.0 - led_g.0).abs() <= 1e-12 * led_c.0);
+    // The heat landed is the CPU's to within photon noise (20,000 photons a step: ~0.4%).
+    let a_cpu = cpu.last().unwrap().0;
+    eprintln!("{adapter}: photons: absorbed {absorbed} J (GPU) vs {a_cpu} J (CPU) of {} J emitted; stored {stored} J", led_g.0);
+    assert!(
+        (absorbed - a_cpu).abs() <= 0.03 * a_cpu,
+        "{adapter}: absorbed {absorbed} J vs {a_cpu} J on the CPU"
+    );
+    // The heat stored is the heat booked, and the device path is deterministic.
+    assert!(
+        (stored - absorbed).abs() <= 1e-5 * absorbed,
+        "{adapter}: stored {stored} J, absorbed {absorbed} J"
+    );
+    assert_eq!(t1, t2, "{adapter}: two GPU runs differ");
 }

@@ -27,7 +27,8 @@ struct Params {
 @group(0) @binding(12) var<storage, read> materials: array<vec4<f32>>; // c, T_m, k, -
 @group(0) @binding(13) var<storage, read> cells: array<u32>;
 @group(0) @binding(14) var<storage, read> lattice: array<u32>;
-@group(0) @binding(15) var<storage, read_write> ratio: atomic<u32>; // min C / sum G, f32 bits
+// min C / sum G, min T, max T (f32 bits: positive floats order as their bits)
+@group(0) @binding(15) var<storage, read_write> ratio: array<atomic<u32>, 3>;
 @group(0) @binding(16) var<storage, read_write> links: array<Link>;
 
 // A particle's links: neighbours (NONE past n), conductances G (W/K), capacity C = m c (J/K),
@@ -83,9 +84,9 @@ fn conductance(a: u32, b: u32) -> f32 {
 }
 
 
-// Links of every particle, and the explicit stability limit: min over particles holding a
-// tenth of their ice of C / sum G (positive floats order as their bits, so an atomic min is
-// exact and independent of the order).
+// Links of every particle, the explicit stability limit (min over particles holding a tenth
+// of their ice of C / sum G) and the temperature range; atomic min / max on the bits of
+// positive floats are exact and independent of the order.
 @compute @workgroup_size(64)
 fn build_links(@builtin(global_invocation_id) id: vec3<u32>) {
     let a = id.x;
@@ -117,8 +118,11 @@ fn build_links(@builtin(global_invocation_id) id: vec3<u32>) {
     l.tm = materials[object[a]].y;
     links[a] = l;
     if (sum > 0.0 && area(a) > pow(0.1, 2.0 / 3.0)) {
-        atomicMin(&ratio, bitcast<u32>(l.cap / sum));
+        atomicMin(&ratio[0], bitcast<u32>(l.cap / sum));
     }
+    // A uniform temperature (the CPU path's skip) needs no substeps.
+    atomicMin(&ratio[1], bitcast<u32>(t_in[a]));
+    atomicMax(&ratio[2], bitcast<u32>(t_in[a]));
 }
 
 // One internal substep.
