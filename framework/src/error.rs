@@ -139,6 +139,14 @@ pub enum Error {
     /// Bad graph.
     #[error(transparent)]
     Graph(#[from] GraphError),
+    /// A bad graph, with the scene file that asked for it.
+    #[error("{file}: {source}")]
+    SceneGraph {
+        /// The scene file.
+        file: String,
+        /// The problem.
+        source: GraphError,
+    },
     /// A stage failed.
     #[error("stage '{stage}' failed: {source}")]
     Stage {
@@ -171,6 +179,7 @@ impl Error {
         match self {
             Error::Scene(_)
             | Error::Graph(_)
+            | Error::SceneGraph { .. }
             | Error::Output { .. }
             | Error::Plugin(_)
             | Error::Gpu(_) => true,

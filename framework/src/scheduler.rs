@@ -90,7 +90,12 @@ impl Simulation {
         } = loaded;
         let resolved = resolved_ron(&scene);
         let stages = std::mem::take(&mut scene.stages.0);
-        let plan = plan(stages, &scene.effects, &scene.outputs, registry)?;
+        let plan = plan(stages, &scene.effects, &scene.outputs, registry).map_err(|source| {
+            Error::SceneGraph {
+                file: file.clone(),
+                source,
+            }
+        })?;
         let mut store = Store::new();
         let mut resources = Resources::default();
         for p in &plan.stages {

@@ -113,7 +113,9 @@ impl Scene {
         }
         c.range("frames", self.frames as f64, 1.0, 10_000_000.0, "frames");
         c.above("frame_time", self.frame_time, 0.0, "s");
-        c.range("frame_time", self.frame_time, 0.0, 1e6, "s");
+        if self.frame_time.is_finite() && self.frame_time > 0.0 {
+            c.range("frame_time", self.frame_time, 0.0, 1e6, "s");
+        }
         c.range("substeps", self.substeps as f64, 1.0, 100_000.0, "-");
         c.range("thermal_speedup", self.thermal_speedup, 1e-6, 1e9, "-");
 
