@@ -51,6 +51,13 @@ pub const ICE: u32 = 0;
 /// `phase` value of water particles.
 pub const WATER: u32 = 1;
 
+/// Indices of the water particles, in store order.
+pub fn water_indices(phase: &[u32]) -> Vec<u32> {
+    (0..phase.len() as u32)
+        .filter(|&i| phase[i as usize] == WATER)
+        .collect()
+}
+
 /// Low part of the ice volume (compensated f32 pair: V = ice_volume + ice_volume_lo), m^3.
 pub const ICE_VOLUME_LO: FieldSpec = FieldSpec::f32(
     "ice_volume_lo",

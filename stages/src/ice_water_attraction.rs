@@ -89,13 +89,7 @@ impl IceWaterAttraction {
             .lattice()?
             .ok_or_else(|| StageError::Other("IceWaterAttraction needs the ice lattice".into()))?;
         let (k_ice, k_water, r, floor_d2) = self.constants(ctx, lat.spacing);
-        let water: Vec<u32> = ctx
-            .read::<u32>(PHASE.name)?
-            .iter()
-            .enumerate()
-            .filter(|(_, &p)| p == WATER)
-            .map(|(i, _)| i as u32)
-            .collect();
+        let water = water_indices(&ctx.read::<u32>(PHASE.name)?);
         let nw = water.len();
         let mut p: Vec<u8> = vec![];
         for v in [lat.origin.x, lat.origin.y, lat.origin.z, lat.spacing] {

@@ -136,13 +136,7 @@ impl SphFluid {
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
-        let water: Vec<u32> = ctx
-            .read::<u32>(PHASE.name)?
-            .iter()
-            .enumerate()
-            .filter(|(_, &p)| p == WATER)
-            .map(|(i, _)| i as u32)
-            .collect();
+        let water = water_indices(&ctx.read::<u32>(PHASE.name)?);
         let nw = water.len();
         let vmax_particle = {
             let m = ctx.read::<f32>(MASS.name)?;
@@ -362,12 +356,9 @@ impl Stage for SphFluid {
             .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
         let g = scene.gravity;
         let (lo, hi) = (scene.domain.min, scene.domain.max);
-        let water: Vec<usize> = ctx
-            .read::<u32>(PHASE.name)?
-            .iter()
-            .enumerate()
-            .filter(|(_, &p)| p == WATER)
-            .map(|(i, _)| i)
+        let water: Vec<usize> = water_indices(&ctx.read::<u32>(PHASE.name)?)
+            .into_iter()
+            .map(|i| i as usize)
             .collect();
         let nw = water.len();
         let (mass, ext): (Vec<f32>, Vec<Vec3>) = {
