@@ -21,7 +21,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::compensated;
-use crate::device_tables::material_table;
+use crate::device_tables::{material_table, opaque_zero};
 use crate::fields::*;
 use crate::heat::deposit_f64;
 use icemelt_framework::gpu::{groups, Gpu};
@@ -146,6 +146,7 @@ impl Conduction {
         let h = dt / steps as f64;
         // Substeps: A = the store's mirrors, B = scratch.
         let p1 = ctx.upload("conduction params", &params(h as f32), uniform)?;
+        let opaque = opaque_zero(ctx)?;
         let b: Vec<wgpu::Buffer> = (0..3)
             .map(|_| gpu.storage("conduction scratch", n as u64 * 4))
             .collect();
@@ -173,7 +174,11 @@ impl Conduction {
             v
         }
         let step_entries = |from, to| -> Result<wgpu::BindGroup, StageError> {
-            let mut v = vec![(0, p1.as_entire_binding()), (16, links.as_entire_binding())];
+            let mut v = vec![
+                (0, p1.as_entire_binding()),
+                (16, links.as_entire_binding()),
+                (63, opaque.as_entire_binding()),
+            ];
             v.extend(sets(from, to));
             gpu.bind("conduction step", &step, &v).map_err(fail)
         };

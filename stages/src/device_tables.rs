@@ -119,3 +119,16 @@ impl DeviceGrid {
         ]
     }
 }
+
+/// The zero that `shaders/common.wgsl` reads at binding 63 so that the compiler cannot fold
+/// the error terms of its compensated sums (a 16-byte uniform; bind it to every kernel that
+/// deposits heat).
+pub fn opaque_zero(
+    ctx: &icemelt_framework::StageCtx<'_>,
+) -> Result<icemelt_framework::wgpu::Buffer, icemelt_framework::StageError> {
+    ctx.upload(
+        "opaque zero",
+        &[0u8; 16],
+        icemelt_framework::wgpu::BufferUsages::UNIFORM,
+    )
+}

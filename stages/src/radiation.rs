@@ -14,7 +14,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::constants::SIGMA;
-use crate::device_tables::material_table;
+use crate::device_tables::{material_table, opaque_zero};
 use crate::fields::*;
 use crate::heat::{deposit, ENERGY_ABSORBED};
 use crate::photons::{cosine_direction, sphere_direction, trace};
@@ -234,6 +234,7 @@ fn radiate_device(
     )?;
     let hits = gpu.storage("photon hits", ctx.len() as u64 * 4);
     let totals = gpu.storage("photon totals", 8);
+    let opaque = opaque_zero(ctx)?;
     let (_, lattice) = ctx.device_structure()?;
     let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
     let trace_k = gpu
@@ -269,6 +270,7 @@ fn radiate_device(
                 (8, ctx.device_binding(TEMPERATURE_LO.name)?),
                 (9, ctx.device_binding(LATENT_HEAT.name)?),
                 (10, materials.as_entire_binding()),
+                (63, opaque.as_entire_binding()),
             ],
         )
         .map_err(fail)?;

@@ -40,10 +40,10 @@ const SCENE: &str = r#"(
              (type: "PhaseTransition"), (type: "Diagnostics")],
 )"#;
 
-/// Two touching bricks, one at -30 C and one at -1 C, conduction only: heat flows from the
-/// warm brick to the cold one and some of the warm brick reaches the melting point.
+/// Two touching bricks, one at -30 C and one at -1 C, conduction only, 100 s of heat flow
+/// in 10 internal substeps a step: heat flows from the warm brick to the cold one.
 const BRICKS: &str = r#"(
-    frames: 10, frame_time: 0.0333333, substeps: 2, thermal_speedup: 3000.0,
+    frames: 10, frame_time: 0.0333333, substeps: 2, thermal_speedup: 300.0,
     domain: (min: (-0.02, 0.0, -0.02), max: (0.02, 0.04, 0.02)),
     objects: [
         (shape: Box(size: (0.02, 0.01, 0.02)), center: (0.0, 0.005, 0.0), temperature: 243.15),
@@ -119,7 +119,7 @@ fn conduction_on_the_gpu_matches_the_cpu_and_keeps_the_heat() {
         let stored = r.get("energy_stored_J").unwrap();
         let s0 = *stored0.get_or_insert(stored);
         balance = balance.max((stored - s0).abs());
-        substeps += r.get("conduction_substeps").unwrap();
+        substeps += r.get("conduction_substeps").unwrap_or(0.0);
     }
     dev.sync_host().unwrap();
     let (tc, tg) = (
@@ -131,13 +131,13 @@ fn conduction_on_the_gpu_matches_the_cpu_and_keeps_the_heat() {
         moved > 1.0,
         "heat should flow between the bricks (moved {moved} K)"
     );
-    // f32 substeps on the device against f64 on the CPU: the rounding of each substep's
-    // fluxes accumulates over the internal substeps (measured on lavapipe: 1.2 mK after 960);
-    // allow 10 mK, 1/3000 of the 29 K range.
+    // f32 substeps with compensated temperatures on the device against f64 on the CPU:
+    // measured on lavapipe, the temperatures are identical after 100 internal substeps (the
+    // pairs keep ~1e-14); allow 1 mK.
     let w = worst(&tc, &tg);
     eprintln!("{adapter}: conduction CPU vs GPU: {w} K after {substeps} substeps; stored heat moved by {balance} J");
     assert!(
-        w < 0.01,
+        w < 1e-3,
         "{adapter}: temperatures differ by up to {w} K after {substeps} internal substeps"
     );
     let (lc, lg) = (
@@ -484,4 +484,53 @@ fn photon_tracing_on_the_gpu_keeps_the_budget_and_matches_the_cpu_statistically(
         "{adapter}: stored {stored} J, absorbed {absorbed} J"
     );
     assert_eq!(t1, t2, "{adapter}: two GPU runs differ");
+}
+
+/// The compensated sums of `shaders/common.wgsl` keep their low bits on the device: an
+/// optimiser that treats f32 sums as exact (lavapipe's does) folds a plain two-sum's error
+/// term to 0, and a thousand 0.1 uK steps on 273.15 K would vanish.
+#[test]
+fn compensated_sums_on_the_device_keep_their_low_bits() {
+    use icemelt_framework::bytemuck;
+    use icemelt_framework::wgpu::BufferUsages;
+    let Some(g) = gpu() else { return };
+    let src = format!(
+        "{}{}",
+        include_str!("../src/shaders/common.wgsl"),
+        r#"
+@group(0) @binding(0) var<storage, read_write> out: array<f32>;
+@group(0) @binding(1) var<storage, read> lattice: array<u32>;
+@compute @workgroup_size(1)
+fn main() {
+    var p = vec2<f32>(out[0], 0.0);
+    for (var i = 0; i < 1000; i++) {
+        p = pair_add(p, out[1]);
+    }
+    out[2] = p.x;
+    out[3] = p.y;
+}
+"#
+    );
+    let t0 = 273.15f32 - 4.0 * 3.0517578e-5;
+    let data = [t0, 1e-7, 0.0, 0.0];
+    let buf = g.buffer_with("pair", bytemuck::cast_slice(&data), BufferUsages::STORAGE);
+    let zero = g.buffer_with("opaque", &[0u8; 16], BufferUsages::UNIFORM);
+    let p = g.pipeline("pair test", &src, "main").unwrap();
+    let b = g
+        .bind(
+            "pair test",
+            &p,
+            &[(0, buf.as_entire_binding()), (63, zero.as_entire_binding())],
+        )
+        .unwrap();
+    g.dispatch("pair test", &[(&p, &b, 1)]).unwrap();
+    let out = g.read_back(&[(&buf, 16)]).unwrap();
+    let v: &[f32] = bytemuck::cast_slice(&out[0]);
+    let got = v[2] as f64 + v[3] as f64;
+    let want = t0 as f64 + 1000.0 * 1e-7f32 as f64;
+    assert!(
+        (got - want).abs() < 1e-8,
+        "{}: {got} K, expected {want} K (low bits lost)",
+        g.adapter
+    );
 }

@@ -4,14 +4,27 @@
 
 const NONE: u32 = 0xffffffffu;
 
-// (hi, lo) + x as a renormalised pair (two-sum): the low bits an f32 would drop are kept, as
-// the compensated columns on the CPU do (stages/src/compensated.rs).
+// A zero the compiler cannot see (binding 63, bound by every kernel that uses pair_add): the
+// sums below must be rounded as written, and an optimiser that treats f32 sums as exact
+// (lavapipe's does) folds the error term of a plain two-sum to 0 and loses the low bits.
+@group(0) @binding(63) var<uniform> OPAQUE: vec4<u32>;
+
+fn rounded(v: f32) -> f32 {
+    return select(v, 0.0, OPAQUE.x != 0u);
+}
+
+// (hi, lo) + x as a renormalised pair (Fast2Sum, |x| <= |hi|): the low bits an f32 would
+// drop are kept, as the compensated columns on the CPU do (stages/src/compensated.rs).
 fn pair_add(p: vec2<f32>, x: f32) -> vec2<f32> {
-    let s = p.x + x;
-    let bb = s - p.x;
-    let err = (p.x - (s - bb)) + (x - bb);
-    let lo = p.y + err;
-    let h = s + lo;
+    var a = p.x;
+    var b = x;
+    if (abs(b) > abs(a)) {
+        a = x;
+        b = p.x;
+    }
+    let s = rounded(a + b);
+    let lo = p.y + (b - (s - a));
+    let h = rounded(s + lo);
     return vec2<f32>(h, lo - (h - s));
 }
 
