@@ -132,3 +132,31 @@ pub fn opaque_zero(
         icemelt_framework::wgpu::BufferUsages::UNIFORM,
     )
 }
+
+/// Compiles kernel `entry` of `wgsl` (cached under `label`) and binds, from `all`, exactly
+/// the bindings `used` lists (an implicit layout holds no others).
+pub fn kernel(
+    gpu: &icemelt_framework::gpu::Gpu,
+    label: &str,
+    wgsl: &str,
+    entry: &str,
+    used: &[u32],
+    all: &[(u32, BindingResource<'_>)],
+) -> Result<
+    (
+        icemelt_framework::wgpu::ComputePipeline,
+        icemelt_framework::wgpu::BindGroup,
+    ),
+    icemelt_framework::StageError,
+> {
+    let fail =
+        |e: icemelt_framework::gpu::GpuError| icemelt_framework::StageError::Other(e.to_string());
+    let pipeline = gpu.pipeline(label, wgsl, entry).map_err(fail)?;
+    let entries: Vec<_> = all
+        .iter()
+        .filter(|(b, _)| used.contains(b))
+        .cloned()
+        .collect();
+    let group = gpu.bind(entry, &pipeline, &entries).map_err(fail)?;
+    Ok((pipeline, group))
+}

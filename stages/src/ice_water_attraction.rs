@@ -13,7 +13,7 @@ use icemelt_framework::{
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::device_tables::{DeviceGrid, GRID_KERNELS};
+use crate::device_tables::{kernel, DeviceGrid, GRID_KERNELS};
 use crate::fields::*;
 use crate::neighbours::Grid;
 use icemelt_framework::gpu::{groups, Gpu};
@@ -140,19 +140,13 @@ impl IceWaterAttraction {
                 )))
                 .collect();
         let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
-        let mut built = vec![];
-        for (entry, used, wg) in &kernels {
-            let pipeline = gpu
-                .pipeline("attraction", ATTRACTION_WGSL, entry)
-                .map_err(fail)?;
-            let entries: Vec<_> = all
-                .iter()
-                .filter(|(b, _)| used.contains(b))
-                .cloned()
-                .collect();
-            let group = gpu.bind(entry, &pipeline, &entries).map_err(fail)?;
-            built.push((pipeline, group, *wg));
-        }
+        let built = kernels
+            .iter()
+            .map(|(entry, used, wg)| {
+                kernel(gpu, "attraction", ATTRACTION_WGSL, entry, used, &all)
+                    .map(|(p, g)| (p, g, *wg))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         let passes: Vec<_> = built.iter().map(|(p, g, w)| (p, g, *w)).collect();
         gpu.dispatch("attraction", &passes).map_err(fail)
     }

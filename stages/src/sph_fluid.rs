@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::constants::RHO_WATER;
-use crate::device_tables::{DeviceGrid, GRID_KERNELS};
+use crate::device_tables::{kernel, DeviceGrid, GRID_KERNELS};
 use crate::fields::*;
 use crate::neighbours::Grid;
 use icemelt_framework::gpu::{groups, Gpu};
@@ -242,17 +242,11 @@ impl SphFluid {
         ];
         all.extend(grid.bindings());
         let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
-        let mut kernels = vec![];
-        for (entry, used) in SPH_KERNELS.iter().chain(&GRID_KERNELS) {
-            let pipeline = gpu.pipeline("sph", SPH_WGSL, entry).map_err(fail)?;
-            let entries: Vec<_> = all
-                .iter()
-                .filter(|(b, _)| used.contains(b))
-                .cloned()
-                .collect();
-            let group = gpu.bind(entry, &pipeline, &entries).map_err(fail)?;
-            kernels.push((pipeline, group));
-        }
+        let kernels = SPH_KERNELS
+            .iter()
+            .chain(&GRID_KERNELS)
+            .map(|(entry, used)| kernel(gpu, "sph", SPH_WGSL, entry, used, &all))
+            .collect::<Result<Vec<_>, _>>()?;
         let k = |name: &str| {
             let i = SPH_KERNELS
                 .iter()
