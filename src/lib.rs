@@ -112,6 +112,12 @@ pub fn prepare(
     Ok(sim)
 }
 
+/// Reopens the run in `dir` at its last checkpoint (`icemelt run --resume`), on the backend
+/// chosen by [`use_backend`].
+pub fn resume(dir: &Path, registry: &Registry) -> Result<Simulation, Error> {
+    Simulation::resume(dir, registry, GPU.get().cloned().flatten())
+}
+
 /// The manifest of a run.
 pub fn manifest(sim: &Simulation, overrides: &[String], threads: usize) -> Manifest {
     let rev = env!("ICEMELT_GIT_REV");

@@ -125,6 +125,14 @@ struct RunArgs {
     /// No progress output.
     #[arg(long, short)]
     quiet: bool,
+    /// Write the whole state to `checkpoint.bin` in the run directory every N frames
+    /// (atomically; removed when the run completes), so `--resume` can continue it.
+    #[arg(long, value_name = "N")]
+    checkpoint_every: Option<u32>,
+    /// Continue the run in DIR from its last checkpoint, with the run's own scene, frames
+    /// and checkpoint interval; the result is the same as an uninterrupted run's.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["scene", "frames", "out", "set"])]
+    resume: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -365,28 +373,58 @@ fn run(args: RunArgs) -> Result<()> {
 
 fn run_in_pool(args: RunArgs, source: SceneSource, threads: usize) -> Result<()> {
     let registry = icemelt::registry();
-    let mut overrides = args.set.clone();
-    if let Some(f) = args.frames {
-        overrides.push(format!("frames={f}"));
+    if args.checkpoint_every == Some(0) {
+        anyhow::bail!(SimError::Output {
+            path: PathBuf::from("--checkpoint-every"),
+            message: "must be at least 1 frame".into()
+        });
     }
-    let mut sim = icemelt::prepare(&source, &overrides, &registry)?;
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| icemelt::default_out_dir(&sim));
-    let manifest = icemelt::manifest(&sim, &overrides, threads);
-    if !args.quiet {
-        eprintln!(
-            "icemelt: scene '{}' ({}), {} particles, {} frames, {} threads -> {}",
-            sim.scene.name,
-            sim.scene_file,
-            sim.store.len(),
-            sim.scene.frames,
-            threads,
-            out.display()
-        );
-    }
-    sim.start(&out, manifest)?;
+    let (mut sim, out) = match &args.resume {
+        Some(dir) => {
+            let mut sim = icemelt::resume(dir, &registry)?;
+            if let Some(n) = args.checkpoint_every {
+                sim.set_checkpoint_every(n);
+            }
+            if !args.quiet {
+                eprintln!(
+                    "icemelt: resuming '{}' at frame {}/{}, {} particles, {} threads -> {}",
+                    sim.scene.name,
+                    sim.frame(),
+                    sim.scene.frames,
+                    sim.store.len(),
+                    threads,
+                    dir.display()
+                );
+            }
+            (sim, dir.clone())
+        }
+        None => {
+            let mut overrides = args.set.clone();
+            if let Some(f) = args.frames {
+                overrides.push(format!("frames={f}"));
+            }
+            let mut sim = icemelt::prepare(&source, &overrides, &registry)?;
+            sim.set_checkpoint_every(args.checkpoint_every.unwrap_or(0));
+            let out = args
+                .out
+                .clone()
+                .unwrap_or_else(|| icemelt::default_out_dir(&sim));
+            let manifest = icemelt::manifest(&sim, &overrides, threads);
+            if !args.quiet {
+                eprintln!(
+                    "icemelt: scene '{}' ({}), {} particles, {} frames, {} threads -> {}",
+                    sim.scene.name,
+                    sim.scene_file,
+                    sim.store.len(),
+                    sim.scene.frames,
+                    threads,
+                    out.display()
+                );
+            }
+            sim.start(&out, manifest)?;
+            (sim, out)
+        }
+    };
     let frames = sim.scene.frames;
     let progress = Progress::new(frames as u64, args.quiet);
     let result = sim.run(None, |p| {

@@ -163,6 +163,14 @@ pub enum Error {
         /// What is wrong.
         message: String,
     },
+    /// A checkpoint that cannot be read or does not fit this build and scene.
+    #[error("{path}: {message}")]
+    Checkpoint {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// What is wrong and what would be accepted.
+        message: String,
+    },
     /// An I/O failure while writing results.
     #[error("{path}: {source}")]
     Io {
@@ -181,6 +189,7 @@ impl Error {
             | Error::Graph(_)
             | Error::SceneGraph { .. }
             | Error::Output { .. }
+            | Error::Checkpoint { .. }
             | Error::Plugin(_)
             | Error::Gpu(_) => true,
             Error::Stage { source, .. } => matches!(source, StageError::Input(_)),

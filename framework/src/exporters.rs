@@ -28,7 +28,7 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
 }
 
 /// A ParaView collection file listing one dataset per frame.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Collection {
     entries: Vec<(f64, String)>,
 }
@@ -132,6 +132,15 @@ impl Stage for VtkParticles {
             .read_key(Key::AllFields)
             .read_key(Key::Particles)
             .output("particles_vtk")
+    }
+
+    fn save_state(&self) -> Result<Vec<u8>, StageError> {
+        crate::checkpoint::encode(&self.collection)
+    }
+
+    fn load_state(&mut self, state: &[u8]) -> Result<(), StageError> {
+        self.collection = crate::checkpoint::decode(state)?;
+        Ok(())
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
@@ -270,6 +279,15 @@ impl Stage for VtkSurface {
         StageInfo::new(OUTPUT_GROUP)
             .read_key(Key::resource(SURFACE_MESH))
             .output("surface_vtk")
+    }
+
+    fn save_state(&self) -> Result<Vec<u8>, StageError> {
+        crate::checkpoint::encode(&self.collection)
+    }
+
+    fn load_state(&mut self, state: &[u8]) -> Result<(), StageError> {
+        self.collection = crate::checkpoint::decode(state)?;
+        Ok(())
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {

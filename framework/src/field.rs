@@ -5,11 +5,11 @@
 //! same name must agree on the type.
 
 use glam::Vec3;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Element type of a column. Every type is 4-byte based so that a column can be mirrored in a
 /// GPU storage buffer without conversion.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FieldKind {
     /// One `f32` per particle.

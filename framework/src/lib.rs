@@ -7,6 +7,7 @@
 //! [`exporters`] and the run [`report`].
 
 pub mod atomic;
+pub mod checkpoint;
 pub mod context;
 pub mod error;
 pub mod exporters;

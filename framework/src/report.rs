@@ -91,23 +91,52 @@ impl DiagnosticsCsv {
             writeln!(out, "{}", cells.join(","))?;
             out.flush()?;
         } else {
-            let mut text = self.columns.join(",");
-            text.push('\n');
-            for r in &self.rows {
-                let cells: Vec<String> = (0..self.columns.len())
-                    .map(|i| fmt_value(r.get(i).copied().flatten()))
-                    .collect();
-                text.push_str(&cells.join(","));
-                text.push('\n');
-            }
-            self.out = None;
-            write_atomic(&self.path, text.as_bytes())?;
-            self.out = Some(BufWriter::new(
-                std::fs::OpenOptions::new().append(true).open(&self.path)?,
-            ));
+            self.rewrite()?;
         }
-
         Ok(())
+    }
+
+    /// Writes the whole file atomically and reopens it for appending.
+    fn rewrite(&mut self) -> std::io::Result<()> {
+        let mut text = self.columns.join(",");
+        text.push('\n');
+        for r in &self.rows {
+            let cells: Vec<String> = (0..self.columns.len())
+                .map(|i| fmt_value(r.get(i).copied().flatten()))
+                .collect();
+            text.push_str(&cells.join(","));
+            text.push('\n');
+        }
+        self.out = None;
+        write_atomic(&self.path, text.as_bytes())?;
+        self.out = Some(BufWriter::new(
+            std::fs::OpenOptions::new().append(true).open(&self.path)?,
+        ));
+        Ok(())
+    }
+
+    /// The columns and rows so far (a checkpoint saves them).
+    pub fn snapshot(&self) -> (Vec<String>, Vec<Vec<Option<f64>>>) {
+        (self.columns.clone(), self.rows.clone())
+    }
+
+    /// A writer continuing from a [`snapshot`](DiagnosticsCsv::snapshot): rewrites `path`
+    /// with exactly those rows (dropping any a killed run wrote after its checkpoint).
+    pub fn restore(
+        path: PathBuf,
+        columns: Vec<String>,
+        rows: Vec<Vec<Option<f64>>>,
+    ) -> std::io::Result<Self> {
+        let mut csv = DiagnosticsCsv {
+            path,
+            columns,
+            rows,
+            out: None,
+        };
+        if !csv.columns.is_empty() {
+            csv.rewrite()?;
+        }
+        Ok(csv)
     }
 }
 

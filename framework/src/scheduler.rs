@@ -5,6 +5,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::checkpoint::{self, Checkpoint, StatsImage};
 use crate::context::{Commands, Paths, SetupCtx, StageCtx, Time};
 use crate::error::{Error, GraphError, StageError};
 use crate::graph::{plan, Plan, REPORT};
@@ -44,6 +45,8 @@ pub struct Simulation {
     gpu: Option<std::sync::Arc<crate::gpu::Gpu>>,
     sides: Vec<Side>,
     device: Option<DeviceStore>,
+    checkpoint_every: u32,
+    wall_before: f64,
 }
 
 /// What the progress callback sees after each frame.
@@ -140,6 +143,8 @@ impl Simulation {
             resolved,
             gpu: None,
             device: None,
+            checkpoint_every: 0,
+            wall_before: 0.0,
         })
     }
 
@@ -468,6 +473,10 @@ impl Simulation {
             s.frame_ms.resize(self.frame as usize, 0.0);
         }
         self.outputs(false)?;
+        let every = self.checkpoint_every;
+        if every > 0 && self.frame % every == 0 && self.frame < self.scene.frames {
+            self.write_checkpoint()?;
+        }
         Ok(&self.record)
     }
 
@@ -513,8 +522,151 @@ impl Simulation {
             let path = self.paths.out_dir.join("timings.json");
             crate::atomic::write_atomic(&path, summary.to_json().as_bytes())
                 .map_err(|source| Error::Io { path, source })?;
+            // The run is complete: nothing is left to resume.
+            let ckpt = self.paths.out_dir.join(checkpoint::FILE);
+            if ckpt.exists() {
+                std::fs::remove_file(&ckpt).map_err(|source| Error::Io { path: ckpt, source })?;
+            }
         }
         Ok(summary)
+    }
+
+    /// Writes a checkpoint every `every` frames (0: never) into the run directory; see
+    /// [`crate::checkpoint`]. The last frame writes none: the run is then complete.
+    pub fn set_checkpoint_every(&mut self, every: u32) {
+        self.checkpoint_every = every;
+    }
+
+    /// The checkpoint interval, frames (0: none).
+    pub fn checkpoint_every(&self) -> u32 {
+        self.checkpoint_every
+    }
+
+    /// Writes the whole state of the run into `checkpoint.bin` of the run directory,
+    /// atomically (a GPU run first brings every device-written column back).
+    pub fn write_checkpoint(&mut self) -> Result<(), Error> {
+        self.sync_host()?;
+        let mut stages = Vec::with_capacity(self.plan.stages.len());
+        for p in &self.plan.stages {
+            let state = p
+                .stage
+                .save_state()
+                .map_err(|e| stage_error(&p.label(), e))?;
+            stages.push((p.label(), state));
+        }
+        let (csv_columns, csv_rows) = self
+            .csv
+            .as_ref()
+            .map(DiagnosticsCsv::snapshot)
+            .unwrap_or_default();
+        let ckpt = Checkpoint {
+            icemelt_version: env!("CARGO_PKG_VERSION").into(),
+            scene_file: self.scene_file.clone(),
+            scene_dir: self.paths.scene_dir.clone(),
+            model_dir: self.paths.model_dir.clone(),
+            resolved_scene: self.resolved.clone(),
+            frame: self.frame,
+            t: self.t,
+            every: self.checkpoint_every,
+            ledger: self.ledger.clone(),
+            store: self.store.image(),
+            stats: self
+                .stats
+                .iter()
+                .map(|s| StatsImage {
+                    name: s.name.clone(),
+                    frame_ms: s.frame_ms.clone(),
+                    init_ms: s.init_ms,
+                    runs: s.runs,
+                    skipped: s.skipped.iter().map(|(k, v)| (k.clone(), *v)).collect(),
+                })
+                .collect(),
+            count_values: self.count_values.clone(),
+            csv_columns,
+            csv_rows,
+            stages,
+            wall_s: self.summary().wall_s,
+        };
+        ckpt.write(&self.paths.out_dir)
+    }
+
+    /// Continues the run in `dir` from its checkpoint: the scene comes from the checkpoint
+    /// (it must resolve to the same text with this build), the state replaces what `init`
+    /// would build, `diagnostics.csv` is rewritten with the checkpoint's rows, and the next
+    /// [`step`](Simulation::step) simulates the frame after the checkpoint. Call
+    /// [`set_gpu`](Simulation::set_gpu) on the result before stepping, as for a new run.
+    pub fn resume(
+        dir: &Path,
+        registry: &Registry,
+        gpu: Option<std::sync::Arc<crate::gpu::Gpu>>,
+    ) -> Result<Simulation, Error> {
+        let path = dir.join(checkpoint::FILE);
+        let bad = |message: String| Error::Checkpoint {
+            path: path.clone(),
+            message,
+        };
+        let ckpt = Checkpoint::read(dir)?;
+        let version = env!("CARGO_PKG_VERSION");
+        if ckpt.icemelt_version != version {
+            return Err(bad(format!(
+                "written by icemelt {}, this is {version}; resume it with the build that started it",
+                ckpt.icemelt_version
+            )));
+        }
+        let loaded = crate::scene::load_text(
+            &ckpt.resolved_scene,
+            &ckpt.scene_file,
+            ckpt.scene_dir.clone(),
+            &[],
+            registry,
+        )?;
+        let mut sim = Simulation::new(loaded, registry, ckpt.model_dir.clone())?;
+        if sim.resolved != ckpt.resolved_scene {
+            return Err(bad(
+                "its scene resolves differently with this build (changed defaults or stages); resume it with the build that started it".into(),
+            ));
+        }
+        sim.set_gpu(gpu);
+        let labels: Vec<String> = sim.plan.stages.iter().map(|p| p.label()).collect();
+        let saved: Vec<&String> = ckpt.stages.iter().map(|(l, _)| l).collect();
+        if labels.iter().collect::<Vec<_>>() != saved || ckpt.stats.len() != labels.len() {
+            return Err(bad(format!(
+                "its stages [{}] differ from this plan's [{}]",
+                saved.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+                labels.join(", ")
+            )));
+        }
+        sim.store
+            .restore(ckpt.store)
+            .map_err(|m| bad(format!("the particle store does not fit the scene: {m}")))?;
+        for (p, (label, state)) in sim.plan.stages.iter_mut().zip(&ckpt.stages) {
+            p.stage
+                .load_state(state)
+                .map_err(|e| bad(format!("stage '{label}': {e}")))?;
+        }
+        for (st, img) in sim.stats.iter_mut().zip(ckpt.stats) {
+            st.frame_ms = img.frame_ms;
+            st.init_ms = img.init_ms;
+            st.runs = img.runs;
+            st.skipped = img.skipped.into_iter().collect();
+        }
+        sim.ledger = ckpt.ledger;
+        sim.count_values = ckpt.count_values;
+        sim.frame = ckpt.frame;
+        sim.t = ckpt.t;
+        sim.checkpoint_every = ckpt.every;
+        sim.wall_before = ckpt.wall_s;
+        sim.paths.out_dir = dir.to_path_buf();
+        let csv_path = dir.join("diagnostics.csv");
+        sim.csv = Some(
+            DiagnosticsCsv::restore(csv_path.clone(), ckpt.csv_columns, ckpt.csv_rows)
+                .map_err(|source| Error::Io {
+                    path: csv_path,
+                    source,
+                })?,
+        );
+        sim.started = Some(Instant::now());
+        Ok(sim)
     }
 
     /// Statistics so far.
@@ -525,10 +677,11 @@ impl Simulation {
             frames: self.frame,
             stages: self.stats.clone(),
             counts,
-            wall_s: self
-                .started
-                .map(|s| s.elapsed().as_secs_f64())
-                .unwrap_or(0.0),
+            wall_s: self.wall_before
+                + self
+                    .started
+                    .map(|s| s.elapsed().as_secs_f64())
+                    .unwrap_or(0.0),
             transfers: self.transfers(),
         }
     }

@@ -228,6 +228,19 @@ pub trait Stage: Send {
         Ok(())
     }
 
+    /// State the stage carries from frame to frame beyond its parameters (the initial
+    /// totals, the frames listed in a collection file, ...), for a checkpoint. Encode it with
+    /// [`crate::checkpoint::encode`]; the default is none. A stage whose later results depend
+    /// on such state must save it, or a resumed run would drift from an uninterrupted one.
+    fn save_state(&self) -> Result<Vec<u8>, StageError> {
+        Ok(Vec::new())
+    }
+
+    /// Restores what [`Stage::save_state`] returned, on resume (in place of `init`).
+    fn load_state(&mut self, _state: &[u8]) -> Result<(), StageError> {
+        Ok(())
+    }
+
     /// [`Stage::init`] with a panic turned into an error. Do not override: as a provided
     /// method it is compiled with the stage's type, so for a stage from a plugin it catches
     /// the panic inside the plugin, whose runtime is not the host's (a panic unwinding across

@@ -4,7 +4,8 @@
 use std::cell::{Ref, RefCell, RefMut};
 use std::collections::BTreeMap;
 
-use glam::IVec3;
+use glam::{IVec3, Vec3};
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::field::{Column, ColumnData, Element, FieldKind, FieldSpec, Freshness, Value};
@@ -50,6 +51,23 @@ pub enum StoreError {
     /// A lattice operation with no lattice set.
     #[error("the store has no lattice yet")]
     NoLattice,
+}
+
+/// A store as plain data ([`Store::image`]): what a checkpoint saves.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StoreImage {
+    /// Each column: name, kind, raw little-endian bytes.
+    pub columns: Vec<(String, FieldKind, Vec<u8>)>,
+    /// Stable ids.
+    pub ids: Vec<u64>,
+    /// Next id to hand out.
+    pub next_id: u64,
+    /// Linear lattice cell per particle, or [`NONE`].
+    pub cell: Vec<u32>,
+    /// Lattice dims, origin (m) and spacing (m).
+    pub lattice: Option<([u32; 3], [f32; 3], f32)>,
+    /// Structure version.
+    pub structure: u64,
 }
 
 /// All particles of a run.
@@ -361,6 +379,91 @@ impl Store {
         Ok(())
     }
 
+    /// The whole store as plain data (a checkpoint holds it): every column's raw bytes, the
+    /// ids, the particle cells and the lattice's geometry (its map follows from the cells).
+    pub fn image(&self) -> StoreImage {
+        StoreImage {
+            columns: self
+                .columns
+                .iter()
+                .map(|(name, c)| {
+                    let c = c.borrow();
+                    (name.to_string(), c.spec.kind, c.data.as_bytes().to_vec())
+                })
+                .collect(),
+            ids: self.ids.clone(),
+            next_id: self.next_id,
+            cell: self.cell.clone(),
+            lattice: self
+                .lattice
+                .as_ref()
+                .map(|l| (l.dims, l.origin.to_array(), l.spacing)),
+            structure: self.structure,
+        }
+    }
+
+    /// Replaces the particles with an [`image`](Store::image). The image must hold exactly
+    /// the registered fields, with their kinds and one value per particle; otherwise nothing
+    /// changes and the error says what differs.
+    pub fn restore(&mut self, image: StoreImage) -> Result<(), String> {
+        let n = image.ids.len();
+        let names = |it: &mut dyn Iterator<Item = String>| it.collect::<Vec<_>>().join(", ");
+        let have = names(&mut self.columns.keys().map(|k| k.to_string()));
+        let got = names(&mut image.columns.iter().map(|c| c.0.clone()));
+        if have != got {
+            return Err(format!(
+                "it holds the fields [{got}], this scene's stages declare [{have}]"
+            ));
+        }
+        for (name, kind, bytes) in &image.columns {
+            let spec = self.columns[name.as_str()].borrow().spec;
+            if spec.kind != *kind || bytes.len() != n * kind.bytes() {
+                return Err(format!(
+                    "field '{name}' is {kind:?} with {} bytes, expected {:?} with {} bytes",
+                    bytes.len(),
+                    spec.kind,
+                    n * spec.kind.bytes()
+                ));
+            }
+        }
+        let lattice = match image.lattice {
+            None => None,
+            Some((dims, origin, spacing)) => {
+                let mut lat = Lattice::new(dims, Vec3::from_array(origin), spacing);
+                for (p, &l) in image.cell.iter().enumerate() {
+                    if l == NONE {
+                        continue;
+                    }
+                    if l as usize >= lat.cell_count() || lat.get_linear(l) != NONE {
+                        return Err(format!("particle {p} has an invalid or shared cell {l}"));
+                    }
+                    lat.set_linear(l, p as u32);
+                }
+                Some(lat)
+            }
+        };
+        if image.cell.len() != n || (lattice.is_none() && image.cell.iter().any(|&c| c != NONE)) {
+            return Err("the particle cells do not match the particles".into());
+        }
+        for (name, kind, bytes) in image.columns {
+            let col = self.columns.get_mut(name.as_str()).expect("checked").get_mut();
+            let mut data = ColumnData::new(kind);
+            for _ in 0..n {
+                data.push(col.spec.default);
+            }
+            data.copy_from_bytes(&bytes);
+            col.data = data;
+            col.freshness = Freshness::default();
+            col.freshness.host_written();
+        }
+        self.ids = image.ids;
+        self.next_id = image.next_id;
+        self.cell = image.cell;
+        self.lattice = lattice;
+        self.structure = image.structure + 1;
+        Ok(())
+    }
+
     /// Checks the lattice map against the per-particle cells (used by tests and debug checks).
     pub fn lattice_consistent(&self) -> bool {
         let Some(lat) = &self.lattice else {
@@ -491,5 +594,49 @@ mod tests {
                 }
             }
         }
+
+        /// A store rebuilt from its image holds the same particles, ids, cells and lattice
+        /// map, and hands out the same next id.
+        #[test]
+        fn an_image_restores_the_store_exactly(cells in proptest::collection::btree_set(0u32..64, 0..40), free in 0usize..5) {
+            let mut s = store(4);
+            for &cell in &cells {
+                let c = IVec3::new((cell % 4) as i32, ((cell / 4) % 4) as i32, (cell / 16) as i32);
+                s.push(&[("temperature", Value::F32(cell as f32 + 0.1)), ("position", Value::Vec3(Vec3::splat(cell as f32)))], Some(c)).unwrap();
+            }
+            for k in 0..free {
+                s.push(&[("temperature", Value::F32(-(k as f32)))], None).unwrap();
+            }
+            if s.len() > 2 {
+                s.remove(&[1]);
+            }
+            let mut r = store(1);
+            r.restore(s.image()).unwrap();
+            prop_assert!(r.lattice_consistent());
+            prop_assert_eq!(r.lattice(), s.lattice());
+            prop_assert_eq!(r.ids(), s.ids());
+            prop_assert_eq!(r.particle_cells(), s.particle_cells());
+            prop_assert_eq!(&*r.read::<f32>("temperature").unwrap(), &*s.read::<f32>("temperature").unwrap());
+            prop_assert_eq!(&*r.read::<Vec3>("position").unwrap(), &*s.read::<Vec3>("position").unwrap());
+            let a = r.push(&[], None).unwrap();
+            let b = s.push(&[], None).unwrap();
+            prop_assert_eq!(r.ids()[a], s.ids()[b]);
+        }
+    }
+
+    #[test]
+    fn an_image_of_other_fields_is_refused_and_changes_nothing() {
+        let mut s = store(2);
+        s.push(&[], Some(IVec3::ZERO)).unwrap();
+        let mut image = s.image();
+        image.columns.retain(|c| c.0 != "position");
+        let mut r = store(2);
+        let e = r.restore(image).unwrap_err();
+        assert!(e.contains("[temperature]") && e.contains("[position, temperature]"), "{e}");
+        assert!(r.is_empty());
+        let mut image = s.image();
+        image.columns[1].2.pop();
+        assert!(r.restore(image).unwrap_err().contains("bytes"));
+        assert!(r.is_empty());
     }
 }

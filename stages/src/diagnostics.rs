@@ -131,6 +131,15 @@ impl Stage for Diagnostics {
             ])
     }
 
+    fn save_state(&self) -> Result<Vec<u8>, StageError> {
+        icemelt_framework::checkpoint::encode(&(self.mass0, self.heat0))
+    }
+
+    fn load_state(&mut self, state: &[u8]) -> Result<(), StageError> {
+        (self.mass0, self.heat0) = icemelt_framework::checkpoint::decode(state)?;
+        Ok(())
+    }
+
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let t = Self::totals(ctx)?;
         let ledger = ctx.ledger();

@@ -118,6 +118,15 @@ impl Stage for IceSettling {
             .fields(&[POSITION, OPEN_FACES, AIR_FACES])
     }
 
+    fn save_state(&self) -> Result<Vec<u8>, StageError> {
+        icemelt_framework::checkpoint::encode(&self.checked)
+    }
+
+    fn load_state(&mut self, state: &[u8]) -> Result<(), StageError> {
+        self.checked = icemelt_framework::checkpoint::decode(state)?;
+        Ok(())
+    }
+
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
         let placed = ctx.lattice().ok().flatten().map(|l| l.occupied_count());
         if placed.is_some() && placed == self.checked {
