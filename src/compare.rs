@@ -27,7 +27,7 @@ pub struct Sample {
     pub ice_particles: f64,
     /// Water particles.
     pub water_particles: f64,
-    /// Total mass (ice, virtual water, water particles, released), kg.
+    /// Total mass (ice, virtual water, water particles), kg.
     pub total_mass_kg: f64,
     /// Heat absorbed so far, J.
     pub energy_absorbed_j: f64,

@@ -89,8 +89,14 @@ fn a_run_killed_and_resumed_ends_byte_for_byte_where_an_uninterrupted_one_does()
         .unwrap();
     let t0 = Instant::now();
     while rows(&killed) < 52 {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before it was killed");
-        assert!(t0.elapsed() < Duration::from_secs(600), "the run made no progress");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it was killed"
+        );
+        assert!(
+            t0.elapsed() < Duration::from_secs(600),
+            "the run made no progress"
+        );
         std::thread::sleep(Duration::from_millis(5));
     }
     child.kill().unwrap(); // SIGKILL on Unix
@@ -101,7 +107,13 @@ fn a_run_killed_and_resumed_ends_byte_for_byte_where_an_uninterrupted_one_does()
 
     // Resumed on one thread: determinism holds on any thread count.
     let o = icemelt()
-        .args(["run", "--resume", killed.to_str().unwrap(), "--threads", "1"])
+        .args([
+            "run",
+            "--resume",
+            killed.to_str().unwrap(),
+            "--threads",
+            "1",
+        ])
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
@@ -145,7 +157,11 @@ fn resume_refuses_what_it_cannot_continue() {
         "{e}"
     );
     // A damaged checkpoint.
-    std::fs::write(d.path().join("checkpoint.bin"), b"icemelt-ckpt-v1\n\x01\x02").unwrap();
+    std::fs::write(
+        d.path().join("checkpoint.bin"),
+        b"icemelt-ckpt-v1\n\x01\x02",
+    )
+    .unwrap();
     let o = run(&["run", "--resume", d.path().to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("damaged checkpoint"), "{}", stderr(&o));
@@ -153,7 +169,11 @@ fn resume_refuses_what_it_cannot_continue() {
     std::fs::write(d.path().join("checkpoint.bin"), b"hello").unwrap();
     let o = run(&["run", "--resume", d.path().to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("not an icemelt checkpoint"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("not an icemelt checkpoint"),
+        "{}",
+        stderr(&o)
+    );
     // An interval of zero.
     let o = run(&["run", "--checkpoint-every", "0", "-q"]);
     assert_eq!(o.status.code(), Some(2));

@@ -73,9 +73,11 @@ fn mass_is_conserved_and_the_energy_balance_closes() {
     let mass = column(&t, "total_mass_kg");
     let ice = column(&t, "ice_particles");
     assert!(ice.last().unwrap() < &ice[0], "the cube must melt: {ice:?}");
+    // Totals are f64 sums of f32 particle data: a water particle's f32 mass rounds by up to
+    // 6e-8 of itself when the last ice of a piece turns into water particles.
     for m in &mass {
         assert!(
-            ((m - mass[0]) / mass[0]).abs() < 1e-9,
+            ((m - mass[0]) / mass[0]).abs() < 1e-7,
             "mass {m} vs {}",
             mass[0]
         );

@@ -111,9 +111,9 @@ impl Checkpoint {
                 ),
             )
         })?;
-        let body = bytes.strip_prefix(MAGIC.as_slice()).ok_or_else(|| {
-            refuse(&path, "not an icemelt checkpoint (version 1)")
-        })?;
+        let body = bytes
+            .strip_prefix(MAGIC.as_slice())
+            .ok_or_else(|| refuse(&path, "not an icemelt checkpoint (version 1)"))?;
         postcard::from_bytes(body).map_err(|e| refuse(&path, format!("damaged checkpoint: {e}")))
     }
 }

@@ -344,6 +344,19 @@ impl<'a> StageCtx<'a> {
         self.record.set(key, value, false);
     }
 
+    /// Adds to a count of this frame (substeps over the frame's steps, ...), averaged per
+    /// frame in the summary.
+    pub fn record_sum(&mut self, key: &str, value: f64) {
+        let v = self.record.get(key).unwrap_or(0.0) + value;
+        self.record.set(key, v, true);
+    }
+
+    /// Records the largest value seen this frame.
+    pub fn record_max(&mut self, key: &str, value: f64) {
+        let v = self.record.get(key).map_or(value, |old| old.max(value));
+        self.record.set(key, v, false);
+    }
+
     /// Records a count for this frame (averaged in the Table-2 summary).
     pub fn record_count(&mut self, key: &str, value: f64) {
         self.record.set(key, value, true);

@@ -472,12 +472,37 @@ impl Simulation {
         for s in &mut self.stats {
             s.frame_ms.resize(self.frame as usize, 0.0);
         }
+        self.check_finite()?;
         self.outputs(false)?;
         let every = self.checkpoint_every;
         if every > 0 && self.frame % every == 0 && self.frame < self.scene.frames {
             self.write_checkpoint()?;
         }
         Ok(&self.record)
+    }
+
+    /// Stops the run, before the frame's outputs are written, if a stage left a NaN or an
+    /// infinite value in the store: names the field, the particle and the stages writing it.
+    fn check_finite(&self) -> Result<(), Error> {
+        let Some((field, p, x)) = self.store.first_non_finite() else {
+            return Ok(());
+        };
+        let key = Key::field(field);
+        let writers: Vec<String> = self
+            .plan
+            .stages
+            .iter()
+            .filter(|s| s.info.may_write(&key) && s.info.output.is_none())
+            .map(|s| s.label())
+            .collect();
+        Err(stage_error(
+            &writers.join(", "),
+            StageError::Other(format!(
+                "frame {}: field '{field}' of particle {p} (id {}) is {x}; the run stops before writing it. A step too large for the scene's heat or motion is the usual cause: lower frame_time or raise substeps, or see the parameters of the stages named",
+                self.frame,
+                self.store.ids()[p]
+            )),
+        ))
     }
 
     /// Whether the frame just simulated writes its files (every `output_every`, and the last).
@@ -632,7 +657,11 @@ impl Simulation {
         if labels.iter().collect::<Vec<_>>() != saved || ckpt.stats.len() != labels.len() {
             return Err(bad(format!(
                 "its stages [{}] differ from this plan's [{}]",
-                saved.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+                saved
+                    .iter()
+                    .map(|s| s.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
                 labels.join(", ")
             )));
         }
@@ -659,11 +688,12 @@ impl Simulation {
         sim.paths.out_dir = dir.to_path_buf();
         let csv_path = dir.join("diagnostics.csv");
         sim.csv = Some(
-            DiagnosticsCsv::restore(csv_path.clone(), ckpt.csv_columns, ckpt.csv_rows)
-                .map_err(|source| Error::Io {
+            DiagnosticsCsv::restore(csv_path.clone(), ckpt.csv_columns, ckpt.csv_rows).map_err(
+                |source| Error::Io {
                     path: csv_path,
                     source,
-                })?,
+                },
+            )?,
         );
         sim.started = Some(Instant::now());
         Ok(sim)

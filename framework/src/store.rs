@@ -379,6 +379,29 @@ impl Store {
         Ok(())
     }
 
+    /// The first NaN or infinite value in the host copies that are current (a column last
+    /// written on the device is skipped): field name, particle index and the value.
+    pub fn first_non_finite(&self) -> Option<(&'static str, usize, f32)> {
+        for (name, c) in &self.columns {
+            let c = c.borrow();
+            if c.freshness.host_stale() {
+                continue;
+            }
+            let found = match &c.data {
+                ColumnData::F32(v) => v.iter().position(|x| !x.is_finite()).map(|i| (i, v[i])),
+                ColumnData::Vec3(v) => v.iter().position(|x| !x.is_finite()).map(|i| {
+                    let bad = v[i].to_array().into_iter().find(|x| !x.is_finite());
+                    (i, bad.unwrap_or(f32::NAN))
+                }),
+                ColumnData::U32(_) => None,
+            };
+            if let Some((i, x)) = found {
+                return Some((name, i, x));
+            }
+        }
+        None
+    }
+
     /// The whole store as plain data (a checkpoint holds it): every column's raw bytes, the
     /// ids, the particle cells and the lattice's geometry (its map follows from the cells).
     pub fn image(&self) -> StoreImage {
@@ -446,7 +469,11 @@ impl Store {
             return Err("the particle cells do not match the particles".into());
         }
         for (name, kind, bytes) in image.columns {
-            let col = self.columns.get_mut(name.as_str()).expect("checked").get_mut();
+            let col = self
+                .columns
+                .get_mut(name.as_str())
+                .expect("checked")
+                .get_mut();
             let mut data = ColumnData::new(kind);
             for _ in 0..n {
                 data.push(col.spec.default);
@@ -632,7 +659,10 @@ mod tests {
         image.columns.retain(|c| c.0 != "position");
         let mut r = store(2);
         let e = r.restore(image).unwrap_err();
-        assert!(e.contains("[temperature]") && e.contains("[position, temperature]"), "{e}");
+        assert!(
+            e.contains("[temperature]") && e.contains("[position, temperature]"),
+            "{e}"
+        );
         assert!(r.is_empty());
         let mut image = s.image();
         image.columns[1].2.pop();

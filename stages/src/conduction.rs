@@ -261,7 +261,7 @@ impl Stage for Conduction {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         if let Some(gpu) = ctx.gpu() {
             if let Some(steps) = self.run_device(ctx, gpu)? {
-                ctx.record("conduction_substeps", steps as f64);
+                ctx.record_sum("conduction_substeps", steps as f64);
             }
             return Ok(());
         }
@@ -385,7 +385,7 @@ impl Stage for Conduction {
             }
         }
         drop((temp, temp_lo, latent, object_col, mass_col));
-        ctx.record("conduction_substeps", steps as f64);
+        ctx.record_sum("conduction_substeps", steps as f64);
         Ok(())
     }
 }

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::compensated;
 use crate::constants::RHO_WATER;
 use crate::fields::*;
-use crate::heat::{sensible, ENERGY_ABSORBED, ENERGY_RELEASED, LATENT_CONVERTED, WATER_RELEASED};
+use crate::heat::{sensible, ENERGY_ABSORBED, LATENT_CONVERTED};
 use crate::ice_water_conduction::water_heat;
 
 /// Per-frame mass and energy totals, particle counts and temperature range.
@@ -143,9 +143,8 @@ impl Stage for Diagnostics {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let t = Self::totals(ctx)?;
         let ledger = ctx.ledger();
-        let released = ledger.get(WATER_RELEASED);
-        let mass = t.ice_kg + t.virtual_water_kg + t.water_particle_kg + released;
-        let heat = t.heat_j + ledger.get(LATENT_CONVERTED) + ledger.get(ENERGY_RELEASED);
+        let mass = t.ice_kg + t.virtual_water_kg + t.water_particle_kg;
+        let heat = t.heat_j + ledger.get(LATENT_CONVERTED);
         let absorbed = ledger.get(ENERGY_ABSORBED);
         let mass0 = *self.mass0.get_or_insert(mass);
         let heat0 = *self.heat0.get_or_insert(heat);
@@ -155,7 +154,6 @@ impl Stage for Diagnostics {
         ctx.record("ice_mass_kg", t.ice_kg);
         ctx.record("virtual_water_mass_kg", t.virtual_water_kg);
         ctx.record("water_particle_mass_kg", t.water_particle_kg);
-        ctx.record("released_water_mass_kg", released);
         ctx.record("total_mass_kg", mass);
         ctx.record(
             "mass_drift_rel",
@@ -186,8 +184,11 @@ impl Stage for Diagnostics {
                 ctx.record(key, v);
             }
         }
-        ctx.record("temperature_min_K", t.t_range.0);
-        ctx.record("temperature_max_K", t.t_range.1);
+        if !t.t_range.0.is_nan() {
+            // No particles, no temperature range (left empty in the CSV).
+            ctx.record("temperature_min_K", t.t_range.0);
+            ctx.record("temperature_max_K", t.t_range.1);
+        }
         Ok(())
     }
 }

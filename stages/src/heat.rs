@@ -8,10 +8,6 @@ use crate::compensated;
 pub const ENERGY_ABSORBED: &str = "energy_absorbed_J";
 /// Ledger key: latent heat that has turned ice into water, J.
 pub const LATENT_CONVERTED: &str = "latent_converted_J";
-/// Ledger key: water mass that left the ice with no particle to hold it, kg.
-pub const WATER_RELEASED: &str = "water_released_kg";
-/// Ledger key: heat carried away with released water, J.
-pub const ENERGY_RELEASED: &str = "energy_released_J";
 
 /// Adds `dq` joules to a particle of mass `m` (kg), specific heat `c` (J/(kg K)) and melting
 /// point `tm` (K), updating its temperature (K, the compensated pair `t` + `t_lo`) and latent

@@ -4,20 +4,35 @@
 //! conserved; the particle mass follows the ice volume, m_a = rho_ice V_a. A particle that
 //! melts away first hands its virtual water (and any heat beyond its latent heat) to its ice
 //! neighbours (Sec. 5.2, case 1); the external/interior classification of those neighbours is
-//! updated.
+//! updated. A particle with no ice neighbour left (the last of a piece) turns its water into
+//! water particles at rest in its voxel, of at most one voxel volume each, warmed by the
+//! excess heat.
 
+use icemelt_framework::glam::Vec3;
 use icemelt_framework::lattice::FACES;
 use icemelt_framework::{
-    Activity, Key, ParamDoc, Rate, Stage, StageCtx, StageError, StageInfo, StageType,
+    Activity, Key, ParamDoc, Rate, Stage, StageCtx, StageError, StageInfo, StageType, Value,
 };
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::compensated;
-use crate::constants::RHO_WATER;
+use crate::constants::{C_WATER, RHO_WATER};
+use crate::direct_conversion::sub_positions;
 use crate::exposure::reclassify_around;
 use crate::fields::*;
-use crate::heat::{deposit, ENERGY_RELEASED, LATENT_CONVERTED, WATER_RELEASED};
+use crate::heat::{deposit, LATENT_CONVERTED};
+use crate::water_emission::WATER_BIRTH_TEMPERATURE;
+
+/// Water left by a particle that melted away with no ice neighbour to take it.
+struct Orphan {
+    /// Its voxel centre, m.
+    centre: Vec3,
+    /// Water volume, m^3.
+    volume: f64,
+    /// Heat beyond its latent heat, J.
+    excess: f64,
+}
 
 /// Gradual ice -> virtual water conversion (Eq. 2-3).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -63,6 +78,9 @@ impl Stage for PhaseTransition {
                 AIR_FACES.name,
             ])
             .fields(&[
+                POSITION,
+                VELOCITY,
+                AGE,
                 OBJECT,
                 PHASE,
                 LATENT_HEAT,
@@ -93,7 +111,7 @@ impl Stage for PhaseTransition {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let objects = &ctx.scene().objects;
         let planes = ctx.scene().planes.clone();
-        let (converted, released, released_energy, gone) = {
+        let (converted, orphans, gone) = {
             let (object_col, phase_col) =
                 (ctx.read::<u32>(OBJECT.name)?, ctx.read::<u32>(PHASE.name)?);
             let (object, phase) = (&*object_col, &*phase_col);
@@ -164,7 +182,7 @@ impl Stage for PhaseTransition {
                 .lattice()?
                 .ok_or_else(|| StageError::Other("PhaseTransition needs the ice lattice".into()))?;
             let is_gone = |q: u32| gone.binary_search(&(q as usize)).is_ok();
-            let (mut released, mut released_energy) = (0.0, 0.0);
+            let mut orphans = vec![];
             for &p in &gone {
                 let Some(c) = ctx.cell_of(p)? else { continue };
                 let heirs: Vec<usize> = FACES
@@ -175,8 +193,11 @@ impl Stage for PhaseTransition {
                     .collect();
                 let (z, excess) = (compensated::value(water[p], water_lo[p]), melts[p].excess);
                 if heirs.is_empty() {
-                    released += z * RHO_WATER;
-                    released_energy += excess;
+                    orphans.push(Orphan {
+                        centre: lat.centre(c),
+                        volume: z,
+                        excess,
+                    });
                 } else {
                     let k = heirs.len() as f64;
                     for q in heirs {
@@ -206,12 +227,38 @@ impl Stage for PhaseTransition {
                 let mut air = ctx.write::<u32>(AIR_FACES.name)?;
                 reclassify_around(lat, &cells, &planes, is_gone, &mut open, &mut air);
             }
-            (converted, released, released_energy, gone)
+            (converted, orphans, gone)
         };
         ctx.ledger_add(LATENT_CONVERTED, converted);
-        if released > 0.0 {
-            ctx.ledger_add(WATER_RELEASED, released);
-            ctx.ledger_add(ENERGY_RELEASED, released_energy);
+        if !orphans.is_empty() {
+            let lat = ctx.lattice()?.expect("checked above");
+            let (spacing, cell) = (lat.spacing, lat.cell_volume() as f64);
+            let mut births = vec![];
+            for o in orphans.iter().filter(|o| o.volume > 0.0) {
+                let n = (o.volume / cell).ceil().clamp(1.0, 27.0) as u32;
+                let total = o.volume * RHO_WATER;
+                let m = (total / n as f64) as f32;
+                let (mut t, mut t_lo) = (0.0f32, 0.0f32);
+                let tm = WATER_BIRTH_TEMPERATURE as f64;
+                compensated::set(&mut t, &mut t_lo, tm + o.excess / (total * C_WATER));
+                for off in sub_positions(n) {
+                    let x = o.centre + off * spacing;
+                    births.push(x);
+                    ctx.spawn(
+                        vec![
+                            (POSITION.name, Value::Vec3(x)),
+                            (VELOCITY.name, Value::Vec3(Vec3::ZERO)),
+                            (MASS.name, Value::F32(m)),
+                            (PHASE.name, Value::U32(WATER)),
+                            (TEMPERATURE.name, Value::F32(t)),
+                            (TEMPERATURE_LO.name, Value::F32(t_lo)),
+                            (AGE.name, Value::F32(0.0)),
+                        ],
+                        None,
+                    )?;
+                }
+            }
+            crate::births::record(ctx, spacing, births);
         }
         for p in gone {
             ctx.despawn(p)?;

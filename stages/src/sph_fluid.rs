@@ -131,7 +131,7 @@ impl SphFluid {
     /// The device path: the CPU's substep loop in WGSL over the device mirrors; each substep
     /// reads back only the speed and acceleration maxima (8 bytes) to choose its length.
     /// Returns the substeps taken.
-    fn run_device(&self, ctx: &StageCtx<'_>, gpu: &Gpu) -> Result<u32, StageError> {
+    fn run_device(&self, ctx: &StageCtx<'_>, gpu: &Gpu) -> Result<(u32, f32), StageError> {
         let scene = ctx.scene();
         let lat = ctx
             .lattice()?
@@ -269,11 +269,12 @@ impl SphFluid {
         let mut first = vec![pass("gather", per_particle)];
         first.extend_from_slice(&neighbours_and_forces);
         gpu.dispatch("sph", &first).map_err(fail)?;
-        let (mut t, mut steps) = (0.0f32, 0u32);
+        let (mut t, mut steps, mut fastest) = (0.0f32, 0u32, 0.0f32);
         loop {
             let m = ctx.read_back(&[(&maxima, 8)])?;
             let m: &[u32] = icemelt_framework::bytemuck::cast_slice(&m[0]);
             let (vmax, amax) = (f32::from_bits(m[0]), f32::from_bits(m[1]));
+            fastest = fastest.max(vmax);
             let dt = self.substep(h, vmax, amax).min(dt_total - t);
             if dt <= 0.0 || !dt.is_finite() || t >= dt_total {
                 break;
@@ -295,7 +296,7 @@ impl SphFluid {
         }
         gpu.dispatch("sph", &[pass("scatter_back", per_particle)])
             .map_err(fail)?;
-        Ok(steps)
+        Ok((steps, fastest))
     }
 }
 
@@ -340,8 +341,8 @@ impl Stage for SphFluid {
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         if let Some(gpu) = ctx.gpu() {
-            let steps = self.run_device(ctx, gpu)?;
-            ctx.record("sph_substeps", steps as f64);
+            let (steps, fastest) = self.run_device(ctx, gpu)?;
+            record_substeps(ctx, steps, fastest);
             return Ok(());
         }
         let scene = ctx.scene();
@@ -388,7 +389,7 @@ impl Stage for SphFluid {
         let dt_total = ctx.dt() as f32;
         let planes = scene.planes.clone();
         let mut t = 0.0f32;
-        let mut steps = 0u32;
+        let (mut steps, mut fastest) = (0u32, 0.0f32);
         while t < dt_total {
             let grid = Grid::build(&x, lo, hi, h);
             // Neighbour lists once per substep, shared by density and forces.
@@ -435,6 +436,7 @@ impl Stage for SphFluid {
                 })
                 .collect();
             let vmax = v.iter().map(|u| u.length()).fold(0.0f32, f32::max);
+            fastest = fastest.max(vmax);
             let amax = acc.iter().map(|a| a.length()).fold(0.0f32, f32::max);
             let dt = self.substep(h, vmax, amax).min(dt_total - t);
             if dt <= 0.0 || !dt.is_finite() {
@@ -523,7 +525,14 @@ impl Stage for SphFluid {
                 age[i] += dt_total;
             }
         }
-        ctx.record("sph_substeps", steps as f64);
+        record_substeps(ctx, steps, fastest);
         Ok(())
     }
+}
+
+/// Report keys: SPH substeps summed over the frame (the summary averages them per frame), and
+/// the largest water speed at the start of any substep, m/s.
+fn record_substeps(ctx: &mut StageCtx<'_>, steps: u32, fastest: f32) {
+    ctx.record_sum("sph_substeps", steps as f64);
+    ctx.record_max("water_speed_max_m_s", fastest as f64);
 }

@@ -1,7 +1,9 @@
 //! Water particles that come to rest on ice turn back into virtual water (paper Sec. 5.2,
 //! case 2): a water particle older than `min_age`, slower than `rest_speed`, with ice in the
 //! voxel below it, is removed and its volume spread evenly over the external ice particles
-//! around it. Mass is conserved exactly.
+//! around it. Mass is conserved exactly, and so is heat: the particle's heat relative to
+//! liquid water at the melting point (sensible, and the latent deficit of water that has
+//! frozen) goes to the same ice particles.
 
 use icemelt_framework::glam::{IVec3, Vec3};
 use icemelt_framework::lattice::FACES;
@@ -14,6 +16,8 @@ use serde::{Deserialize, Serialize};
 use crate::compensated;
 use crate::constants::RHO_WATER;
 use crate::fields::*;
+use crate::heat::deposit;
+use crate::ice_water_conduction::water_heat;
 
 /// Resting water particles on ice -> virtual water.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -67,8 +71,15 @@ impl Stage for WaterAbsorption {
                 AGE.name,
                 MASS.name,
                 OPEN_FACES.name,
+                OBJECT.name,
             ])
-            .updates(&[VIRTUAL_WATER.name, VIRTUAL_WATER_LO.name])
+            .updates(&[
+                VIRTUAL_WATER.name,
+                VIRTUAL_WATER_LO.name,
+                TEMPERATURE.name,
+                TEMPERATURE_LO.name,
+                LATENT_HEAT.name,
+            ])
             .fields(&[
                 PHASE,
                 POSITION,
@@ -76,8 +87,12 @@ impl Stage for WaterAbsorption {
                 AGE,
                 MASS,
                 OPEN_FACES,
+                OBJECT,
                 VIRTUAL_WATER,
                 VIRTUAL_WATER_LO,
+                TEMPERATURE,
+                TEMPERATURE_LO,
+                LATENT_HEAT,
             ])
     }
 
@@ -111,8 +126,13 @@ impl Stage for WaterAbsorption {
                 ctx.read::<f32>(MASS.name)?,
                 ctx.read::<u32>(OPEN_FACES.name)?,
             );
+            let object = ctx.read::<u32>(OBJECT.name)?;
+            let objects = &ctx.scene().objects;
             let mut zh = ctx.write::<f32>(VIRTUAL_WATER.name)?;
             let mut zl = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
+            let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
+            let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
+            let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
             for i in 0..phase.len() {
                 if phase[i] != WATER || age[i] < self.min_age || vel[i].length() >= self.rest_speed
                 {
@@ -137,9 +157,22 @@ impl Stage for WaterAbsorption {
                 if heirs.is_empty() {
                     continue;
                 }
-                let share = mass[i] as f64 / RHO_WATER / heirs.len() as f64;
+                let k = heirs.len() as f64;
+                let share = mass[i] as f64 / RHO_WATER / k;
+                let t = compensated::value(temp[i], temp_lo[i]);
+                let heat = water_heat(mass[i] as f64, t, latent[i] as f64) / k;
                 for q in heirs {
                     compensated::add(&mut zh[q], &mut zl[q], share);
+                    let mat = &objects[object[q] as usize].material;
+                    deposit(
+                        heat,
+                        mass[q] as f64,
+                        mat.specific_heat as f64,
+                        mat.melting_point as f64,
+                        &mut temp[q],
+                        &mut temp_lo[q],
+                        &mut latent[q],
+                    );
                 }
                 gone.push(i);
             }
