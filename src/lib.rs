@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 pub mod bench;
 pub mod compare;
 pub mod plot;
+pub mod study;
 
 pub use icemelt_framework as framework;
 pub use icemelt_stages as stages;

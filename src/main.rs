@@ -51,6 +51,9 @@ enum Command {
     Stages,
     /// Run two scenes with the same seed and write a side-by-side report (Markdown, JSON, PNG).
     Compare(CompareArgs),
+    /// Sweep knobs over a scene, measure each point's error and time, and write a table and
+    /// an error-against-time plot with the Pareto front (see configs/studies/).
+    Study(StudyArgs),
     /// Run the paper's benchmark scenes and print our times beside its Table 2.
     Bench {
         /// Frames per scene (default 100; --full runs the paper's 1000).
@@ -101,6 +104,31 @@ struct CompareArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// No progress output.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct StudyArgs {
+    /// Study file (RON).
+    #[arg(required_unless_present = "merge")]
+    study: Option<PathBuf>,
+    /// Points run at once.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Worker threads in all (default: all cores), shared by the jobs.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Run only shard i of n (the points whose index is i modulo n).
+    #[arg(long, value_name = "i/n")]
+    shard: Option<String>,
+    /// Join the study.json files of finished shards into one result.
+    #[arg(long, value_name = "STUDY_JSON", num_args = 1.., conflicts_with_all = ["study", "shard"])]
+    merge: Vec<PathBuf>,
+    /// Output directory (default out/study/<name>, or .../shard_<i>_of_<n>).
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// No progress output.
     #[arg(long, short)]
     quiet: bool,
@@ -168,6 +196,7 @@ fn dispatch(command: Option<Command>) -> Result<()> {
         Some(Command::Run(args)) => run(args),
         Some(Command::Check { scene, set }) => check(scene, set),
         Some(Command::Compare(args)) => compare(args),
+        Some(Command::Study(args)) => study(args),
         Some(Command::Bench {
             frames,
             full,
@@ -332,6 +361,78 @@ fn compare(args: CompareArgs) -> Result<()> {
         );
     }
     println!("report written to {}", out.join("compare.md").display());
+    Ok(())
+}
+
+fn study(args: StudyArgs) -> Result<()> {
+    use icemelt::study;
+    if !args.merge.is_empty() {
+        let r = study::merge(&args.merge)?;
+        let out = args
+            .out
+            .unwrap_or_else(|| PathBuf::from("out/study").join(&r.study.name));
+        study::write(&r, &out)?;
+        print!("{}", study::markdown(&r));
+        println!("merged {} shards -> {}", args.merge.len(), out.display());
+        return Ok(());
+    }
+    let file = args.study.expect("clap requires it");
+    let spec = study::load(&file)?;
+    let dir = file.parent().map(PathBuf::from).unwrap_or_default();
+    let all = study::points(&spec);
+    let total = all.len();
+    let shard = args
+        .shard
+        .as_deref()
+        .map(study::parse_shard)
+        .transpose()
+        .map_err(|m| SimError::Output {
+            path: PathBuf::from("--shard"),
+            message: m,
+        })?;
+    let points = match shard {
+        Some(s) => study::shard(all, s),
+        None => all,
+    };
+    if args.jobs == 0 {
+        anyhow::bail!(SimError::Output {
+            path: PathBuf::from("--jobs"),
+            message: "must be at least 1".into()
+        });
+    }
+    let threads = args.threads.unwrap_or_else(default_threads);
+    let per_job = (threads / args.jobs).max(1);
+    let out = args.out.unwrap_or_else(|| {
+        let base = PathBuf::from("out/study").join(&spec.name);
+        match shard {
+            Some((i, n)) => base.join(format!("shard_{i}_of_{n}")),
+            None => base,
+        }
+    });
+    let quiet = args.quiet;
+    if !quiet {
+        eprintln!(
+            "study '{}': {} of {total} points, {} at a time on {per_job} threads each -> {}",
+            spec.name,
+            points.len(),
+            args.jobs,
+            out.display()
+        );
+    }
+    let results = study::run(&spec, &dir, &points, args.jobs, per_job, &|done, n| {
+        if !quiet {
+            eprintln!("study: {done}/{n} points done");
+        }
+    })?;
+    let r = study::StudyResult {
+        study: spec,
+        points_total: total,
+        shard: shard.map(|(i, n)| format!("{i}/{n}")),
+        results,
+    };
+    study::write(&r, &out)?;
+    print!("{}", study::markdown(&r));
+    println!("study written to {}", out.display());
     Ok(())
 }
 

@@ -165,3 +165,89 @@ fn panel<DB: DrawingBackend>(
     }
     Ok(())
 }
+
+/// The study plot: error against ms per frame, log-log, every point a dot with its knob
+/// values, the Pareto front joined by a line.
+pub fn error_vs_time(r: &crate::study::StudyResult, path: &Path) -> Result<Plotted, Error> {
+    let text = font();
+    let tmp = path.with_extension("tmp.png");
+    let fail = |e: &dyn std::fmt::Display| Error::Output {
+        path: path.to_path_buf(),
+        message: format!("cannot draw the plot: {e}"),
+    };
+    let pts: Vec<(f64, f64, String, bool)> = r
+        .results
+        .iter()
+        .map(|p| {
+            let label: Vec<&str> = p.point.values.iter().map(|(_, v)| v.as_str()).collect();
+            (
+                p.ms_per_frame.max(1e-6),
+                p.error.max(1e-16),
+                label.join(", "),
+                p.pareto,
+            )
+        })
+        .collect();
+    let range = |v: &mut dyn Iterator<Item = f64>| {
+        let (lo, hi) = v.fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(x), b.max(x)));
+        (lo / 2.0)..(hi * 2.0)
+    };
+    let xr = range(&mut pts.iter().map(|p| p.0));
+    let yr = range(&mut pts.iter().map(|p| p.1));
+    {
+        let root = BitMapBackend::new(&tmp, (900, 650)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| fail(&e))?;
+        let mut b = ChartBuilder::on(&root);
+        b.margin(16);
+        if text {
+            b.caption(
+                format!("{}: error against time", r.study.name),
+                ("sans-serif", 22),
+            )
+            .x_label_area_size(45)
+            .y_label_area_size(80);
+        }
+        let mut chart = b
+            .build_cartesian_2d(xr.log_scale(), yr.log_scale())
+            .map_err(|e| fail(&e))?;
+        let mut mesh = chart.configure_mesh();
+        if text {
+            mesh.x_desc("simulation ms per frame")
+                .y_desc(format!("error ({:?})", r.study.metric));
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw().map_err(|e| fail(&e))?;
+        let mut front: Vec<(f64, f64)> = pts.iter().filter(|p| p.3).map(|p| (p.0, p.1)).collect();
+        front.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let red = RGBColor(214, 39, 40);
+        chart
+            .draw_series(LineSeries::new(front, red.stroke_width(2)))
+            .map_err(|e| fail(&e))?;
+        for (x, y, label, pareto) in &pts {
+            let color = if *pareto { red } else { RGBColor(31, 119, 180) };
+            chart
+                .draw_series(std::iter::once(Circle::new((*x, *y), 5, color.filled())))
+                .map_err(|e| fail(&e))?;
+            if text {
+                chart
+                    .draw_series(std::iter::once(Text::new(
+                        label.clone(),
+                        (*x, *y),
+                        ("sans-serif", 14),
+                    )))
+                    .map_err(|e| fail(&e))?;
+            }
+        }
+        root.present().map_err(|e| fail(&e))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(if text {
+        Plotted::WithText
+    } else {
+        Plotted::NoFont
+    })
+}

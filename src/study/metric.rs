@@ -1,0 +1,260 @@
+//! What a study measures: the error of a run against an analytic answer (method.md Sec. 10)
+//! or against the finest point of the sweep, computed from the run's per-frame report.
+
+use serde::{Deserialize, Serialize};
+
+use crate::framework::report::FrameRecord;
+use crate::framework::scene::{Scene, Shape};
+
+/// A study's error measure. Every variant is dimensionless: smaller is better, 0 is exact.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Metric {
+    /// A cube of ice at its melting point in warm air with a uniform coefficient h (no floor,
+    /// nothing else): each face recedes at `h dT / (rho L)`, so the edge is
+    /// `a(t) = a0 - 2 h dT t / (rho L)`. RMS over the frames of `|V - a^3| / a0^3` while
+    /// `a^3 > 0.05 a0^3`.
+    CubeInAir,
+    /// The same for a sphere, `R(t) = R0 - h dT t / (rho L)`.
+    SphereInAir,
+    /// A sphere below the melting point whose surface is held at the air's temperature (a
+    /// very large h): the centre follows `theta = 2 sum (-1)^(n+1) exp(-n^2 pi^2 alpha t / R^2)`.
+    /// Largest `|theta_run - theta|` over the frames while `theta > 0.01`; the centre is the
+    /// coldest (warming) or warmest (cooling) particle.
+    SphereCentre,
+    /// RMS over the frames of the relative difference of a report column from the finest
+    /// point of the sweep (the last value of every knob), scaled by the finest run's largest
+    /// magnitude: e.g. `ice_volume_m3` for a melt curve without an analytic answer.
+    Finest(String),
+    /// Largest magnitude of a report column over the run, e.g. `mass_drift_rel`.
+    MaxAbs(String),
+    /// Largest `|energy_balance_J|` over the run divided by the largest heat absorbed.
+    EnergyBalance,
+}
+
+/// A run's report: one record per frame, frame 0 (the initial state) first.
+pub type Series = [FrameRecord];
+
+fn col(s: &Series, key: &str) -> Vec<f64> {
+    s.iter().map(|r| r.get(key).unwrap_or(0.0)).collect()
+}
+
+/// Thermal time of each frame, s (motion time times the thermal speed-up).
+fn thermal_times(scene: &Scene, s: &Series) -> Vec<f64> {
+    col(s, "time_s")
+        .iter()
+        .map(|t| t * scene.thermal_speedup)
+        .collect()
+}
+
+/// Receding speed of a surface at the melting point in air, m/s: `h dT / (rho L)`.
+pub fn recession_speed(h: f64, dt: f64, rho: f64, latent: f64) -> f64 {
+    h * dt / (rho * latent)
+}
+
+/// Centre temperature ratio of a sphere with its surface held fixed (Dirichlet).
+pub fn sphere_centre(alpha: f64, radius: f64, t: f64) -> f64 {
+    if t <= 0.0 {
+        return 1.0;
+    }
+    let x = std::f64::consts::PI.powi(2) * alpha * t / (radius * radius);
+    (1..=200)
+        .map(|n| {
+            let sign = if n % 2 == 1 { 1.0 } else { -1.0 };
+            2.0 * sign * (-(n * n) as f64 * x).exp()
+        })
+        .sum()
+}
+
+/// Root mean square (0 for no data).
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for x in v {
+        s += x * x;
+        n += 1;
+    }
+    if n == 0 {
+        0.0
+    } else {
+        (s / n as f64).sqrt()
+    }
+}
+
+/// What a metric needs from the scene, or why it does not fit.
+fn single_object(scene: &Scene) -> Result<&crate::framework::scene::Object, String> {
+    match scene.objects.as_slice() {
+        [o] => Ok(o),
+        _ => Err(format!(
+            "the metric needs exactly one object; the scene has {}",
+            scene.objects.len()
+        )),
+    }
+}
+
+impl Metric {
+    /// Whether the metric needs the finest point's series.
+    pub fn needs_finest(&self) -> bool {
+        matches!(self, Metric::Finest(_))
+    }
+
+    /// The error of run `s` of `scene` (`finest`: the finest point's series, for
+    /// [`Metric::Finest`]). An error names what in the scene does not fit the metric.
+    pub fn error(&self, scene: &Scene, s: &Series, finest: Option<&Series>) -> Result<f64, String> {
+        match self {
+            Metric::CubeInAir | Metric::SphereInAir => {
+                let o = single_object(scene)?;
+                let m = &o.material;
+                let r = recession_speed(
+                    scene.air.coefficient as f64,
+                    (scene.air.temperature - m.melting_point) as f64,
+                    m.density as f64,
+                    m.latent_heat as f64,
+                );
+                let volume: Box<dyn Fn(f64) -> f64> = match (&o.shape, self) {
+                    (Shape::Box { size }, Metric::CubeInAir) => {
+                        let a0 = size.x as f64;
+                        Box::new(move |t| (a0 - 2.0 * r * t).max(0.0).powi(3))
+                    }
+                    (Shape::Sphere { radius }, Metric::SphereInAir) => {
+                        let r0 = *radius as f64;
+                        Box::new(move |t| {
+                            4.0 / 3.0 * std::f64::consts::PI * (r0 - r * t).max(0.0).powi(3)
+                        })
+                    }
+                    _ => return Err("CubeInAir needs a Box object, SphereInAir a Sphere".into()),
+                };
+                let v0 = volume(0.0);
+                let t = thermal_times(scene, s);
+                let v = col(s, "ice_volume_m3");
+                Ok(rms(t.iter().zip(&v).filter_map(|(&t, &v)| {
+                    let va = volume(t);
+                    (va > 0.05 * v0).then(|| (v - va).abs() / v0)
+                })))
+            }
+            Metric::SphereCentre => {
+                let o = single_object(scene)?;
+                let Shape::Sphere { radius } = o.shape else {
+                    return Err("SphereCentre needs a Sphere object".into());
+                };
+                let m = &o.material;
+                let alpha = m.conductivity as f64 / (m.density as f64 * m.specific_heat as f64);
+                let (t0, ts) = (o.temperature as f64, scene.air.temperature as f64);
+                if (t0 - ts).abs() < 1e-9 {
+                    return Err("SphereCentre needs the air at another temperature".into());
+                }
+                let centre = col(
+                    s,
+                    if ts > t0 {
+                        "temperature_min_K"
+                    } else {
+                        "temperature_max_K"
+                    },
+                );
+                let t = thermal_times(scene, s);
+                Ok(t.iter()
+                    .zip(&centre)
+                    .filter_map(|(&t, &tc)| {
+                        let theta = sphere_centre(alpha, radius as f64, t);
+                        (theta > 0.01).then(|| ((tc - ts) / (t0 - ts) - theta).abs())
+                    })
+                    .fold(0.0, f64::max))
+            }
+            Metric::Finest(key) => {
+                let f = finest.ok_or("Finest needs the finest point")?;
+                let (a, b) = (col(s, key), col(f, key));
+                let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-300);
+                Ok(rms(a.iter().zip(&b).map(|(x, y)| (x - y).abs() / scale)))
+            }
+            Metric::MaxAbs(key) => Ok(col(s, key).iter().fold(0.0f64, |m, x| m.max(x.abs()))),
+            Metric::EnergyBalance => {
+                let b = col(s, "energy_balance_J");
+                let a = col(s, "energy_absorbed_J");
+                let scale = a.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-300);
+                Ok(b.iter().fold(0.0f64, |m, x| m.max(x.abs())) / scale)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_two_centimetre_cube_in_twenty_kelvin_air_lasts_15291_seconds() {
+        // method.md Sec. 10: h = 10, dT = 20 K.
+        let r = recession_speed(10.0, 20.0, 917.0, 333.5e3);
+        let life = 0.02 / (2.0 * r);
+        assert!((life - 15_291.0).abs() < 1.0, "{life}");
+    }
+
+    #[test]
+    fn the_sphere_centre_series_gives_the_tabulated_values() {
+        // method.md Sec. 10: ice, R = 1 cm: 0.626, 0.068, 0.0023 at 10, 30, 60 s.
+        let alpha = 2.2 / (917.0 * 2100.0);
+        for (t, want) in [(10.0, 0.626), (30.0, 0.068), (60.0, 0.0023)] {
+            let got = sphere_centre(alpha, 0.01, t);
+            assert!((got - want).abs() < 0.02 * want, "t = {t}: {got} vs {want}");
+        }
+        assert_eq!(sphere_centre(alpha, 0.01, 0.0), 1.0);
+    }
+
+    fn series(values: &[(f64, f64)], key: &str) -> Vec<FrameRecord> {
+        values
+            .iter()
+            .map(|&(t, v)| {
+                let mut r = FrameRecord::default();
+                r.set("time_s", t, false);
+                r.set(key, v, false);
+                r
+            })
+            .collect()
+    }
+
+    fn cube_scene(speedup: f64) -> Scene {
+        let text = format!(
+            r#"(name: "c", thermal_speedup: {speedup}, domain: (min: (-0.1, -0.1, -0.1), max: (0.1, 0.1, 0.1)),
+               objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.0, 0.0), temperature: 273.15)],
+               air: (temperature: 293.15, coefficient: 10.0), effects: [], outputs: [], stages: [])"#
+        );
+        ron::from_str(&text).unwrap()
+    }
+
+    #[test]
+    fn the_exact_melt_curve_has_zero_error_and_a_shifted_one_its_shift() {
+        let scene = cube_scene(100.0);
+        let r = recession_speed(10.0, 20.0, 917.0, 333.5e3);
+        let exact: Vec<(f64, f64)> = (0..100)
+            .map(|i| {
+                let t = i as f64; // motion s; thermal = 100 t
+                (t, (0.02 - 2.0 * r * 100.0 * t).max(0.0).powi(3))
+            })
+            .collect();
+        let s = series(&exact, "ice_volume_m3");
+        // The scene's values are f32: 293.15 - 273.15 is 20 to 1e-6.
+        let e = Metric::CubeInAir.error(&scene, &s, None).unwrap();
+        assert!(e < 1e-6, "{e}");
+        let off: Vec<(f64, f64)> = exact.iter().map(|&(t, v)| (t, v + 0.01 * 8e-6)).collect();
+        let e = Metric::CubeInAir
+            .error(&scene, &series(&off, "ice_volume_m3"), None)
+            .unwrap();
+        assert!((e - 0.01).abs() < 1e-6, "{e}");
+        assert!(Metric::SphereInAir.error(&scene, &s, None).is_err());
+    }
+
+    #[test]
+    fn finest_and_max_abs_measure_what_they_say() {
+        let scene = cube_scene(1.0);
+        let a = series(&[(0.0, 1.0), (1.0, 2.0)], "x");
+        let b = series(&[(0.0, 1.0), (1.0, 4.0)], "x");
+        let e = Metric::Finest("x".into())
+            .error(&scene, &a, Some(&b))
+            .unwrap();
+        // Differences 0 and 2, scaled by 4: RMS of (0, 0.5).
+        assert!((e - (0.125f64).sqrt()).abs() < 1e-12, "{e}");
+        let m = series(&[(0.0, 0.0), (1.0, -3e-7), (2.0, 1e-7)], "mass_drift_rel");
+        let e = Metric::MaxAbs("mass_drift_rel".into())
+            .error(&scene, &m, None)
+            .unwrap();
+        assert_eq!(e, 3e-7);
+    }
+}

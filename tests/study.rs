@@ -1,0 +1,240 @@
+//! `icemelt study`: the runner on small sweeps, shards and their merge, refused input, and
+//! the errors of the reference problems falling as their resolution is refined.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+use icemelt::study::{self, Metric, Study};
+
+fn study_file(dir: &Path, text: &str) -> std::path::PathBuf {
+    let p = dir.join("s.ron");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// The cube-in-air reference at three coarse resolutions, 30 frames.
+fn tiny(dir: &Path) -> std::path::PathBuf {
+    let scene = root().join("configs/studies/references/cube_in_air.ron");
+    study_file(
+        dir,
+        &format!(
+            r#"(name: "tiny", scene: "{}", metric: CubeInAir, frames: Some(30),
+                knobs: [(name: "cell", key: "stages.Voxelize.cell", values: ["Size(0.005)", "Size(0.004)", "Size(0.0025)"])])"#,
+            scene.display()
+        ),
+    )
+}
+
+fn results(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("study.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn a_tiny_sweep_writes_its_table_plot_and_json_with_the_pareto_front() {
+    let d = tempfile::tempdir().unwrap();
+    let s = tiny(d.path());
+    let out = d.path().join("out");
+    let o = run(&[
+        "study",
+        s.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--jobs",
+        "2",
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    for f in ["study.json", "study.csv", "study.md", "study.png"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let v = results(&out);
+    let r = v["results"].as_array().unwrap();
+    assert_eq!(r.len(), 3);
+    let errors: Vec<f64> = r.iter().map(|p| p["error"].as_f64().unwrap()).collect();
+    assert!(
+        errors.iter().all(|e| e.is_finite() && *e > 0.0),
+        "{errors:?}"
+    );
+    // Each Pareto mark agrees with its definition.
+    for (i, p) in r.iter().enumerate() {
+        let (t, e) = (p["ms_per_frame"].as_f64().unwrap(), errors[i]);
+        let dominated = r.iter().enumerate().any(|(j, q)| {
+            let (tj, ej) = (q["ms_per_frame"].as_f64().unwrap(), errors[j]);
+            j != i && tj <= t && ej <= e && (tj < t || ej < e)
+        });
+        assert_eq!(p["pareto"].as_bool().unwrap(), !dominated, "{p}");
+    }
+    let csv = std::fs::read_to_string(out.join("study.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "{csv}");
+    assert!(csv.starts_with("cell,error,ms_per_frame"), "{csv}");
+}
+
+#[test]
+fn shards_merge_into_the_whole_studys_errors() {
+    let d = tempfile::tempdir().unwrap();
+    let s = tiny(d.path());
+    let whole = d.path().join("whole");
+    let o = run(&[
+        "study",
+        s.to_str().unwrap(),
+        "--out",
+        whole.to_str().unwrap(),
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let mut files = vec![];
+    for i in 0..2 {
+        let dir = d.path().join(format!("shard{i}"));
+        let shard = format!("{i}/2");
+        let o = run(&[
+            "study",
+            s.to_str().unwrap(),
+            "--shard",
+            &shard,
+            "--out",
+            dir.to_str().unwrap(),
+            "-q",
+        ]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        assert!(!dir.join("study.png").exists(), "a shard draws no plot");
+        files.push(dir.join("study.json"));
+    }
+    // Points 0 and 2 in shard 0, point 1 in shard 1.
+    assert_eq!(
+        results(&d.path().join("shard0"))["results"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    let merged = d.path().join("merged");
+    let o = run(&[
+        "study",
+        "--merge",
+        files[0].to_str().unwrap(),
+        files[1].to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let errors = |v: serde_json::Value| -> Vec<f64> {
+        v["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["error"].as_f64().unwrap())
+            .collect()
+    };
+    assert_eq!(errors(results(&whole)), errors(results(&merged)));
+    assert!(merged.join("study.png").is_file());
+    // One shard alone is refused, naming the missing point.
+    let o = run(&[
+        "study",
+        "--merge",
+        files[1].to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("[0, 2] are in no shard"),
+        "{}",
+        stderr(&o)
+    );
+    // The same shard twice too.
+    let o = run(&[
+        "study",
+        "--merge",
+        files[0].to_str().unwrap(),
+        files[0].to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("in two shards"), "{}", stderr(&o));
+}
+
+#[test]
+fn bad_studies_are_refused_with_the_file_and_what_is_wrong() {
+    let d = tempfile::tempdir().unwrap();
+    let s = study_file(
+        d.path(),
+        "(name: \"x\", scene: \"a.ron\", metric: Cubic, knobs: [])",
+    );
+    let o = run(&["study", s.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(e.contains("s.ron:1:") && e.contains("Cubic"), "{e}");
+    let s = tiny(d.path());
+    for shard in ["3/2", "x", "1/0"] {
+        let o = run(&["study", s.to_str().unwrap(), "--shard", shard]);
+        assert_eq!(o.status.code(), Some(2), "{shard}");
+        assert!(stderr(&o).contains("--shard"), "{}", stderr(&o));
+    }
+    let s = study_file(
+        d.path(),
+        "(name: \"x\", scene: \"a.ron\", metric: CubeInAir, knobs: [])",
+    );
+    let o = run(&["study", s.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("at least one knob"), "{}", stderr(&o));
+}
+
+#[test]
+fn shards_partition_the_points() {
+    let s: Study = ron::from_str(
+        r#"(name: "p", scene: "x.ron", metric: EnergyBalance,
+            knobs: [(name: "a", key: "x", values: ["1", "2", "3"]), (name: "b", key: "y", values: ["u", "v"])])"#,
+    )
+    .unwrap();
+    let all = study::points(&s);
+    assert_eq!(all.len(), 6);
+    assert_eq!(
+        all[1].values,
+        vec![("a".into(), "1".into()), ("b".into(), "v".into())]
+    );
+    for n in 1..=7 {
+        let mut seen: Vec<usize> = (0..n)
+            .flat_map(|i| study::shard(all.clone(), (i, n)))
+            .map(|p| p.index)
+            .collect();
+        seen.sort();
+        assert_eq!(seen, (0..6).collect::<Vec<_>>(), "n = {n}");
+    }
+    assert_eq!(s.metric, Metric::EnergyBalance);
+}
+
+/// Errors of a sweep, in point order.
+fn sweep(file: &str, frames: Option<u32>, values: Option<Vec<&str>>) -> Vec<f64> {
+    let path = root().join(file);
+    let mut s = study::load(&path).unwrap();
+    s.frames = frames.or(s.frames);
+    if let Some(v) = values {
+        s.knobs[0].values = v.into_iter().map(String::from).collect();
+    }
+    let points = study::points(&s);
+    let r = study::run(&s, path.parent().unwrap(), &points, 1, 2, &|_, _| {}).unwrap();
+    r.iter().map(|p| p.error).collect()
+}
+
+#[test]
+fn the_cube_in_air_error_falls_as_the_lattice_is_refined() {
+    let e = sweep("configs/studies/cube_resolution.ron", None, None);
+    assert_eq!(e.len(), 5);
+    assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
+    assert!(e[4] < 0.01, "{e:?}");
+}
+
+#[test]
+fn the_sphere_conduction_error_falls_as_space_and_time_are_refined_together() {
+    // dt ~ dx^2: (2 mm, 1 substep) -> (1 mm, 4 substeps); 30 s of the 60.
+    let e = sweep(
+        "configs/studies/sphere_conduction.ron",
+        Some(30),
+        Some(vec![
+            "stages.Voxelize.cell=Size(0.002); substeps=1",
+            "stages.Voxelize.cell=Size(0.001); substeps=4",
+        ]),
+    );
+    assert!(e[1] < 0.6 * e[0], "{e:?}");
+}
