@@ -29,6 +29,10 @@ pub enum Metric {
     MaxAbs(String),
     /// Largest `|energy_balance_J|` over the run divided by the largest heat absorbed.
     EnergyBalance,
+    /// Volume preservation of the surface (Eq. 4, Appendix): RMS over the frames with a
+    /// surface of `|V_mesh - (sum V + sum Z)| / (sum V + sum Z)`, the enclosed volume of the
+    /// marching-cubes mesh against the ice and virtual water it is built from.
+    SurfaceVolume,
 }
 
 /// A run's report: one record per frame, frame 0 (the initial state) first.
@@ -91,6 +95,11 @@ fn single_object(scene: &Scene) -> Result<&crate::framework::scene::Object, Stri
 }
 
 impl Metric {
+    /// Whether the metric needs the surface (the runner then asks for a surface output).
+    pub fn needs_surface(&self) -> bool {
+        matches!(self, Metric::SurfaceVolume)
+    }
+
     /// Whether the metric needs the finest point's series.
     pub fn needs_finest(&self) -> bool {
         matches!(self, Metric::Finest(_))
@@ -165,6 +174,21 @@ impl Metric {
                 Ok(rms(a.iter().zip(&b).map(|(x, y)| (x - y).abs() / scale)))
             }
             Metric::MaxAbs(key) => Ok(col(s, key).iter().fold(0.0f64, |m, x| m.max(x.abs()))),
+            Metric::SurfaceVolume => {
+                let rho_w = crate::stages::constants::RHO_WATER;
+                let errs: Vec<f64> = s
+                    .iter()
+                    .filter_map(|r| {
+                        let mesh = r.get("surface_volume_m3")?;
+                        let x = r.get("ice_volume_m3")? + r.get("virtual_water_mass_kg")? / rho_w;
+                        (x > 0.0).then(|| (mesh - x).abs() / x)
+                    })
+                    .collect();
+                if errs.is_empty() {
+                    return Err("no frame had a surface: SurfaceVolume needs the surface effect and DensityField/MarchingCubes stages".into());
+                }
+                Ok(rms(errs.into_iter()))
+            }
             Metric::EnergyBalance => {
                 let b = col(s, "energy_balance_J");
                 let a = col(s, "energy_absorbed_J");

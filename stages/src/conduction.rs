@@ -252,9 +252,19 @@ impl Stage for Conduction {
         if ctx.len() < 2 {
             return Activity::Skip("fewer than two particles");
         }
-        match ctx.read::<f32>(TEMPERATURE.name) {
-            Ok(t) if t.iter().all(|&x| x == t[0]) => Activity::Skip("uniform temperature"),
-            _ => Activity::Run,
+        // Only the ice conducts here (water particles exchange heat in IceWaterConduction).
+        let (Ok(t), Ok(phase)) = (
+            ctx.read::<f32>(TEMPERATURE.name),
+            ctx.read::<u32>(PHASE.name),
+        ) else {
+            return Activity::Run;
+        };
+        let mut ice = t.iter().zip(phase.iter()).filter(|(_, &ph)| ph == ICE);
+        let first = ice.next().map(|(&x, _)| x);
+        if ice.all(|(&x, _)| Some(x) == first) {
+            Activity::Skip("uniform ice temperature")
+        } else {
+            Activity::Run
         }
     }
 

@@ -225,6 +225,7 @@ impl Stage for MarchingCubes {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let mesh = polygonise(&*ctx.resource::<SparseGrid>(DENSITY_FIELD)?);
         ctx.record_count("triangles", mesh.triangles.len() as f64);
+        ctx.record("surface_volume_m3", mesh.signed_volume());
         ctx.set_resource(SURFACE_MESH, mesh)?;
         Ok(())
     }
