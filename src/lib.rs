@@ -157,6 +157,7 @@ pub fn describe_plan(sim: &Simulation) -> String {
         sim.scene
             .outputs
             .iter()
+            .filter(|o| *o != framework::graph::REPORT)
             .map(|o| format!(", {o}"))
             .collect::<String>()
     );
