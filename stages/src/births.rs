@@ -6,7 +6,13 @@
 
 use icemelt_framework::glam::Vec3;
 use icemelt_framework::scene::{Facing, Plane};
-use icemelt_framework::StageCtx;
+use icemelt_framework::{StageCtx, StageError, Value};
+
+use crate::compensated;
+use crate::constants::C_WATER;
+use crate::direct_conversion::sub_positions;
+use crate::fields::*;
+use crate::water_emission::WATER_BIRTH_TEMPERATURE;
 
 /// Ledger key: water particles created so far.
 pub const WATER_BORN: &str = "water_particles_born";
@@ -37,6 +43,42 @@ pub fn record(ctx: &mut StageCtx<'_>, spacing: f32, positions: impl IntoIterator
         ctx.ledger_add(WATER_BORN, all as f64);
         ctx.ledger_add(WATER_BORN_AT_FLOOR, low as f64);
     }
+}
+
+/// Turns melt water into `n` water particles at rest on the sub-grid of the voxel centred at
+/// `centre` ([`sub_positions`]; `spacing` in m): `mass` kg shared evenly, warmed from the birth
+/// temperature by `excess` J (heat beyond the latent heat). Returns their positions, for
+/// [`record`].
+pub fn spawn_at_rest(
+    ctx: &mut StageCtx<'_>,
+    centre: Vec3,
+    spacing: f32,
+    n: u32,
+    mass: f64,
+    excess: f64,
+) -> Result<Vec<Vec3>, StageError> {
+    let m = (mass / n as f64) as f32;
+    let (mut t, mut t_lo) = (0.0f32, 0.0f32);
+    let tm = WATER_BIRTH_TEMPERATURE as f64;
+    compensated::set(&mut t, &mut t_lo, tm + excess / (mass * C_WATER));
+    let mut at = Vec::with_capacity(n as usize);
+    for o in sub_positions(n) {
+        let x = centre + o * spacing;
+        at.push(x);
+        ctx.spawn(
+            vec![
+                (POSITION.name, Value::Vec3(x)),
+                (VELOCITY.name, Value::Vec3(Vec3::ZERO)),
+                (MASS.name, Value::F32(m)),
+                (PHASE.name, Value::U32(WATER)),
+                (TEMPERATURE.name, Value::F32(t)),
+                (TEMPERATURE_LO.name, Value::F32(t_lo)),
+                (AGE.name, Value::F32(0.0)),
+            ],
+            None,
+        )?;
+    }
+    Ok(at)
 }
 
 #[cfg(test)]

@@ -9,17 +9,16 @@
 use icemelt_framework::glam::Vec3;
 use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
-    StageType, Value,
+    StageType,
 };
 use serde::{Deserialize, Serialize};
 
 use crate::births;
 use crate::compensated;
-use crate::constants::{C_WATER, RHO_WATER};
+use crate::constants::RHO_WATER;
 use crate::exposure::reclassify_around;
 use crate::fields::*;
 use crate::heat::{sensible, LATENT_CONVERTED};
-use crate::water_emission::WATER_BIRTH_TEMPERATURE;
 
 /// Ice -> water particles once the full latent heat is absorbed ([IUDN10]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -200,30 +199,16 @@ impl Stage for DirectConversion {
             reclassify_around(lat, &cells, &planes, is_gone, &mut open, &mut air);
         }
         let spacing = lat.spacing;
-        let offsets = sub_positions(self.particles_per_voxel);
-        let n = offsets.len() as f64;
-        let tm = WATER_BIRTH_TEMPERATURE as f64;
-        let mut births = Vec::with_capacity(todo.len() * offsets.len());
+        let mut births = Vec::with_capacity(todo.len() * self.particles_per_voxel as usize);
         for c in &todo {
-            let m = (c.mass / n) as f32;
-            let (mut t, mut t_lo) = (0.0f32, 0.0f32);
-            compensated::set(&mut t, &mut t_lo, tm + c.excess / (c.mass * C_WATER));
-            for o in &offsets {
-                let x = c.centre + *o * spacing;
-                births.push(x);
-                ctx.spawn(
-                    vec![
-                        (POSITION.name, Value::Vec3(x)),
-                        (VELOCITY.name, Value::Vec3(Vec3::ZERO)),
-                        (MASS.name, Value::F32(m)),
-                        (PHASE.name, Value::U32(WATER)),
-                        (TEMPERATURE.name, Value::F32(t)),
-                        (TEMPERATURE_LO.name, Value::F32(t_lo)),
-                        (AGE.name, Value::F32(0.0)),
-                    ],
-                    None,
-                )?;
-            }
+            births.extend(births::spawn_at_rest(
+                ctx,
+                c.centre,
+                spacing,
+                self.particles_per_voxel,
+                c.mass,
+                c.excess,
+            )?);
             ctx.despawn(c.p)?;
         }
         births::record(ctx, spacing, births);

@@ -11,18 +11,16 @@
 use icemelt_framework::glam::Vec3;
 use icemelt_framework::lattice::FACES;
 use icemelt_framework::{
-    Activity, Key, ParamDoc, Rate, Stage, StageCtx, StageError, StageInfo, StageType, Value,
+    Activity, Key, ParamDoc, Rate, Stage, StageCtx, StageError, StageInfo, StageType,
 };
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::compensated;
-use crate::constants::{C_WATER, RHO_WATER};
-use crate::direct_conversion::sub_positions;
+use crate::constants::RHO_WATER;
 use crate::exposure::reclassify_around;
 use crate::fields::*;
 use crate::heat::{deposit, LATENT_CONVERTED};
-use crate::water_emission::WATER_BIRTH_TEMPERATURE;
 
 /// Water left by a particle that melted away with no ice neighbour to take it.
 struct Orphan {
@@ -236,27 +234,10 @@ impl Stage for PhaseTransition {
             let mut births = vec![];
             for o in orphans.iter().filter(|o| o.volume > 0.0) {
                 let n = (o.volume / cell).ceil().clamp(1.0, 27.0) as u32;
-                let total = o.volume * RHO_WATER;
-                let m = (total / n as f64) as f32;
-                let (mut t, mut t_lo) = (0.0f32, 0.0f32);
-                let tm = WATER_BIRTH_TEMPERATURE as f64;
-                compensated::set(&mut t, &mut t_lo, tm + o.excess / (total * C_WATER));
-                for off in sub_positions(n) {
-                    let x = o.centre + off * spacing;
-                    births.push(x);
-                    ctx.spawn(
-                        vec![
-                            (POSITION.name, Value::Vec3(x)),
-                            (VELOCITY.name, Value::Vec3(Vec3::ZERO)),
-                            (MASS.name, Value::F32(m)),
-                            (PHASE.name, Value::U32(WATER)),
-                            (TEMPERATURE.name, Value::F32(t)),
-                            (TEMPERATURE_LO.name, Value::F32(t_lo)),
-                            (AGE.name, Value::F32(0.0)),
-                        ],
-                        None,
-                    )?;
-                }
+                let mass = o.volume * RHO_WATER;
+                births.extend(crate::births::spawn_at_rest(
+                    ctx, o.centre, spacing, n, mass, o.excess,
+                )?);
             }
             crate::births::record(ctx, spacing, births);
         }
