@@ -417,3 +417,25 @@ fn the_povray_and_obj_exports_hold_the_surface_mesh_and_the_water_blob() {
     assert_eq!(m.indices.len() / 3, faces);
     assert_eq!(m.normals.len() / 3, verts);
 }
+
+#[test]
+fn the_icicles_stay_frozen_to_the_ceiling() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("run");
+    let o = run(&[
+        "run",
+        "configs/icicles.ron",
+        "--frames",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        "outputs=[]",
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let (h, rows) = diagnostics(&out);
+    if let Some(k) = h.iter().position(|c| c == "ice_settled_voxels") {
+        assert!(rows.iter().all(|r| r[k] == 0.0), "an icicle fell: {rows:?}");
+    }
+}

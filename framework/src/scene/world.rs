@@ -359,7 +359,12 @@ impl Object {
         if let Some(h) = self.shape.half_extent() {
             if h.is_finite() && self.center.is_finite() {
                 let (lo, hi) = (self.center - h, self.center + h);
-                if !domain.contains(lo) || !domain.contains(hi) {
+                // An object may touch the domain's faces: allow f32 rounding of centre +- half size.
+                let slack = Vec3::splat(1e-6) * (domain.max - domain.min).max_element();
+                let inside = |p: Vec3| {
+                    p.cmpge(domain.min - slack).all() && p.cmple(domain.max + slack).all()
+                };
+                if !inside(lo) || !inside(hi) {
                     c.fail(
                         at,
                         format!(
