@@ -54,16 +54,34 @@ fn font() -> bool {
     })
 }
 
+/// A drawing failure for the plot at `path`.
+fn draw_error(path: &Path, e: &dyn std::fmt::Display) -> Error {
+    Error::Output {
+        path: path.to_path_buf(),
+        message: format!("cannot draw the plot: {e}"),
+    }
+}
+
+/// Renames the finished temporary PNG onto `path`; says whether it has text.
+fn publish(tmp: &Path, path: &Path, text: bool) -> Result<Plotted, Error> {
+    std::fs::rename(tmp, path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(if text {
+        Plotted::WithText
+    } else {
+        Plotted::NoFont
+    })
+}
+
 type Series<'a> = (&'a str, &'a [Sample], RGBColor);
 
 /// Draws the two panels into `path` (written to a temporary name, then renamed).
 pub fn ice_and_water(cmp: &Comparison, path: &Path) -> Result<Plotted, Error> {
     let text = font();
     let tmp = path.with_extension("tmp.png");
-    let fail = |e: &dyn std::fmt::Display| Error::Output {
-        path: path.to_path_buf(),
-        message: format!("cannot draw the plot: {e}"),
-    };
+    let fail = |e: &dyn std::fmt::Display| draw_error(path, e);
     let series: [Series<'_>; 2] = [
         (&cmp.a.scene, &cmp.a.series, RGBColor(31, 119, 180)),
         (&cmp.b.scene, &cmp.b.series, RGBColor(214, 39, 40)),
@@ -103,15 +121,7 @@ pub fn ice_and_water(cmp: &Comparison, path: &Path) -> Result<Plotted, Error> {
         .map_err(|e| fail(&e))?;
         root.present().map_err(|e| fail(&e))?;
     }
-    std::fs::rename(&tmp, path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    Ok(if text {
-        Plotted::WithText
-    } else {
-        Plotted::NoFont
-    })
+    publish(&tmp, path, text)
 }
 
 /// The y value of a sample, given the whole series.
@@ -171,10 +181,7 @@ fn panel<DB: DrawingBackend>(
 pub fn error_vs_time(r: &crate::study::StudyResult, path: &Path) -> Result<Plotted, Error> {
     let text = font();
     let tmp = path.with_extension("tmp.png");
-    let fail = |e: &dyn std::fmt::Display| Error::Output {
-        path: path.to_path_buf(),
-        message: format!("cannot draw the plot: {e}"),
-    };
+    let fail = |e: &dyn std::fmt::Display| draw_error(path, e);
     let pts: Vec<(f64, f64, String, bool)> = r
         .results
         .iter()
@@ -241,13 +248,5 @@ pub fn error_vs_time(r: &crate::study::StudyResult, path: &Path) -> Result<Plott
         }
         root.present().map_err(|e| fail(&e))?;
     }
-    std::fs::rename(&tmp, path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    Ok(if text {
-        Plotted::WithText
-    } else {
-        Plotted::NoFont
-    })
+    publish(&tmp, path, text)
 }
