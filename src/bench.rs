@@ -97,7 +97,12 @@ pub fn run_on(
     gpu: Option<Option<Arc<Gpu>>>,
 ) -> Result<BenchRow, Error> {
     let registry = crate::registry();
-    let overrides = vec![format!("frames={frames}"), "outputs=[]".to_string()];
+    // The surface on every frame as in the paper (MC construction), but no file written.
+    let overrides = vec![
+        format!("frames={frames}"),
+        r#"outputs=["surface_stats"]"#.to_string(),
+        "output_every=1".to_string(),
+    ];
     let mut sim = crate::prepare(
         &SceneSource::File(configs.join(row.scene)),
         &overrides,
@@ -317,6 +322,106 @@ pub fn render_table(rows: &[RenderRow], frames: u32) -> String {
             cell(r.ms[1], r.paper_ms[1]),
             cell(r.ms[2], r.paper_ms[2]),
             cell(total, r.paper_ms[3]),
+        );
+    }
+    s
+}
+
+/// One size of the scaling sweep.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ScalingRow {
+    /// Grid resolution: cells along the domain's longest side.
+    pub grid: u32,
+    /// Ice particles after setup.
+    pub particles: usize,
+    /// Simulation ms per frame (mean), the surface included.
+    pub ms_per_frame: f64,
+    /// Mean ms per frame by Table-2 column.
+    pub groups_ms: Vec<(String, f64)>,
+    /// Peak resident memory of the run above the process's before it, bytes (`None` where
+    /// `/proc` cannot tell).
+    pub peak_bytes: Option<u64>,
+}
+
+/// A `/proc/self/status` value in bytes (`VmRSS`, `VmHWM`).
+fn proc_status_bytes(key: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with(key))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// Runs `scene` (the cube benchmark) at each grid resolution for `frames` frames and measures
+/// time and peak memory. Memory: the process's peak resident set is reset before each run
+/// (`/proc/self/clear_refs`) and read after it, less the resident set before it.
+pub fn scaling(configs: &Path, grids: &[u32], frames: u32) -> Result<Vec<ScalingRow>, Error> {
+    let registry = crate::registry();
+    let mut rows = vec![];
+    for &grid in grids {
+        let overrides = vec![
+            format!("frames={frames}"),
+            r#"outputs=["surface_stats"]"#.to_string(),
+            "output_every=1".to_string(),
+            format!("stages.Voxelize.cell=Cells({grid})"),
+        ];
+        let reset = std::fs::write("/proc/self/clear_refs", "5").is_ok();
+        let before = proc_status_bytes("VmRSS");
+        let (particles, summary) = {
+            let mut sim = crate::prepare(
+                &SceneSource::File(configs.join("cube.ron")),
+                &overrides,
+                &registry,
+            )?;
+            let particles = sim.store.len();
+            (particles, sim.run(None, |_| {})?)
+        };
+        let peak = proc_status_bytes("VmHWM");
+        rows.push(ScalingRow {
+            grid,
+            particles,
+            ms_per_frame: summary.simulation_ms(),
+            groups_ms: summary.groups(),
+            peak_bytes: match (reset, before, peak) {
+                (true, Some(b), Some(p)) => Some(p.saturating_sub(b)),
+                _ => None,
+            },
+        });
+    }
+    Ok(rows)
+}
+
+/// The scaling sweep as Markdown: time and memory against particle count.
+pub fn scaling_table(rows: &[ScalingRow], frames: u32) -> String {
+    let mut s = format!(
+        "Cube benchmark scene at each grid resolution, {frames} frames, surface every frame, no files.\n\n| grid | ice particles | ms per frame | heat transfer | phase transition | transfer of VW | motion of particles | MC construction | us per frame per particle | peak MiB | bytes per particle |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+    );
+    for r in rows {
+        let g = |name: &str| {
+            r.groups_ms
+                .iter()
+                .find(|(n, _)| n == name)
+                .map_or("-".to_string(), |(_, v)| format!("{v:.2}"))
+        };
+        let _ = writeln!(
+            s,
+            "| {}^3 | {} | {:.2} | {} | {} | {} | {} | {} | {:.3} | {} | {} |",
+            r.grid,
+            r.particles,
+            r.ms_per_frame,
+            g("heat transfer"),
+            g("phase transition"),
+            g("transfer of virtual water"),
+            g("motion of particles"),
+            g("MC construction"),
+            1e3 * r.ms_per_frame / r.particles.max(1) as f64,
+            r.peak_bytes.map_or("-".into(), |b| format!(
+                "{:.1}",
+                b as f64 / (1 << 20) as f64
+            )),
+            r.peak_bytes.map_or("-".into(), |b| format!(
+                "{:.0}",
+                b as f64 / r.particles.max(1) as f64
+            )),
         );
     }
     s

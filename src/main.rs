@@ -56,9 +56,9 @@ enum Command {
     Study(StudyArgs),
     /// Run the paper's benchmark scenes and print our times beside its Table 2.
     Bench {
-        /// Frames per scene (default 100; --full runs the paper's 1000).
-        #[arg(long, default_value_t = 100)]
-        frames: u32,
+        /// Frames per scene (default 100, 10 for --scaling; --full runs the paper's 1000).
+        #[arg(long)]
+        frames: Option<u32>,
         /// Run the paper's 1000 frames.
         #[arg(long)]
         full: bool,
@@ -80,6 +80,13 @@ enum Command {
         /// stages with a device path side by side.
         #[arg(long)]
         cpu_vs_gpu: bool,
+        /// Instead of Table 2: the cube scene at grid resolutions 16^3 to 128^3 (`--grids`),
+        /// ms per frame and peak memory against particle count (default 10 frames each).
+        #[arg(long)]
+        scaling: bool,
+        /// Grid resolutions of `--scaling`, comma-separated.
+        #[arg(long, value_delimiter = ',', default_values_t = [16u32, 32, 64, 128])]
+        grids: Vec<u32>,
     },
 }
 
@@ -205,8 +212,13 @@ fn dispatch(command: Option<Command>) -> Result<()> {
             json,
             render,
             cpu_vs_gpu,
+            scaling,
+            grids,
         }) => {
-            let frames = if full { 1000 } else { frames };
+            if scaling {
+                return bench_scaling(frames.unwrap_or(10), &grids, configs, json);
+            }
+            let frames = if full { 1000 } else { frames.unwrap_or(100) };
             match (render, cpu_vs_gpu) {
                 (Some(n), _) => bench_render(frames, n, only, configs),
                 (None, true) => bench_backends(frames, only, configs, json),
@@ -218,6 +230,22 @@ fn dispatch(command: Option<Command>) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn bench_scaling(
+    frames: u32,
+    grids: &[u32],
+    configs: PathBuf,
+    json: Option<PathBuf>,
+) -> Result<()> {
+    eprintln!("bench: scaling, cube.ron at grids {grids:?} ({frames} frames each)");
+    let rows = icemelt::bench::scaling(&configs, grids, frames)?;
+    print!("{}", icemelt::bench::scaling_table(&rows, frames));
+    if let Some(p) = json {
+        std::fs::write(&p, serde_json::to_string_pretty(&rows)?)
+            .with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    Ok(())
 }
 
 fn bench(frames: u32, only: Vec<String>, configs: PathBuf, json: Option<PathBuf>) -> Result<()> {

@@ -188,7 +188,7 @@ pub fn error_vs_time(r: &crate::study::StudyResult, path: &Path) -> Result<Plott
         .map(|p| {
             let label: Vec<&str> = p.point.values.iter().map(|(_, v)| v.as_str()).collect();
             (
-                p.ms_per_frame.max(1e-6),
+                r.study.cost.of(p).max(1e-6),
                 p.error.max(1e-16),
                 label.join(", "),
                 p.pareto,
@@ -219,7 +219,7 @@ pub fn error_vs_time(r: &crate::study::StudyResult, path: &Path) -> Result<Plott
             .map_err(|e| fail(&e))?;
         let mut mesh = chart.configure_mesh();
         if text {
-            mesh.x_desc("simulation ms per frame")
+            mesh.x_desc(format!("simulation {}", r.study.cost.label()))
                 .y_desc(format!("error ({:?})", r.study.metric));
         } else {
             mesh.x_labels(0).y_labels(0);

@@ -386,3 +386,40 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
         stderr(&o)
     );
 }
+
+#[test]
+fn bench_scaling_prints_time_and_memory_per_particle_for_each_grid() {
+    let d = tempfile::tempdir().unwrap();
+    let json = d.path().join("scaling.json");
+    let o = run(&[
+        "bench",
+        "--scaling",
+        "--grids",
+        "8,12",
+        "--frames",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("| 8^3 |") && out.contains("| 12^3 |"), "{out}");
+    let rows: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    // The cube fills 3/4 of the domain's side: more cells, more particles.
+    let n: Vec<u64> = rows
+        .iter()
+        .map(|r| r["particles"].as_u64().unwrap())
+        .collect();
+    assert!(n[1] > 2 * n[0], "{n:?}");
+    for r in rows {
+        assert!(r["ms_per_frame"].as_f64().unwrap() > 0.0);
+        // The MC construction column is there: the surface ran on every frame.
+        let groups = r["groups_ms"].as_array().unwrap();
+        assert!(
+            groups.iter().any(|g| g[0] == "MC construction"),
+            "{groups:?}"
+        );
+    }
+}

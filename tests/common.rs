@@ -103,3 +103,18 @@ pub fn vtk_reader_available() -> bool {
     eprintln!("SKIPPED: python3 has no `vtk` package (pip install vtk); .ci/run installs it and sets ICEMELT_REQUIRE_VTK");
     false
 }
+
+/// Whether GNU parallel is installed. Without it the caller skips, saying so, unless
+/// `ICEMELT_REQUIRE_PARALLEL` is set (as in CI), where its absence fails the test.
+pub fn gnu_parallel_available() -> bool {
+    let probe = Command::new("parallel").arg("--version").output();
+    if probe.is_ok_and(|o| o.status.success()) {
+        return true;
+    }
+    assert!(
+        std::env::var_os("ICEMELT_REQUIRE_PARALLEL").is_none(),
+        "ICEMELT_REQUIRE_PARALLEL is set but GNU parallel is not installed (apt-get install parallel)"
+    );
+    eprintln!("SKIPPED: GNU parallel is not installed (apt-get install parallel); .ci/run installs it and sets ICEMELT_REQUIRE_PARALLEL");
+    false
+}

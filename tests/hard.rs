@@ -109,7 +109,10 @@ fn check(name: &str) {
         );
         let (absorbed, stored) = (get("energy_absorbed_J"), get("energy_stored_J"));
         let balance = get("energy_balance_J");
-        let scale = absorbed.abs().max(stored.abs()).max(1e-9);
+        // The heat involved: absorbed from sources, stored, or moved inside and spent on
+        // melting (a reservoir object heating the ice absorbs nothing from outside).
+        let latent = get("latent_converted_J");
+        let scale = absorbed.abs().max(stored.abs()).max(latent).max(1e-9);
         assert!(
             balance.abs() <= ENERGY_TOLERANCE * scale,
             "{name}: frame {f}: energy balance {balance:e} J of {scale:e} J"
@@ -217,6 +220,7 @@ cases!(
     hot_point,
     huge_vwp,
     long_frame,
+    melt_layer,
     no_heat,
     single_particle,
     stiff_water,

@@ -155,6 +155,64 @@ fn shards_merge_into_the_whole_studys_errors() {
 }
 
 #[test]
+fn the_gnu_parallel_example_shards_and_merges_into_the_whole_study() {
+    if !gnu_parallel_available() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let s = tiny(d.path());
+    let whole = d.path().join("whole");
+    let o = run(&[
+        "study",
+        s.to_str().unwrap(),
+        "--out",
+        whole.to_str().unwrap(),
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = d.path().join("parallel");
+    let o = std::process::Command::new("bash")
+        .arg(root().join("scripts/study_parallel.sh"))
+        .args([
+            s.to_str().unwrap(),
+            "3",
+            out.to_str().unwrap(),
+            "--",
+            "-j",
+            "2",
+        ])
+        .env("ICEMELT", env!("CARGO_BIN_EXE_icemelt"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    for i in 0..3 {
+        assert!(out.join(format!("shard_{i}/study.json")).is_file());
+    }
+    let errors = |v: serde_json::Value| -> Vec<f64> {
+        v["results"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["error"].as_f64().unwrap())
+            .collect()
+    };
+    assert_eq!(errors(results(&whole)), errors(results(&out)));
+    assert!(out.join("study.png").is_file() && out.join("study.csv").is_file());
+    // A failing shard fails the script.
+    let o = std::process::Command::new("bash")
+        .arg(root().join("scripts/study_parallel.sh"))
+        .args([
+            "/nonexistent.ron",
+            "2",
+            d.path().join("bad").to_str().unwrap(),
+        ])
+        .env("ICEMELT", env!("CARGO_BIN_EXE_icemelt"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+}
+
+#[test]
 fn bad_studies_are_refused_with_the_file_and_what_is_wrong() {
     let d = tempfile::tempdir().unwrap();
     let s = study_file(
@@ -237,4 +295,29 @@ fn the_sphere_conduction_error_falls_as_space_and_time_are_refined_together() {
         ]),
     );
     assert!(e[1] < 0.6 * e[0], "{e:?}");
+}
+
+#[test]
+fn the_stefan_front_converges_at_first_order_and_the_default_lattice_is_within_its_tolerance() {
+    // The convergence run (`icemelt study configs/studies/stefan.ron`, README "What accuracy
+    // costs"): 6.42e-2, 3.21e-2, 1.63e-2, 8.19e-3 at 2, 1, 0.5, 0.25 mm, first order
+    // (e = 0.032 dx / 1 mm: the enthalpy method's front lags by a third of a cell, a steady
+    // offset), and the Richardson extrapolation of the last two lies 0.07% from the analytic
+    // front at 3600 s, so the reference itself is right and what remains at 1 mm is the
+    // lattice's. Tolerance at the default 1 mm: the measured 3.21e-2 plus 10%.
+    let path = root().join("configs/studies/stefan.ron");
+    let mut s = study::load(&path).unwrap();
+    s.knobs[0].values = ["Size(0.002)", "Size(0.001)", "Size(0.0005)"]
+        .map(String::from)
+        .to_vec();
+    s.knobs[1].values = vec!["0.9".into()];
+    let points = study::points(&s);
+    let r = study::run(&s, path.parent().unwrap(), &points, 1, 2, &|_, _| {}).unwrap();
+    let e: Vec<f64> = r.iter().map(|p| p.error).collect();
+    assert!(e[1] < 0.0353, "1 mm: {e:?}");
+    assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
+    for w in e.windows(2) {
+        let order = (w[0] / w[1]).log2();
+        assert!((order - 1.0).abs() < 0.15, "order {order}: {e:?}");
+    }
 }

@@ -273,6 +273,13 @@ impl<'a> StageCtx<'a> {
         Ok(self.store.cell_of(p))
     }
 
+    /// Every particle's linear lattice cell at once, or [`crate::lattice::NONE`] (requires
+    /// reading the particle set; [`crate::Lattice::coords`] gives (i, j, k)).
+    pub fn cell_indices(&self) -> Result<&[u32], StageError> {
+        self.check_read(Key::Particles)?;
+        Ok(self.store.cell_indices())
+    }
+
     /// Stable particle ids (requires reading the particle set).
     pub fn ids(&self) -> Result<&[u64], StageError> {
         self.check_read(Key::Particles)?;

@@ -119,6 +119,16 @@ pub enum GraphError {
         /// Known outputs.
         known: String,
     },
+    /// A stage needs a capability that no live stage offers.
+    #[error("stage '{stage}' needs '{capability}', which no stage of the plan offers: {hint}")]
+    Unprovided {
+        /// The stage.
+        stage: String,
+        /// The capability ([`crate::StageInfo::requires`]).
+        capability: String,
+        /// What would offer it.
+        hint: String,
+    },
     /// Two stages declare the same field differently.
     #[error("{0}")]
     Field(String),

@@ -24,6 +24,7 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<VtkParticles>(Origin::Framework)?;
     r.register::<VtkSurface>(Origin::Framework)?;
     r.register::<ObjSurface>(Origin::Framework)?;
+    r.register::<SurfaceStats>(Origin::Framework)?;
     Ok(())
 }
 
@@ -383,5 +384,37 @@ impl Stage for ObjSurface {
         let text = mesh_obj(&*ctx.resource::<TriangleMesh>(SURFACE_MESH)?);
         let path = frame_path(ctx, "surface_obj", "surface", "obj")?;
         crate::atomic::write_atomic(&path, text.as_bytes()).map_err(|e| StageError::io(&path, e))
+    }
+}
+
+/// The surface's area in the report (`surface_area_m2`) and no file: asks for the surface on
+/// every output frame without writing it (what `icemelt bench` times).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SurfaceStats {}
+
+impl StageType for SurfaceStats {
+    const NAME: &'static str = "SurfaceStats";
+    const SUMMARY: &'static str =
+        "the surface's area in the report, no file (output \"surface_stats\")";
+    const PARAMS: &'static [ParamDoc] = &[];
+}
+
+#[typetag::serde]
+impl Stage for SurfaceStats {
+    fn info(&self) -> StageInfo {
+        StageInfo::new(OUTPUT_GROUP)
+            .read_key(Key::resource(SURFACE_MESH))
+            .output("surface_stats")
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        surface_mesh_ready(ctx)
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let area = ctx.resource::<TriangleMesh>(SURFACE_MESH)?.area();
+        ctx.record("surface_area_m2", area);
+        Ok(())
     }
 }

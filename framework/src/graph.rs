@@ -230,6 +230,17 @@ pub fn plan(
         }
     }
     dropped.sort_by_key(|d| d.index);
+    for st in &stages {
+        for &(cap, hint) in &st.info.requires {
+            if !stages.iter().any(|o| o.info.provides.contains(&cap)) {
+                return Err(GraphError::Unprovided {
+                    stage: st.name.clone(),
+                    capability: cap.into(),
+                    hint: hint.into(),
+                });
+            }
+        }
+    }
 
     // Ordering edges.
     let n = stages.len();

@@ -29,6 +29,8 @@ pub struct Lattice {
     pub spacing: f32,
     /// Particle index per cell (linear index), or [`NONE`].
     cells: Vec<u32>,
+    /// Cells that hold a particle.
+    occupied: usize,
 }
 
 impl Lattice {
@@ -40,6 +42,7 @@ impl Lattice {
             origin,
             spacing,
             cells: vec![NONE; n],
+            occupied: 0,
         }
     }
 
@@ -113,7 +116,13 @@ impl Lattice {
     }
 
     pub(crate) fn set_linear(&mut self, linear: u32, particle: u32) {
-        self.cells[linear as usize] = particle;
+        let cell = &mut self.cells[linear as usize];
+        match (*cell == NONE, particle == NONE) {
+            (true, false) => self.occupied += 1,
+            (false, true) => self.occupied -= 1,
+            _ => {}
+        }
+        *cell = particle;
     }
 
     /// The whole map: particle index per linear cell, or [`NONE`] (what the device mirror of
@@ -124,6 +133,6 @@ impl Lattice {
 
     /// Number of occupied cells.
     pub fn occupied_count(&self) -> usize {
-        self.cells.iter().filter(|&&p| p != NONE).count()
+        self.occupied
     }
 }

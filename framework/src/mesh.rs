@@ -17,6 +17,17 @@ pub struct TriangleMesh {
 }
 
 impl TriangleMesh {
+    /// Total triangle area, m^2.
+    pub fn area(&self) -> f64 {
+        self.triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| self.positions[i as usize].as_dvec3());
+                0.5 * (b - a).cross(c - a).length()
+            })
+            .sum()
+    }
+
     /// Enclosed volume by the divergence theorem, m^3 (positive for outward winding).
     pub fn signed_volume(&self) -> f64 {
         self.triangles

@@ -105,6 +105,11 @@ pub struct StageInfo {
     /// Whether it has a device (GPU) path: with a GPU in use it then runs on the device
     /// mirrors of the columns it declares ([`crate::residency`]).
     pub gpu: bool,
+    /// Capabilities it offers other stages (free-form names, e.g. a model variant).
+    pub provides: Vec<&'static str>,
+    /// Capabilities some other live stage must offer ([`StageInfo::provides`]); the plan is
+    /// refused, naming both, when none does.
+    pub requires: Vec<(&'static str, &'static str)>,
 }
 
 impl StageInfo {
@@ -119,7 +124,19 @@ impl StageInfo {
             rate: Rate::Frame,
             group,
             gpu: false,
+            provides: vec![],
+            requires: vec![],
         }
+    }
+    /// Offers a capability to other stages.
+    pub fn provides(mut self, capability: &'static str) -> Self {
+        self.provides.push(capability);
+        self
+    }
+    /// Needs a capability from another live stage; `hint` says what would offer it.
+    pub fn requires(mut self, capability: &'static str, hint: &'static str) -> Self {
+        self.requires.push((capability, hint));
+        self
     }
     /// Declares a device path (see [`StageInfo::gpu`]).
     pub fn gpu(mut self) -> Self {

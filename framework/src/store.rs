@@ -243,6 +243,11 @@ impl Store {
         self.lattice.as_ref()
     }
 
+    /// Each particle's linear lattice cell, or [`crate::lattice::NONE`] off the lattice.
+    pub fn cell_indices(&self) -> &[u32] {
+        &self.cell
+    }
+
     /// Lattice cell (i, j, k) of particle `p`, if it sits in one.
     pub fn cell_of(&self, p: usize) -> Option<IVec3> {
         let l = self.cell[p];

@@ -23,12 +23,23 @@ pub enum Metric {
     SphereCentre,
     /// RMS over the frames of the relative difference of a report column from the finest
     /// point of the sweep (the last value of every knob), scaled by the finest run's largest
-    /// magnitude: e.g. `ice_volume_m3` for a melt curve without an analytic answer.
+    /// magnitude: e.g. `ice_volume_m3` for a melt curve without an analytic answer. Frames
+    /// compare at the same motion time (the finest run interpolated), so frame time can be a
+    /// knob.
     Finest(String),
     /// Largest magnitude of a report column over the run, e.g. `mass_drift_rel`.
     MaxAbs(String),
     /// Largest `|energy_balance_J|` over the run divided by the largest heat absorbed.
     EnergyBalance,
+    /// The one-phase Stefan problem: `objects[0]` a Box of ice at its melting point whose
+    /// melt stays and conducts (`PhaseTransition.retain_melt`, `Conduction.melt_layer`),
+    /// `objects[1]` a reservoir below it held at `T_L`. The melted depth
+    /// `s = (V(0) - V(t)) / A` (A the box's x-z cross-section) against
+    /// `s = 2 lambda sqrt(alpha t)`, `lambda e^(lambda^2) erf(lambda) = St / sqrt(pi)`,
+    /// `St = c_w (T_L - T_m) / L`, `alpha = k_w / (rho_ice c_w)` (the melt keeps the ice's mass
+    /// in its voxel). RMS over the frames of `|s_run - s| / s(t_end)` while `s` is below 90% of
+    /// the box's height.
+    StefanFront,
     /// Volume preservation of the surface (Eq. 4, Appendix): RMS over the frames with a
     /// surface of `|V_mesh - (sum V + sum Z)| / (sum V + sum Z)`, the enclosed volume of the
     /// marching-cubes mesh against the ice and virtual water it is built from.
@@ -67,6 +78,52 @@ pub fn sphere_centre(alpha: f64, radius: f64, t: f64) -> f64 {
             2.0 * sign * (-(n * n) as f64 * x).exp()
         })
         .sum()
+}
+
+/// The error function, by its Taylor series (|x| <= 3; beyond, +-1 to 2e-5).
+pub fn erf(x: f64) -> f64 {
+    if x.abs() > 3.0 {
+        return x.signum();
+    }
+    let (mut term, mut sum) = (x, x);
+    for n in 1..200 {
+        term *= -x * x / n as f64;
+        let add = term / (2 * n + 1) as f64;
+        sum += add;
+        if add.abs() < 1e-17 * sum.abs() {
+            break;
+        }
+    }
+    2.0 / std::f64::consts::PI.sqrt() * sum
+}
+
+/// The root of `lambda e^(lambda^2) erf(lambda) = St / sqrt(pi)` for Stefan number `st`.
+pub fn stefan_lambda(st: f64) -> f64 {
+    let f = |l: f64| l * (l * l).exp() * erf(l) - st / std::f64::consts::PI.sqrt();
+    let (mut lo, mut hi) = (0.0, 2.0);
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if f(mid) < 0.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// `y(t)` by linear interpolation in the increasing times `ts` (exact at a listed time);
+/// `None` outside them.
+fn interpolate(ts: &[f64], ys: &[f64], t: f64) -> Option<f64> {
+    let i = ts.partition_point(|&x| x < t);
+    if i < ts.len() && ts[i] == t {
+        return Some(ys[i]);
+    }
+    if i == 0 || i == ts.len() {
+        return None;
+    }
+    let w = (t - ts[i - 1]) / (ts[i] - ts[i - 1]);
+    Some(ys[i - 1] + w * (ys[i] - ys[i - 1]))
 }
 
 /// Root mean square (0 for no data).
@@ -170,8 +227,52 @@ impl Metric {
             Metric::Finest(key) => {
                 let f = finest.ok_or("Finest needs the finest point")?;
                 let (a, b) = (col(s, key), col(f, key));
+                let (ta, tb) = (col(s, "time_s"), col(f, "time_s"));
                 let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-300);
-                Ok(rms(a.iter().zip(&b).map(|(x, y)| (x - y).abs() / scale)))
+                // At the same times (frames of another length compare by time, the finest run
+                // interpolated linearly; beyond its last frame, not at all).
+                Ok(rms(ta.iter().zip(&a).filter_map(|(&t, &x)| {
+                    Some((x - interpolate(&tb, &b, t)?).abs() / scale)
+                })))
+            }
+            Metric::StefanFront => {
+                let (ice, plate) = match scene.objects.as_slice() {
+                    [ice, plate] => (ice, plate),
+                    _ => {
+                        return Err(
+                            "StefanFront needs two objects: the ice, then the reservoir".into()
+                        )
+                    }
+                };
+                let Shape::Box { size } = ice.shape else {
+                    return Err("StefanFront needs objects[0] to be a Box".into());
+                };
+                let m = &ice.material;
+                let dt = (plate.temperature - m.melting_point) as f64;
+                if dt <= 0.0 || (ice.temperature - m.melting_point).abs() > 1e-3 {
+                    return Err(
+                        "StefanFront needs the ice at its melting point and the reservoir above it"
+                            .into(),
+                    );
+                }
+                use crate::stages::constants::{C_WATER, K_WATER};
+                let lambda = stefan_lambda(C_WATER * dt / m.latent_heat as f64);
+                let alpha = K_WATER / (m.density as f64 * C_WATER);
+                let front = |t: f64| 2.0 * lambda * (alpha * t.max(0.0)).sqrt();
+                let area = size.x as f64 * size.z as f64;
+                let v = col(s, "ice_volume_m3");
+                let t = thermal_times(scene, s);
+                let (v0, t_end) = (v[0], t.last().copied().unwrap_or(0.0));
+                let scale = front(t_end).max(1e-300);
+                let height = size.y as f64;
+                Ok(rms(t
+                    .iter()
+                    .zip(&v)
+                    .skip(1)
+                    .filter(|&(&t, _)| front(t) < 0.9 * height)
+                    .map(|(&t, &v)| {
+                        ((v0 - v) / area - front(t)).abs() / scale
+                    })))
             }
             Metric::MaxAbs(key) => Ok(col(s, key).iter().fold(0.0f64, |m, x| m.max(x.abs()))),
             Metric::SurfaceVolume => {
@@ -266,6 +367,64 @@ mod tests {
     }
 
     #[test]
+    fn the_stefan_root_and_fronts_match_method_md() {
+        // method.md Sec. 10: dT = 10 K, lambda = 0.2455; with rho_water in alpha, 4.40 mm at
+        // 600 s and 10.78 mm at 3600 s.
+        assert!((erf(0.5) - 0.520_499_877_813_046_5).abs() < 1e-15);
+        assert!((erf(2.0) - 0.995_322_265_018_952_7).abs() < 1e-14);
+        let l = stefan_lambda(4186.0 * 10.0 / 333.5e3);
+        assert!((l - 0.2455).abs() < 1e-4, "{l}");
+        let alpha: f64 = 0.56 / (1000.0 * 4186.0);
+        for (t, mm) in [(600.0, 4.40), (3600.0, 10.78)] {
+            let s = 2.0 * l * (alpha * t).sqrt() * 1e3;
+            assert!((s - mm).abs() < 0.005, "{t}: {s}");
+        }
+    }
+
+    fn stefan_scene() -> Scene {
+        let text = r#"(name: "s", thermal_speedup: 100.0, domain: (min: (0.0, -0.002, 0.0), max: (0.002, 0.016, 0.002)),
+               objects: [(shape: Box(size: (0.002, 0.016, 0.002)), center: (0.001, 0.008, 0.001), temperature: 273.15),
+                         (shape: Box(size: (0.002, 0.002, 0.002)), center: (0.001, -0.001, 0.001), temperature: 283.15)],
+               effects: [], outputs: [], stages: [])"#;
+        ron::from_str(text).unwrap()
+    }
+
+    #[test]
+    fn the_exact_stefan_front_has_zero_error_and_a_shifted_one_its_shift() {
+        let scene = stefan_scene();
+        let l = stefan_lambda(4186.0 * (283.15f32 - 273.15f32) as f64 / 333.5e3);
+        let alpha = 0.56 / (917.0 * 4186.0);
+        let (v0, area) = (0.002 * 0.016 * 0.002 + 8e-9, 4e-6);
+        let front = |t: f64| 2.0 * l * (alpha * t).sqrt();
+        let curve = |shift: f64| -> Vec<(f64, f64)> {
+            (0..=36)
+                .map(|i| {
+                    let t = i as f64; // thermal = 100 t: 0 .. 3600 s
+                    let s = if i == 0 {
+                        0.0
+                    } else {
+                        front(100.0 * t) + shift
+                    };
+                    (t, v0 - s * area)
+                })
+                .collect()
+        };
+        let e = Metric::StefanFront
+            .error(&scene, &series(&curve(0.0), "ice_volume_m3"), None)
+            .unwrap();
+        // The scene's values are f32 (its box and temperatures), the curve's f64.
+        assert!(e < 1e-6, "{e}");
+        // A front 0.1 mm ahead at every frame: 0.1 mm over the final front.
+        let e = Metric::StefanFront
+            .error(&scene, &series(&curve(1e-4), "ice_volume_m3"), None)
+            .unwrap();
+        assert!((e - 1e-4 / front(3600.0)).abs() < 1e-6, "{e}");
+        assert!(Metric::StefanFront
+            .error(&cube_scene(1.0), &[], None)
+            .is_err());
+    }
+
+    #[test]
     fn finest_and_max_abs_measure_what_they_say() {
         let scene = cube_scene(1.0);
         let a = series(&[(0.0, 1.0), (1.0, 2.0)], "x");
@@ -275,6 +434,13 @@ mod tests {
             .unwrap();
         // Differences 0 and 2, scaled by 4: RMS of (0, 0.5).
         assert!((e - (0.125f64).sqrt()).abs() < 1e-12, "{e}");
+        // A run with half the frame time compares with the finest interpolated in time:
+        // the finest goes 1 -> 4 over 0..1 s, the run has 1, 2.5, 4 at 0, 0.5, 1 s: no error.
+        let half = series(&[(0.0, 1.0), (0.5, 2.5), (1.0, 4.0), (1.5, 9.0)], "x");
+        let e = Metric::Finest("x".into())
+            .error(&scene, &half, Some(&b))
+            .unwrap();
+        assert!(e < 1e-15, "{e}");
         let m = series(&[(0.0, 0.0), (1.0, -3e-7), (2.0, 1e-7)], "mass_drift_rel");
         let e = Metric::MaxAbs("mass_drift_rel".into())
             .error(&scene, &m, None)

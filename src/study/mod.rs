@@ -39,6 +39,38 @@ pub struct Study {
     /// Knobs swept as a cross product; order values from coarse to fine (the finest point,
     /// which [`Metric::Finest`] compares against, takes the last value of every knob).
     pub knobs: Vec<Knob>,
+    /// What a point's time is measured in (default: ms per frame).
+    #[serde(default)]
+    pub cost: Cost,
+}
+
+/// The time measure of a study's points (its table column, plot axis and Pareto front).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Cost {
+    /// Simulation ms per frame: for points whose frames are alike.
+    #[default]
+    PerFrame,
+    /// Simulation ms of the whole run: for points that cover the same motion time in
+    /// different frames (a frame-time knob).
+    Run,
+}
+
+impl Cost {
+    /// The point's time in this measure, ms.
+    pub fn of(&self, p: &PointResult) -> f64 {
+        match self {
+            Cost::PerFrame => p.ms_per_frame,
+            Cost::Run => p.ms_per_frame * p.frames as f64,
+        }
+    }
+
+    /// Its name in tables and on the plot's axis.
+    pub fn label(&self) -> &'static str {
+        match self {
+            Cost::PerFrame => "ms per frame",
+            Cost::Run => "ms per run",
+        }
+    }
 }
 
 /// One swept knob.
@@ -304,13 +336,13 @@ pub fn run(
         results.push(r?);
     }
     results.sort_by_key(|r| r.point.index);
-    mark_pareto(&mut results);
+    mark_pareto(&mut results, study.cost);
     Ok(results)
 }
 
 /// Marks the points no other point beats in both error and time.
-pub fn mark_pareto(results: &mut [PointResult]) {
-    let pts: Vec<(f64, f64)> = results.iter().map(|r| (r.ms_per_frame, r.error)).collect();
+pub fn mark_pareto(results: &mut [PointResult], cost: Cost) {
+    let pts: Vec<(f64, f64)> = results.iter().map(|r| (cost.of(r), r.error)).collect();
     for (i, r) in results.iter_mut().enumerate() {
         let (t, e) = pts[i];
         r.pareto = !pts
@@ -358,7 +390,7 @@ pub fn merge(files: &[PathBuf]) -> Result<StudyResult, Error> {
         ));
     }
     m.shard = None;
-    mark_pareto(&mut m.results);
+    mark_pareto(&mut m.results, m.study.cost);
     Ok(m)
 }
 
@@ -388,11 +420,12 @@ pub fn csv(r: &StudyResult) -> String {
 pub fn markdown(r: &StudyResult) -> String {
     let knobs: Vec<&str> = r.study.knobs.iter().map(|k| k.name.as_str()).collect();
     let mut s = format!(
-        "# Study `{}`: {:?} on `{}`\n\n| {} | particles | error | ms per frame | Pareto |\n|{}---:|---:|---:|:---:|\n",
+        "# Study `{}`: {:?} on `{}`\n\n| {} | particles | error | {} | Pareto |\n|{}---:|---:|---:|:---:|\n",
         r.study.name,
         r.study.metric,
         r.study.scene,
         knobs.join(" | "),
+        r.study.cost.label(),
         "---|".repeat(knobs.len())
     );
     for p in &r.results {
@@ -402,7 +435,7 @@ pub fn markdown(r: &StudyResult) -> String {
             vals.join(" | "),
             p.particles,
             p.error,
-            p.ms_per_frame,
+            r.study.cost.of(p),
             if p.pareto { "*" } else { "" }
         );
     }

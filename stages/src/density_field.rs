@@ -8,7 +8,7 @@
 //! cubes within h of an external or partly melted ice particle (where the surface can be),
 //! in parallel.
 
-use std::collections::{HashMap, HashSet};
+use rustc_hash::FxHashMap;
 
 use icemelt_framework::glam::{IVec3, Vec3};
 use icemelt_framework::{
@@ -58,8 +58,8 @@ pub struct DensityField {
     pub radius: f32,
     /// theta, the iso-level.
     pub iso: f32,
-    /// Grid cells per voxel spacing.
-    pub refine: u32,
+    /// Grid cells per voxel spacing (need not be whole: 1.25 gives 1.56x the triangles of 1).
+    pub refine: f32,
     /// f(X).
     pub volume_function: VolumeFunction,
 }
@@ -69,7 +69,7 @@ impl Default for DensityField {
         DensityField {
             radius: 1.12,
             iso: 0.5,
-            refine: 2,
+            refine: 2.0,
             volume_function: VolumeFunction::Exact,
         }
     }
@@ -93,7 +93,7 @@ impl StageType for DensityField {
         ParamDoc {
             name: "refine",
             unit: "-",
-            doc: "grid cells per voxel, 1..=8",
+            doc: "grid cells per voxel, 1..=8 (need not be whole)",
         },
         ParamDoc {
             name: "volume_function",
@@ -118,7 +118,7 @@ impl DensityField {
     ) -> SparseGrid {
         let band = self.band(lat, phase, pos, vol, z, open);
         let h = self.radius * lat.spacing;
-        let values: HashMap<IVec3, f32> = band
+        let values: FxHashMap<IVec3, f32> = band
             .corners
             .par_iter()
             .map(|&q| (q, self.phi(band.grid.point(q), lat, h, pos, &band.weights)))
@@ -155,37 +155,66 @@ impl DensityField {
             }
         }
         // The narrow band: grid cubes within h of a particle next to the surface.
-        let gs = lat.spacing / self.refine as f32;
+        let gs = lat.spacing / self.refine;
         // Grid points half a cell off the voxel faces, where a fresh solid's surface lies:
         // a surface on a grid plane would be cut into slivers.
         let origin = lat.origin + Vec3::splat(0.5 * gs);
         let g = |x: Vec3| ((x - origin) / gs).floor().as_ivec3();
-        let mut band: HashSet<IVec3> = HashSet::new();
-        for &c in &near_surface {
-            let (lo, hi) = (g(c - Vec3::splat(h)), g(c + Vec3::splat(h)));
-            for k in lo.z..=hi.z {
-                for j in lo.y..=hi.y {
-                    for i in lo.x..=hi.x {
-                        band.insert(IVec3::new(i, j, k));
+        // Marked in a dense box over the band's extent (a byte per cube: the band's cubes
+        // come out in (z, y, x) order by scanning it, corners likewise).
+        let boxes: Vec<(IVec3, IVec3)> = near_surface
+            .iter()
+            .map(|&c| (g(c - Vec3::splat(h)), g(c + Vec3::splat(h))))
+            .collect();
+        let lo = boxes.iter().fold(IVec3::MAX, |m, b| m.min(b.0));
+        let hi = boxes.iter().fold(IVec3::MIN, |m, b| m.max(b.1)) + IVec3::ONE;
+        let (mut cubes, mut corners) = (vec![], vec![]);
+        if !boxes.is_empty() {
+            let n = (hi - lo + IVec3::ONE).as_uvec3();
+            let (nx, ny) = (n.x as usize, n.y as usize);
+            let at = |q: IVec3| {
+                let r = (q - lo).as_uvec3();
+                r.x as usize + nx * (r.y as usize + ny * r.z as usize)
+            };
+            let scan = |mark: &[bool]| -> Vec<IVec3> {
+                let mut out = vec![];
+                for k in lo.z..=hi.z {
+                    for j in lo.y..=hi.y {
+                        let row = at(IVec3::new(lo.x, j, k));
+                        for (i, &m) in mark[row..row + nx].iter().enumerate() {
+                            if m {
+                                out.push(IVec3::new(lo.x + i as i32, j, k));
+                            }
+                        }
+                    }
+                }
+                out
+            };
+            let mut mark = vec![false; nx * ny * n.z as usize];
+            for &(a, b) in &boxes {
+                for k in a.z..=b.z {
+                    for j in a.y..=b.y {
+                        let row = at(IVec3::new(a.x, j, k));
+                        mark[row..=row + (b.x - a.x) as usize].fill(true);
                     }
                 }
             }
+            cubes = scan(&mark);
+            let mut corner = vec![false; mark.len()];
+            for &c in &cubes {
+                for i in 0..8 {
+                    corner[at(c + IVec3::new(i & 1, (i >> 1) & 1, (i >> 2) & 1))] = true;
+                }
+            }
+            corners = scan(&corner);
         }
-        let mut cubes: Vec<IVec3> = band.into_iter().collect();
-        cubes.sort_unstable_by_key(|c| (c.z, c.y, c.x));
-        let mut corners: Vec<IVec3> = cubes
-            .iter()
-            .flat_map(|&c| (0..8).map(move |i| c + IVec3::new(i & 1, (i >> 1) & 1, (i >> 2) & 1)))
-            .collect();
-        corners.sort_unstable_by_key(|c| (c.z, c.y, c.x));
-        corners.dedup();
         Band {
             grid: SparseGrid {
                 origin,
                 spacing: gs,
                 iso: self.iso,
                 cubes,
-                values: HashMap::new(),
+                values: FxHashMap::default(),
             },
             corners,
             weights,

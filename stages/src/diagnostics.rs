@@ -2,6 +2,7 @@
 //! `rho_ice sum V + rho_water (sum Z + water particles)` and the energy balance
 //! (heat absorbed = sensible + latent heat stored), accumulated in f64 every frame.
 
+use icemelt_framework::glam::Vec3;
 use icemelt_framework::report::OUTPUT_GROUP;
 use icemelt_framework::{Key, ParamDoc, Stage, StageCtx, StageError, StageInfo, StageType};
 use serde::{Deserialize, Serialize};
@@ -9,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::compensated;
 use crate::constants::RHO_WATER;
 use crate::fields::*;
-use crate::heat::{sensible, ENERGY_ABSORBED, LATENT_CONVERTED};
+use crate::heat::{MeltCell, ENERGY_ABSORBED, LATENT_CONVERTED};
 use crate::ice_water_conduction::water_heat;
 
 /// Per-frame mass and energy totals, particle counts and temperature range.
@@ -50,6 +51,11 @@ pub struct Totals {
     pub heat_j: f64,
     /// Lowest and highest temperature, K.
     pub t_range: (f64, f64),
+    /// Mass-weighted mean height (y) of the water particles, m (0 without water).
+    pub water_height_m: f64,
+    /// Mass-weighted RMS horizontal (x-z) distance of the water particles from their mean, m:
+    /// how far the melt has spread (0 without water).
+    pub water_spread_m: f64,
 }
 
 impl Diagnostics {
@@ -66,6 +72,7 @@ impl Diagnostics {
         let temp_lo = ctx.read::<f32>(TEMPERATURE_LO.name)?;
         let latent = ctx.read::<f32>(LATENT_HEAT.name)?;
         let object = ctx.read::<u32>(OBJECT.name)?;
+        let position = ctx.read::<Vec3>(POSITION.name)?;
         let mut t = Totals {
             t_range: (f64::INFINITY, f64::NEG_INFINITY),
             ..Default::default()
@@ -79,13 +86,18 @@ impl Diagnostics {
                 let v = compensated::value(volume[p], volume_lo[p]);
                 t.ice_m3 += v;
                 t.ice_kg += mat.density as f64 * v;
-                t.virtual_water_kg += RHO_WATER * compensated::value(water[p], water_lo[p]);
-                t.heat_j += sensible(
-                    mass[p] as f64,
-                    mat.specific_heat as f64,
-                    mat.melting_point as f64,
-                    tp,
-                ) + latent[p] as f64;
+                let z = RHO_WATER * compensated::value(water[p], water_lo[p]);
+                t.virtual_water_kg += z;
+                // Ice below the melting point, latent heat at it; retained melt (no ice mass)
+                // and melt-layer cells above it as water (`MeltCell`).
+                t.heat_j += MeltCell {
+                    ice: mass[p] as f64,
+                    water: z,
+                    c: mat.specific_heat as f64,
+                    tm: mat.melting_point as f64,
+                    latent: mat.latent_heat as f64,
+                }
+                .enthalpy(tp, latent[p] as f64);
             } else {
                 t.water_particles += 1;
                 t.water_particle_kg += mass[p] as f64;
@@ -94,6 +106,21 @@ impl Diagnostics {
         }
         if phase.is_empty() {
             t.t_range = (f64::NAN, f64::NAN);
+        }
+        // Where the water is: first and second moments in f64, in index order.
+        let (mut m, mut first, mut second) = (0.0f64, [0.0f64; 3], 0.0f64);
+        for p in (0..phase.len()).filter(|&p| phase[p] != ICE) {
+            let (w, x) = (mass[p] as f64, position[p].as_dvec3());
+            m += w;
+            for (f, v) in first.iter_mut().zip([x.x, x.y, x.z]) {
+                *f += w * v;
+            }
+            second += w * (x.x * x.x + x.z * x.z);
+        }
+        if m > 0.0 {
+            let c = first.map(|f| f / m);
+            t.water_height_m = c[1];
+            t.water_spread_m = (second / m - c[0] * c[0] - c[2] * c[2]).max(0.0).sqrt();
         }
         Ok(t)
     }
@@ -116,8 +143,10 @@ impl Stage for Diagnostics {
                 TEMPERATURE_LO.name,
                 LATENT_HEAT.name,
                 OBJECT.name,
+                POSITION.name,
             ])
             .fields(&[
+                POSITION,
                 PHASE,
                 ICE_VOLUME,
                 ICE_VOLUME_LO,
@@ -167,6 +196,8 @@ impl Stage for Diagnostics {
         ctx.record("energy_absorbed_J", absorbed);
         ctx.record("energy_stored_J", stored);
         ctx.record("energy_balance_J", stored - absorbed);
+        let converted = ctx.ledger().get(LATENT_CONVERTED);
+        ctx.record(LATENT_CONVERTED, converted);
         for key in [
             crate::births::WATER_BORN,
             crate::births::WATER_BORN_AT_FLOOR,
@@ -183,6 +214,10 @@ impl Stage for Diagnostics {
             if v != 0.0 {
                 ctx.record(key, v);
             }
+        }
+        if t.water_particles > 0 {
+            ctx.record("water_height_m", t.water_height_m);
+            ctx.record("water_spread_m", t.water_spread_m);
         }
         if !t.t_range.0.is_nan() {
             // No particles, no temperature range (left empty in the CSV).

@@ -29,6 +29,10 @@ pub struct IceSettling {
     /// Lattice particles at the last check (nothing can have come loose while it is unchanged).
     #[serde(skip)]
     checked: Option<usize>,
+    /// The occupied linear cells at the last check (in particle order), to find the cells emptied
+    /// since (`None`: check the whole lattice next time).
+    #[serde(skip)]
+    last_cells: Option<Vec<u32>>,
 }
 
 impl StageType for IceSettling {
@@ -41,10 +45,14 @@ impl StageType for IceSettling {
 const DOWN: IVec3 = IVec3::NEG_Y;
 
 /// Connected pieces of the lattice's ice, by face adjacency; each piece lists its particle
-/// indices in discovery order (deterministic: seeds in index order, breadth first).
-pub fn pieces(lat: &Lattice, cells: &[Option<IVec3>]) -> Vec<Vec<usize>> {
+/// indices in discovery order (deterministic: seeds in index order, breadth first). Also
+/// returns each particle's piece (`usize::MAX` off the lattice).
+pub fn pieces(lat: &Lattice, cells: &[Option<IVec3>]) -> (Vec<Vec<usize>>, Vec<usize>) {
     let mut label = vec![usize::MAX; cells.len()];
     let mut out: Vec<Vec<usize>> = vec![];
+    let map = lat.map();
+    let [nx, ny, nz] = lat.dims.map(|d| d as i32);
+    let (sy, sz) = (nx as usize, (nx * ny) as usize);
     for seed in 0..cells.len() {
         if cells[seed].is_none() || label[seed] != usize::MAX {
             continue;
@@ -56,30 +64,89 @@ pub fn pieces(lat: &Lattice, cells: &[Option<IVec3>]) -> Vec<Vec<usize>> {
         while head < piece.len() {
             let c = cells[piece[head]].expect("lattice particle");
             head += 1;
-            for d in FACES {
-                if let Some(q) = lat.at(c + d).map(|q| q as usize) {
-                    if label[q] == usize::MAX {
-                        label[q] = id;
-                        piece.push(q);
-                    }
+            let l = c.x as usize + sy * c.y as usize + sz * c.z as usize;
+            // The six face neighbours inside the lattice, in FACES order.
+            let near = [
+                (c.x + 1 < nx).then(|| l + 1),
+                (c.x > 0).then(|| l - 1),
+                (c.y + 1 < ny).then(|| l + sy),
+                (c.y > 0).then(|| l - sy),
+                (c.z + 1 < nz).then(|| l + sz),
+                (c.z > 0).then(|| l - sz),
+            ];
+            for n in near.into_iter().flatten() {
+                let q = map[n];
+                if q != icemelt_framework::lattice::NONE && label[q as usize] == usize::MAX {
+                    label[q as usize] = id;
+                    piece.push(q as usize);
                 }
             }
         }
         out.push(piece);
     }
-    out
+    (out, label)
 }
 
-/// How many voxels a piece (cells `piece`) can fall: the largest `d` such that every cell it
-/// would pass into is inside the lattice and free (`free`), stopping where a cell's bottom face
-/// rests on an upward plane. Zero when it rests on something, or when it is frozen to a ceiling.
+/// Whether emptying the cells `removed` (linear indices, one at a time in this order, from
+/// the occupancy in which all of them were still filled) can neither split a piece of ice
+/// nor take away what one rests on: for each cell, its filled face neighbours are still
+/// connected to one another within its 3x3x3 block (then every path through it has a way
+/// round), and it did not rest on a plane or the lattice's bottom or hang from a ceiling.
+/// `filled` tells the current occupancy. False means: check the whole lattice.
+pub fn removal_is_harmless(
+    lat: &Lattice,
+    removed: &[u32],
+    planes: &[Plane],
+    filled: impl Fn(IVec3) -> bool,
+) -> bool {
+    let later: std::collections::HashSet<IVec3> = removed.iter().map(|&l| lat.coords(l)).collect();
+    let mut later = later;
+    for &l in removed {
+        let r = lat.coords(l);
+        later.remove(&r);
+        if r.y == 0
+            || face_on_plane(lat, r, DOWN, planes)
+            || face_on_plane(lat, r, IVec3::Y, planes)
+        {
+            return false;
+        }
+        let occ = |c: IVec3| c != r && (filled(c) || later.contains(&c));
+        let near: Vec<IVec3> = FACES.iter().map(|&d| r + d).filter(|&c| occ(c)).collect();
+        if near.len() <= 1 {
+            continue;
+        }
+        // Face-connected search inside the block from the first neighbour.
+        let inside = |c: IVec3| (c - r).abs().max_element() <= 1;
+        let mut seen = vec![near[0]];
+        let mut head = 0;
+        while head < seen.len() {
+            let c = seen[head];
+            head += 1;
+            for d in FACES {
+                let n = c + d;
+                if inside(n) && occ(n) && !seen.contains(&n) {
+                    seen.push(n);
+                }
+            }
+        }
+        if !near.iter().all(|c| seen.contains(c)) {
+            return false;
+        }
+    }
+    true
+}
+
+/// How many voxels a piece (cells `piece`, `in_piece` telling its cells) can fall: the
+/// largest `d` such that every cell it would pass into is inside the lattice and free
+/// (`free`), stopping where a cell's bottom face rests on an upward plane. Zero when it rests
+/// on something, or when it is frozen to a ceiling.
 pub fn drop_distance(
     lat: &Lattice,
     piece: &[IVec3],
     planes: &[Plane],
+    in_piece: impl Fn(IVec3) -> bool,
     free: impl Fn(IVec3) -> bool,
 ) -> i32 {
-    let cells: std::collections::HashSet<IVec3> = piece.iter().copied().collect();
     if piece
         .iter()
         .any(|&c| face_on_plane(lat, c, IVec3::Y, planes))
@@ -89,7 +156,7 @@ pub fn drop_distance(
     let bottoms: Vec<IVec3> = piece
         .iter()
         .copied()
-        .filter(|&c| !cells.contains(&(c + DOWN)))
+        .filter(|&c| !in_piece(c + DOWN))
         .collect();
     let mut d = 0;
     loop {
@@ -141,11 +208,35 @@ impl Stage for IceSettling {
             .lattice()?
             .ok_or_else(|| StageError::Other("IceSettling needs the ice lattice".into()))?;
         let planes = ctx.scene().planes.clone();
-        let cells: Vec<Option<IVec3>> = (0..ctx.len())
-            .map(|p| ctx.cell_of(p))
-            .collect::<Result<_, _>>()?;
+        let none = icemelt_framework::lattice::NONE;
+        let now: Vec<u32> = ctx
+            .cell_indices()?
+            .iter()
+            .copied()
+            .filter(|&l| l != none)
+            .collect();
+        let previous = self.last_cells.replace(now);
         self.checked = Some(lat.occupied_count());
-        let mut pieces = pieces(lat, &cells);
+        if let Some(before) = previous {
+            // Only cells emptied since the last check can let ice loose (a cell filled since
+            // then, which only settling does, asks for the whole check).
+            let map = lat.map();
+            let removed: Vec<u32> = before
+                .iter()
+                .copied()
+                .filter(|&l| map[l as usize] == none)
+                .collect();
+            let added = lat.occupied_count() + removed.len() != before.len();
+            if !added && removal_is_harmless(lat, &removed, &planes, |c| lat.occupied(c)) {
+                return Ok(());
+            }
+        }
+        let cells: Vec<Option<IVec3>> = ctx
+            .cell_indices()?
+            .iter()
+            .map(|&l| (l != icemelt_framework::lattice::NONE).then(|| lat.coords(l)))
+            .collect();
+        let (mut pieces, label) = pieces(lat, &cells);
         // Lowest pieces first, so that a piece can come to rest on one that has just settled.
         let lowest = |piece: &Vec<usize>| {
             piece
@@ -154,20 +245,21 @@ impl Stage for IceSettling {
                 .min()
                 .unwrap_or(0)
         };
-        pieces.sort_by_key(|piece| (lowest(piece), piece[0]));
+        pieces.sort_by_cached_key(|piece| (lowest(piece), piece[0]));
         // Cells whose occupancy changes: Some(p) = now holds p, None = now empty.
         let mut moved: HashMap<IVec3, Option<usize>> = HashMap::new();
         let mut moves: Vec<(usize, IVec3, i32)> = vec![];
         let mut layers = 0.0;
         for piece in &pieces {
             let own: Vec<IVec3> = piece.iter().map(|&p| cells[p].expect("cell")).collect();
-            let mine: std::collections::HashSet<usize> = piece.iter().copied().collect();
+            let id = label[piece[0]];
+            let in_piece = |c: IVec3| lat.at(c).is_some_and(|q| label[q as usize] == id);
             let free = |c: IVec3| match moved.get(&c) {
-                Some(Some(q)) => mine.contains(q),
+                Some(Some(q)) => label[*q] == id,
                 Some(None) => true,
-                None => lat.at(c).is_none_or(|q| mine.contains(&(q as usize))),
+                None => lat.at(c).is_none_or(|q| label[q as usize] == id),
             };
-            let d = drop_distance(lat, &own, &planes, free);
+            let d = drop_distance(lat, &own, &planes, in_piece, free);
             if d == 0 {
                 continue;
             }
@@ -218,7 +310,50 @@ impl Stage for IceSettling {
         for (p, c, _) in moves {
             ctx.relocate(p, c)?;
         }
+        // The relocations apply after this stage: the next check looks at the whole lattice.
+        self.last_cells = None;
         ctx.ledger_add(SETTLED_VOXELS, layers);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashSet;
+
+    fn lattice() -> Lattice {
+        Lattice::new([6, 6, 6], Vec3::ZERO, 1.0)
+    }
+
+    fn check(cells: &[IVec3], removed: &[IVec3]) -> bool {
+        let lat = lattice();
+        let left: HashSet<IVec3> = cells
+            .iter()
+            .copied()
+            .filter(|c| !removed.contains(c))
+            .collect();
+        let removed: Vec<u32> = removed.iter().map(|&c| lat.linear(c).unwrap()).collect();
+        removal_is_harmless(&lat, &removed, &[], |c| left.contains(&c))
+    }
+
+    #[test]
+    fn cutting_a_bar_is_harmful_and_trimming_a_slab_is_not() {
+        let bar: Vec<IVec3> = (0..5).map(|x| IVec3::new(x, 2, 2)).collect();
+        // The middle of a bar splits it; its end does not.
+        assert!(!check(&bar, &[IVec3::new(2, 2, 2)]));
+        assert!(check(&bar, &[IVec3::new(4, 2, 2)]));
+        // Two neighbours removed at once each look like ends, together they cut the bar.
+        assert!(!check(&bar, &[IVec3::new(2, 2, 2), IVec3::new(3, 2, 2)]));
+        // A slab's corner: its two neighbours stay joined through the cell between them.
+        let slab: Vec<IVec3> = (1..4)
+            .flat_map(|x| (1..4).map(move |z| IVec3::new(x, 2, z)))
+            .collect();
+        assert!(check(&slab, &[IVec3::new(1, 2, 1)]));
+        // The centre of a 3x3 slab: its four neighbours are joined round the ring.
+        assert!(check(&slab, &[IVec3::new(2, 2, 2)]));
+        // A cell on the lattice's bottom may be what a piece rests on.
+        let low: Vec<IVec3> = (0..3).map(|x| IVec3::new(x, 0, 2)).collect();
+        assert!(!check(&low, &[IVec3::new(2, 0, 2)]));
     }
 }

@@ -8,7 +8,7 @@
 //! sharing a face join their polygons along the same segments and the mesh has no cracks; the
 //! segments of a cube close into loops, each loop is fanned into triangles.
 
-use std::collections::HashMap;
+use rustc_hash::FxHashMap;
 use std::sync::OnceLock;
 
 use icemelt_framework::glam::{IVec3, Vec3};
@@ -89,7 +89,7 @@ fn table() -> &'static [Vec<[u8; 3]>; 256] {
             let inside = |c: usize| case >> c & 1 == 1;
             // Directed segments, edge -> edge: on each face, from where its counter-clockwise
             // boundary enters a run of inside corners to where it leaves it.
-            let mut next: HashMap<usize, usize> = HashMap::new();
+            let mut next: FxHashMap<usize, usize> = FxHashMap::default();
             for f in &faces {
                 for k in 0..4 {
                     let prev = f[(k + 3) % 4];
@@ -166,7 +166,7 @@ pub fn polygonise(grid: &SparseGrid) -> TriangleMesh {
                 .collect()
         })
         .collect();
-    let mut index: HashMap<EdgeKey, u32> = HashMap::new();
+    let mut index: FxHashMap<EdgeKey, u32> = FxHashMap::default();
     let mut mesh = TriangleMesh::default();
     for tris in per_cube {
         for t in tris {

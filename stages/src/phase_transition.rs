@@ -35,13 +35,23 @@ struct Orphan {
 /// Gradual ice -> virtual water conversion (Eq. 2-3).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct PhaseTransition {}
+pub struct PhaseTransition {
+    /// The melt-layer model (with `Conduction.melt_layer`): a particle that melts away stays
+    /// in its voxel holding its melt as water (no ice mass, Z = its water), which conducts and
+    /// warms above the melting point; it is removed only once its water has left (e.g. by
+    /// VirtualWaterTransfer). Default false: the paper's method.
+    pub retain_melt: bool,
+}
 
 impl StageType for PhaseTransition {
     const NAME: &'static str = "PhaseTransition";
     const SUMMARY: &'static str =
         "latent heat -> virtual water, gamma = rho_ice/rho_water, mass follows ice volume (Eq. 2-3, Sec. 5.2)";
-    const PARAMS: &'static [ParamDoc] = &[];
+    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
+        name: "retain_melt",
+        unit: "-",
+        doc: "a melted particle keeps its water in its voxel (the melt layer, with Conduction.melt_layer)",
+    }];
 }
 
 /// Per-particle result of the conversion.
@@ -57,8 +67,16 @@ struct Melt {
 #[typetag::serde]
 impl Stage for PhaseTransition {
     fn info(&self) -> StageInfo {
-        StageInfo::new("phase transition")
-            .effect("melting")
+        let info = StageInfo::new("phase transition");
+        let info = if self.retain_melt {
+            info.requires(
+                crate::conduction::MELT_LAYER,
+                "add Conduction with melt_layer: true (and the \"conduction\" effect) so that the kept melt conducts as water",
+            )
+        } else {
+            info
+        };
+        info.effect("melting")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .write_key(Key::Particles)
@@ -99,7 +117,8 @@ impl Stage for PhaseTransition {
             .read::<f32>(LATENT_HEAT.name)
             .map(|e| e.iter().any(|&x| x > 0.0))
             .unwrap_or(true);
-        if any {
+        // Retained melt also goes once its water has left.
+        if any || self.retain_melt {
             Activity::Run
         } else {
             Activity::Skip("no latent heat to convert")
@@ -109,6 +128,7 @@ impl Stage for PhaseTransition {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let objects = &ctx.scene().objects;
         let planes = ctx.scene().planes.clone();
+        let retain = self.retain_melt;
         let (converted, orphans, gone) = {
             let (object_col, phase_col) =
                 (ctx.read::<u32>(OBJECT.name)?, ctx.read::<u32>(PHASE.name)?);
@@ -137,13 +157,34 @@ impl Stage for PhaseTransition {
                         excess: 0.0,
                         gone: false,
                     };
-                    if phase[p] != ICE || *e <= 0.0 {
+                    let retained = retain && phase[p] == ICE && *m == 0.0;
+                    if retained && compensated::value(*z, *z_lo) <= 0.0 {
+                        // Its water has left: nothing remains in the voxel.
+                        return Melt {
+                            converted: 0.0,
+                            excess: *e as f64,
+                            gone: true,
+                        };
+                    }
+                    if phase[p] != ICE || *e <= 0.0 || retained {
                         return none;
                     }
                     let mat = &objects[object[p] as usize].material;
                     let (rho, l) = (mat.density as f64, mat.latent_heat as f64);
                     let e0 = *e as f64;
                     let m_ice = rho * compensated::value(*v, *v_lo);
+                    if e0 >= m_ice * l && retain {
+                        // Melts away and stays as water in its voxel, warmed by the excess.
+                        compensated::add(z, z_lo, m_ice / RHO_WATER);
+                        compensated::set(v, v_lo, 0.0);
+                        *m = 0.0;
+                        *e = (e0 - m_ice * l) as f32;
+                        return Melt {
+                            converted: m_ice * l,
+                            excess: 0.0,
+                            gone: false,
+                        };
+                    }
                     if e0 >= m_ice * l {
                         // Melts away this step: all its ice becomes virtual water.
                         compensated::add(z, z_lo, m_ice / RHO_WATER);

@@ -2,12 +2,16 @@
 //! field stage hands to marching cubes. Only cubes near the ice are stored (a narrow band), so
 //! the cost follows the surface, not the domain.
 
-use std::collections::HashMap;
+use rustc_hash::FxHashMap;
 
 use icemelt_framework::glam::{IVec3, Vec3};
 
 /// Name of the resource holding the ice's density field (Eq. 4).
 pub const DENSITY_FIELD: &str = "density_field";
+
+/// Field values by grid point (a fast, deterministic hash: marching cubes looks up every
+/// corner).
+pub type Values = FxHashMap<IVec3, f32>;
 
 /// Field values at grid points `origin + spacing * (i, j, k)`.
 #[derive(Clone, Debug, Default)]
@@ -21,7 +25,7 @@ pub struct SparseGrid {
     /// The cubes to polygonise, by their lowest corner, sorted by (z, y, x).
     pub cubes: Vec<IVec3>,
     /// Values at the corners of those cubes.
-    pub values: HashMap<IVec3, f32>,
+    pub values: Values,
 }
 
 impl SparseGrid {

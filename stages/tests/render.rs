@@ -1,8 +1,6 @@
 //! The ray tracer's geometry: BVH against brute force, metaball roots against fine marching,
 //! and the silhouette of analytic spheres (no golden images).
 
-use std::collections::HashMap;
-
 use icemelt_framework::glam::{IVec3, Vec3};
 use icemelt_framework::mesh::TriangleMesh;
 use icemelt_framework::scene::{Camera, Domain, View};
@@ -177,7 +175,7 @@ fn a_meshed_sphere_has_the_expected_silhouette_area() {
     let n = 100;
     let s = 2.4 * r / n as f32;
     let origin = Vec3::splat(-1.2 * r);
-    let mut values = HashMap::new();
+    let mut values = icemelt_stages::sparse_grid::Values::default();
     let mut cubes = vec![];
     for k in 0..=n {
         for j in 0..=n {

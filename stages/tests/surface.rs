@@ -28,7 +28,7 @@ fn assert_closed_and_oriented(mesh: &TriangleMesh) {
 /// A grid over all cubes of `[0, n)^3` with values from `f` at the grid points.
 fn full_grid(n: i32, spacing: f32, iso: f32, f: impl Fn(IVec3) -> f32) -> SparseGrid {
     let mut cubes = vec![];
-    let mut values = HashMap::new();
+    let mut values = icemelt_stages::sparse_grid::Values::default();
     for k in 0..=n {
         for j in 0..=n {
             for i in 0..=n {
@@ -144,7 +144,7 @@ fn surface(s: &Store, field: &DensityField) -> TriangleMesh {
 fn a_lone_particles_surface_encloses_a_volume_proportional_to_x_with_the_exact_f() {
     let field = DensityField {
         radius: 2.0,
-        refine: 10,
+        refine: 10.0,
         ..DensityField::default()
     };
     let vol = |x: f32| {
