@@ -280,6 +280,19 @@ impl<'a> StageCtx<'a> {
         Ok(self.store.cell_indices())
     }
 
+    /// Every particle's lattice cell (i, j, k) at once, `None` off the lattice (requires
+    /// reading the particle set): what a loop over [`StageCtx::cell_of`] gives, faster.
+    pub fn cells(&self) -> Result<Vec<Option<IVec3>>, StageError> {
+        let indices = self.cell_indices()?;
+        let Some(lat) = self.store.lattice() else {
+            return Ok(vec![None; indices.len()]);
+        };
+        Ok(indices
+            .iter()
+            .map(|&l| (l != crate::lattice::NONE).then(|| lat.coords(l)))
+            .collect())
+    }
+
     /// Stable particle ids (requires reading the particle set).
     pub fn ids(&self) -> Result<&[u64], StageError> {
         self.check_read(Key::Particles)?;

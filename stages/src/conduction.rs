@@ -487,7 +487,7 @@ impl Stage for Conduction {
                         .powf(2.0 / 3.0)
                 })
                 .collect();
-            let cells: Vec<_> = (0..n).map(|p| ctx.cell_of(p)).collect::<Result<_, _>>()?;
+            let cells = ctx.cells()?;
             let k = |p: usize| objects[object[p] as usize].material.conductivity as f64;
             let cap: Vec<f64> = (0..n)
                 .map(|p| mass[p] as f64 * objects[object[p] as usize].material.specific_heat as f64)

@@ -231,11 +231,7 @@ impl Stage for IceSettling {
                 return Ok(());
             }
         }
-        let cells: Vec<Option<IVec3>> = ctx
-            .cell_indices()?
-            .iter()
-            .map(|&l| (l != icemelt_framework::lattice::NONE).then(|| lat.coords(l)))
-            .collect();
+        let cells: Vec<Option<IVec3>> = ctx.cells()?;
         let (mut pieces, label) = pieces(lat, &cells);
         // Lowest pieces first, so that a piece can come to rest on one that has just settled.
         let lowest = |piece: &Vec<usize>| {

@@ -139,22 +139,29 @@ pub fn fluxes(
     r: Rates,
 ) -> Vec<(u32, u32, f64)> {
     let target = |c: IVec3| lat.at(c).filter(|&q| holds[q as usize]);
-    let per: Vec<Vec<(u32, u32, f64)>> = (0..z.len())
-        .into_par_iter()
-        .map(|a| {
-            let mut out = Vec::new();
+    // Only external particles holding water give (most of a lattice is interior and dry).
+    let givers: Vec<usize> = (0..z.len())
+        .filter(|&a| holds[a] && z[a] > 0.0 && cell[a].is_some())
+        .collect();
+    // At most five transfers out of one particle (four sides and down), kept inline.
+    type Out = ([(u32, u32, f64); 5], usize);
+    let per: Vec<Out> = givers
+        .par_iter()
+        .map(|&a| {
+            let mut out: Out = ([(0, 0, 0.0); 5], 0);
+            let mut push = |f: (u32, u32, f64)| {
+                out.0[out.1] = f;
+                out.1 += 1;
+            };
             let za = z[a];
-            let Some(c) = cell[a] else { return out };
-            if !holds[a] || za <= 0.0 {
-                return out;
-            }
+            let c = cell[a].expect("a giver is on the lattice");
             let mut sides_empty = 0;
             for s in SIDES {
                 if lat.occupied(c + s) {
                     if let Some(b) = target(c + s) {
                         let zb = z[b as usize];
                         if zb < za && r.i > 0.0 {
-                            out.push((a as u32, b, r.i * (za - zb)));
+                            push((a as u32, b, r.i * (za - zb)));
                         }
                     }
                 } else {
@@ -163,7 +170,7 @@ pub fn fluxes(
                     // particle diagonally below.
                     if let Some(b) = target(c + s + DOWN) {
                         if r.ii > 0.0 {
-                            out.push((a as u32, b, r.ii * za));
+                            push((a as u32, b, r.ii * za));
                         }
                     }
                 }
@@ -171,21 +178,24 @@ pub fn fluxes(
             if sides_empty >= r.iii_open_sides {
                 if let Some(b) = target(c + DOWN) {
                     if r.iii > 0.0 {
-                        out.push((a as u32, b, r.iii * za));
+                        push((a as u32, b, r.iii * za));
                     }
                 }
             }
-            let total: f64 = out.iter().map(|f| f.2).sum();
+            let flows = &mut out.0[..out.1];
+            let total: f64 = flows.iter().map(|f| f.2).sum();
             if total > za {
                 let s = za / total;
-                for f in &mut out {
+                for f in flows {
                     f.2 *= s;
                 }
             }
             out
         })
         .collect();
-    per.into_iter().flatten().collect()
+    per.iter()
+        .flat_map(|(f, n)| f[..*n].iter().copied())
+        .collect()
 }
 
 #[typetag::serde]
@@ -220,7 +230,7 @@ impl Stage for VirtualWaterTransfer {
             StageError::Other("VirtualWaterTransfer needs the ice lattice".into())
         })?;
         let n = ctx.len();
-        let cell: Vec<Option<IVec3>> = (0..n).map(|p| ctx.cell_of(p)).collect::<Result<_, _>>()?;
+        let cell: Vec<Option<IVec3>> = ctx.cells()?;
         let holds: Vec<bool> = {
             let (phase, open) = (
                 ctx.read::<u32>(PHASE.name)?,
