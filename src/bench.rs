@@ -338,6 +338,9 @@ pub struct ScalingRow {
     pub ms_per_frame: f64,
     /// Mean ms per frame by Table-2 column.
     pub groups_ms: Vec<(String, f64)>,
+    /// Conduction's internal substeps per frame (mean): the explicit heat equation's step
+    /// shrinks with the cell squared.
+    pub conduction_substeps: Option<f64>,
     /// Peak resident memory of the run above the process's before it, bytes (`None` where
     /// `/proc` cannot tell).
     pub peak_bytes: Option<u64>,
@@ -381,6 +384,11 @@ pub fn scaling(configs: &Path, grids: &[u32], frames: u32) -> Result<Vec<Scaling
             particles,
             ms_per_frame: summary.simulation_ms(),
             groups_ms: summary.groups(),
+            conduction_substeps: summary
+                .counts
+                .iter()
+                .find(|(n, _)| n == "conduction_substeps")
+                .map(|(_, v)| *v),
             peak_bytes: match (reset, before, peak) {
                 (true, Some(b), Some(p)) => Some(p.saturating_sub(b)),
                 _ => None,
@@ -393,7 +401,7 @@ pub fn scaling(configs: &Path, grids: &[u32], frames: u32) -> Result<Vec<Scaling
 /// The scaling sweep as Markdown: time and memory against particle count.
 pub fn scaling_table(rows: &[ScalingRow], frames: u32) -> String {
     let mut s = format!(
-        "Cube benchmark scene at each grid resolution, {frames} frames, surface every frame, no files.\n\n| grid | ice particles | ms per frame | heat transfer | phase transition | transfer of VW | motion of particles | MC construction | us per frame per particle | peak MiB | bytes per particle |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "Cube benchmark scene at each grid resolution, {frames} frames, surface every frame, no files.\n\n| grid | ice particles | ms per frame | heat transfer | phase transition | transfer of VW | motion of particles | MC construction | conduction substeps per frame | us per frame per particle | peak MiB | bytes per particle |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     );
     for r in rows {
         let g = |name: &str| {
@@ -404,7 +412,7 @@ pub fn scaling_table(rows: &[ScalingRow], frames: u32) -> String {
         };
         let _ = writeln!(
             s,
-            "| {}^3 | {} | {:.2} | {} | {} | {} | {} | {} | {:.3} | {} | {} |",
+            "| {}^3 | {} | {:.2} | {} | {} | {} | {} | {} | {} | {:.3} | {} | {} |",
             r.grid,
             r.particles,
             r.ms_per_frame,
@@ -413,6 +421,8 @@ pub fn scaling_table(rows: &[ScalingRow], frames: u32) -> String {
             g("transfer of virtual water"),
             g("motion of particles"),
             g("MC construction"),
+            r.conduction_substeps
+                .map_or("-".into(), |v| format!("{v:.0}")),
             1e3 * r.ms_per_frame / r.particles.max(1) as f64,
             r.peak_bytes.map_or("-".into(), |b| format!(
                 "{:.1}",

@@ -89,32 +89,40 @@ pub fn column(t: &(Vec<String>, Vec<Vec<f64>>), name: &str) -> Vec<f64> {
     t.1.iter().map(|r| r[i]).collect()
 }
 
-/// Whether the independent VTK reader (Python `vtk`) can run. Without it the caller skips,
-/// saying so, unless `ICEMELT_REQUIRE_VTK` is set (as in CI), where its absence fails the test.
-pub fn vtk_reader_available() -> bool {
-    let probe = Command::new("python3").args(["-c", "import vtk"]).output();
-    if probe.is_ok_and(|o| o.status.success()) {
+/// Whether an outside tool runs (`probe` exits 0). Without it the caller skips, saying so,
+/// unless `require` is set in the environment (as in CI), where its absence fails the test.
+fn tool_available(mut probe: Command, what: &str, install: &str, require: &str) -> bool {
+    if probe.output().is_ok_and(|o| o.status.success()) {
         return true;
     }
     assert!(
-        std::env::var_os("ICEMELT_REQUIRE_VTK").is_none(),
-        "ICEMELT_REQUIRE_VTK is set but python3 cannot import vtk (pip install vtk)"
+        std::env::var_os(require).is_none(),
+        "{require} is set but {what} is missing ({install})"
     );
-    eprintln!("SKIPPED: python3 has no `vtk` package (pip install vtk); .ci/run installs it and sets ICEMELT_REQUIRE_VTK");
+    eprintln!("SKIPPED: {what} is missing ({install}); .ci/run installs it and sets {require}");
     false
 }
 
-/// Whether GNU parallel is installed. Without it the caller skips, saying so, unless
-/// `ICEMELT_REQUIRE_PARALLEL` is set (as in CI), where its absence fails the test.
+/// Whether the independent VTK reader (Python `vtk`) can run (see [`tool_available`]).
+pub fn vtk_reader_available() -> bool {
+    let mut probe = Command::new("python3");
+    probe.args(["-c", "import vtk"]);
+    tool_available(
+        probe,
+        "python3's `vtk` package",
+        "pip install vtk",
+        "ICEMELT_REQUIRE_VTK",
+    )
+}
+
+/// Whether GNU parallel is installed (see [`tool_available`]).
 pub fn gnu_parallel_available() -> bool {
-    let probe = Command::new("parallel").arg("--version").output();
-    if probe.is_ok_and(|o| o.status.success()) {
-        return true;
-    }
-    assert!(
-        std::env::var_os("ICEMELT_REQUIRE_PARALLEL").is_none(),
-        "ICEMELT_REQUIRE_PARALLEL is set but GNU parallel is not installed (apt-get install parallel)"
-    );
-    eprintln!("SKIPPED: GNU parallel is not installed (apt-get install parallel); .ci/run installs it and sets ICEMELT_REQUIRE_PARALLEL");
-    false
+    let mut probe = Command::new("parallel");
+    probe.arg("--version");
+    tool_available(
+        probe,
+        "GNU parallel",
+        "apt-get install parallel",
+        "ICEMELT_REQUIRE_PARALLEL",
+    )
 }

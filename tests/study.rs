@@ -27,6 +27,31 @@ fn tiny(dir: &Path) -> std::path::PathBuf {
     )
 }
 
+/// The tiny sweep's file, and the directory of its whole (unsharded) results.
+fn tiny_whole(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let s = tiny(dir);
+    let whole = dir.join("whole");
+    let o = run(&[
+        "study",
+        s.to_str().unwrap(),
+        "--out",
+        whole.to_str().unwrap(),
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    (s, whole)
+}
+
+/// The errors of a study result, in point order.
+fn errors(v: serde_json::Value) -> Vec<f64> {
+    v["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["error"].as_f64().unwrap())
+        .collect()
+}
+
 fn results(dir: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("study.json")).unwrap()).unwrap()
 }
@@ -74,16 +99,7 @@ fn a_tiny_sweep_writes_its_table_plot_and_json_with_the_pareto_front() {
 #[test]
 fn shards_merge_into_the_whole_studys_errors() {
     let d = tempfile::tempdir().unwrap();
-    let s = tiny(d.path());
-    let whole = d.path().join("whole");
-    let o = run(&[
-        "study",
-        s.to_str().unwrap(),
-        "--out",
-        whole.to_str().unwrap(),
-        "-q",
-    ]);
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let (s, whole) = tiny_whole(d.path());
     let mut files = vec![];
     for i in 0..2 {
         let dir = d.path().join(format!("shard{i}"));
@@ -119,14 +135,6 @@ fn shards_merge_into_the_whole_studys_errors() {
         merged.to_str().unwrap(),
     ]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    let errors = |v: serde_json::Value| -> Vec<f64> {
-        v["results"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|p| p["error"].as_f64().unwrap())
-            .collect()
-    };
     assert_eq!(errors(results(&whole)), errors(results(&merged)));
     assert!(merged.join("study.png").is_file());
     // One shard alone is refused, naming the missing point.
@@ -160,16 +168,7 @@ fn the_gnu_parallel_example_shards_and_merges_into_the_whole_study() {
         return;
     }
     let d = tempfile::tempdir().unwrap();
-    let s = tiny(d.path());
-    let whole = d.path().join("whole");
-    let o = run(&[
-        "study",
-        s.to_str().unwrap(),
-        "--out",
-        whole.to_str().unwrap(),
-        "-q",
-    ]);
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let (s, whole) = tiny_whole(d.path());
     let out = d.path().join("parallel");
     let o = std::process::Command::new("bash")
         .arg(root().join("scripts/study_parallel.sh"))
@@ -188,14 +187,6 @@ fn the_gnu_parallel_example_shards_and_merges_into_the_whole_study() {
     for i in 0..3 {
         assert!(out.join(format!("shard_{i}/study.json")).is_file());
     }
-    let errors = |v: serde_json::Value| -> Vec<f64> {
-        v["results"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|p| p["error"].as_f64().unwrap())
-            .collect()
-    };
     assert_eq!(errors(results(&whole)), errors(results(&out)));
     assert!(out.join("study.png").is_file() && out.join("study.csv").is_file());
     // A failing shard fails the script.

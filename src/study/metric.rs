@@ -424,6 +424,101 @@ mod tests {
             .is_err());
     }
 
+    fn records(rows: &[&[(&str, f64)]]) -> Vec<FrameRecord> {
+        rows.iter()
+            .map(|row| {
+                let mut r = FrameRecord::default();
+                for &(k, v) in row.iter() {
+                    r.set(k, v, false);
+                }
+                r
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_exact_sphere_melt_curve_has_zero_error() {
+        let text = r#"(name: "s", thermal_speedup: 100.0, domain: (min: (-0.1, -0.1, -0.1), max: (0.1, 0.1, 0.1)),
+               objects: [(shape: Sphere(radius: 0.01), center: (0.0, 0.0, 0.0), temperature: 273.15)],
+               air: (temperature: 293.15, coefficient: 10.0), effects: [], outputs: [], stages: [])"#;
+        let scene: Scene = ron::from_str(text).unwrap();
+        let r = recession_speed(10.0, 20.0, 917.0, 333.5e3);
+        let v = |t: f64| 4.0 / 3.0 * std::f64::consts::PI * (0.01 - r * t).max(0.0).powi(3);
+        let exact: Vec<(f64, f64)> = (0..50).map(|i| (i as f64, v(100.0 * i as f64))).collect();
+        let e = Metric::SphereInAir
+            .error(&scene, &series(&exact, "ice_volume_m3"), None)
+            .unwrap();
+        assert!(e < 1e-6, "{e}");
+        // 2% of the initial volume too much at every frame: 2%.
+        let v0 = v(0.0);
+        let off: Vec<(f64, f64)> = exact.iter().map(|&(t, x)| (t, x + 0.02 * v0)).collect();
+        let e = Metric::SphereInAir
+            .error(&scene, &series(&off, "ice_volume_m3"), None)
+            .unwrap();
+        assert!((e - 0.02).abs() < 1e-6, "{e}");
+    }
+
+    #[test]
+    fn the_sphere_centre_metric_is_the_largest_departure_from_the_series() {
+        let text = r#"(name: "s", thermal_speedup: 1.0, domain: (min: (-0.012, -0.012, -0.012), max: (0.012, 0.012, 0.012)),
+               objects: [(shape: Sphere(radius: 0.01), center: (0.0, 0.0, 0.0), temperature: 253.15)],
+               air: (temperature: 263.15, coefficient: 100000.0), effects: [], outputs: [], stages: [])"#;
+        let scene: Scene = ron::from_str(text).unwrap();
+        let alpha = 2.2 / (917.0 * 2100.0);
+        // The centre warming exactly as the series says, then 0.05 (in theta) too cold at 10 s.
+        let rows = |bump: f64| -> Vec<FrameRecord> {
+            (0..=60)
+                .map(|i| {
+                    let t = i as f64;
+                    let theta = sphere_centre(alpha, 0.01, t) + if i == 10 { bump } else { 0.0 };
+                    let mut r = FrameRecord::default();
+                    r.set("time_s", t, false);
+                    r.set("temperature_min_K", 263.15 - 10.0 * theta, false);
+                    r
+                })
+                .collect()
+        };
+        let e = Metric::SphereCentre
+            .error(&scene, &rows(0.0), None)
+            .unwrap();
+        assert!(e < 1e-5, "{e}");
+        let e = Metric::SphereCentre
+            .error(&scene, &rows(0.05), None)
+            .unwrap();
+        assert!((e - 0.05).abs() < 1e-5, "{e}");
+    }
+
+    #[test]
+    fn energy_balance_and_surface_volume_measure_what_they_say() {
+        let scene = cube_scene(1.0);
+        // Largest |balance| 3 J over the largest heat absorbed, 300 J.
+        let s = records(&[
+            &[("energy_balance_J", 0.0), ("energy_absorbed_J", 0.0)],
+            &[("energy_balance_J", -3.0), ("energy_absorbed_J", 150.0)],
+            &[("energy_balance_J", 1.0), ("energy_absorbed_J", 300.0)],
+        ]);
+        let e = Metric::EnergyBalance.error(&scene, &s, None).unwrap();
+        assert!((e - 0.01).abs() < 1e-15, "{e}");
+        // Mesh volumes 10% over and 10% under sum V + Z (Z as kg of water): RMS 10%; frames
+        // without a surface do not count, and none at all is refused.
+        let s = records(&[
+            &[("ice_volume_m3", 1e-6), ("virtual_water_mass_kg", 1e-3)],
+            &[
+                ("surface_volume_m3", 2.2e-6),
+                ("ice_volume_m3", 1e-6),
+                ("virtual_water_mass_kg", 1e-3),
+            ],
+            &[
+                ("surface_volume_m3", 0.9e-6),
+                ("ice_volume_m3", 0.5e-6),
+                ("virtual_water_mass_kg", 0.5e-3),
+            ],
+        ]);
+        let e = Metric::SurfaceVolume.error(&scene, &s, None).unwrap();
+        assert!((e - 0.1).abs() < 1e-9, "{e}");
+        assert!(Metric::SurfaceVolume.error(&scene, &s[..1], None).is_err());
+    }
+
     #[test]
     fn finest_and_max_abs_measure_what_they_say() {
         let scene = cube_scene(1.0);
