@@ -253,13 +253,13 @@ fn shards_partition_the_points() {
     assert_eq!(s.metric, Metric::EnergyBalance);
 }
 
-/// Errors of a sweep, in point order.
-fn sweep(file: &str, frames: Option<u32>, values: Option<Vec<&str>>) -> Vec<f64> {
+/// Errors of a study file's sweep with its knobs' values replaced (in knob order).
+fn sweep_values(file: &str, frames: Option<u32>, values: &[&[&str]]) -> Vec<f64> {
     let path = root().join(file);
     let mut s = study::load(&path).unwrap();
     s.frames = frames.or(s.frames);
-    if let Some(v) = values {
-        s.knobs[0].values = v.into_iter().map(String::from).collect();
+    for (k, v) in s.knobs.iter_mut().zip(values) {
+        k.values = v.iter().map(|x| x.to_string()).collect();
     }
     let points = study::points(&s);
     let r = study::run(&s, path.parent().unwrap(), &points, 1, 2, &|_, _| {}).unwrap();
@@ -268,7 +268,7 @@ fn sweep(file: &str, frames: Option<u32>, values: Option<Vec<&str>>) -> Vec<f64>
 
 #[test]
 fn the_cube_in_air_error_falls_as_the_lattice_is_refined() {
-    let e = sweep("configs/studies/cube_resolution.ron", None, None);
+    let e = sweep_values("configs/studies/cube_resolution.ron", None, &[]);
     assert_eq!(e.len(), 5);
     assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
     assert!(e[4] < 0.01, "{e:?}");
@@ -277,13 +277,13 @@ fn the_cube_in_air_error_falls_as_the_lattice_is_refined() {
 #[test]
 fn the_sphere_conduction_error_falls_as_space_and_time_are_refined_together() {
     // dt ~ dx^2: (2 mm, 1 substep) -> (1 mm, 4 substeps); 30 s of the 60.
-    let e = sweep(
+    let e = sweep_values(
         "configs/studies/sphere_conduction.ron",
         Some(30),
-        Some(vec![
+        &[&[
             "stages.Voxelize.cell=Size(0.002); substeps=1",
             "stages.Voxelize.cell=Size(0.001); substeps=4",
-        ]),
+        ]],
     );
     assert!(e[1] < 0.6 * e[0], "{e:?}");
 }
@@ -296,19 +296,57 @@ fn the_stefan_front_converges_at_first_order_and_the_default_lattice_is_within_i
     // offset), and the Richardson extrapolation of the last two lies 0.07% from the analytic
     // front at 3600 s, so the reference itself is right and what remains at 1 mm is the
     // lattice's. Tolerance at the default 1 mm: the measured 3.21e-2 plus 10%.
-    let path = root().join("configs/studies/stefan.ron");
-    let mut s = study::load(&path).unwrap();
-    s.knobs[0].values = ["Size(0.002)", "Size(0.001)", "Size(0.0005)"]
-        .map(String::from)
-        .to_vec();
-    s.knobs[1].values = vec!["0.9".into()];
-    let points = study::points(&s);
-    let r = study::run(&s, path.parent().unwrap(), &points, 1, 2, &|_, _| {}).unwrap();
-    let e: Vec<f64> = r.iter().map(|p| p.error).collect();
+    let e = sweep_values(
+        "configs/studies/stefan.ron",
+        None,
+        &[&["Size(0.002)", "Size(0.001)", "Size(0.0005)"], &["0.9"]],
+    );
     assert!(e[1] < 0.0353, "1 mm: {e:?}");
     assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
     for w in e.windows(2) {
         let order = (w[0] / w[1]).log2();
         assert!((order - 1.0).abs() < 0.15, "order {order}: {e:?}");
+    }
+}
+
+#[test]
+fn the_surface_volume_error_falls_as_the_lattice_and_the_surface_grid_are_refined() {
+    // `surface.ron` (README "What accuracy costs"): at 2, 1, 0.5 mm the calibrated f gives
+    // 0.155, 0.025, 0.0094 and the exact f 0.188, 0.078, 0.052; here the first two of each.
+    let e = sweep_values(
+        "configs/studies/surface.ron",
+        None,
+        &[&["Exact", "Calibrated"], &["Size(0.002)", "Size(0.001)"]],
+    );
+    let (exact, calibrated) = (&e[..2], &e[2..]);
+    assert!(
+        exact[1] < exact[0] && calibrated[1] < calibrated[0],
+        "{e:?}"
+    );
+    assert!(calibrated[1] < 0.5 * exact[1], "{e:?}");
+    assert!(calibrated[1] < 0.03, "{e:?}");
+    // At 1 mm the surface grid's refinement converges too (0.061, 0.025, 0.012 at 1, 2, 4
+    // cells per voxel): the error left at 2 is the grid's, not the field's.
+    let e = sweep_values(
+        "configs/studies/surface_refine.ron",
+        None,
+        &[&["Calibrated"], &["1", "2", "4"]],
+    );
+    assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
+}
+
+#[test]
+fn the_photon_noise_falls_as_the_photon_count_grows() {
+    // Against 64,000 photons per step, 6 frames: each 4x more photons should halve the
+    // Monte Carlo error (N^-1/2); measured 4.3e-2, 1.4e-2, 5.3e-3 (ratios 3.0, 2.7). The
+    // reference's own noise is 1/4 of the 4,000-photon point's.
+    let e = sweep_values(
+        "configs/studies/photons.ron",
+        Some(6),
+        &[&["250", "1000", "4000", "64000"]],
+    );
+    assert_eq!(e[3], 0.0, "{e:?}");
+    for w in e[..3].windows(2) {
+        assert!(w[1] < w[0] / 1.5, "{e:?}");
     }
 }

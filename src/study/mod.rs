@@ -240,31 +240,15 @@ struct Run {
 fn run_point(study: &Study, dir: &Path, p: &Point) -> Result<Run, Error> {
     let (scene, mut overrides) = setup(study, dir, p);
     let registry = crate::registry();
-    // A surface is built only for an output that asks for it: the OBJ export, into a
-    // scratch directory removed afterwards.
-    let scratch = study.metric.needs_surface().then(|| {
-        std::env::temp_dir().join(format!(
-            "icemelt-study-{}-{}-{}",
-            std::process::id(),
-            study.name,
-            p.index
-        ))
-    });
-    if scratch.is_some() {
-        overrides.push(r#"outputs=["surface_obj"]"#.into());
+    // A surface is built only for an output that asks for it: its statistics (the mesh's
+    // volume in the report, no file).
+    if study.metric.needs_surface() {
+        overrides.push(r#"outputs=["surface_stats"]"#.into());
     }
     let mut sim = crate::prepare(&SceneSource::File(scene), &overrides, &registry)?;
     let particles = sim.store.len();
     let mut series = vec![sim.record().clone()];
-    if let Some(d) = &scratch {
-        let manifest = crate::manifest(&sim, &overrides, 1);
-        sim.start(d, manifest)?;
-        series[0] = sim.record().clone();
-    }
     let result = sim.run(None, |f| series.push(f.record.clone()));
-    if let Some(d) = &scratch {
-        let _ = std::fs::remove_dir_all(d);
-    }
     let summary = result?;
     Ok(Run {
         scene: sim.scene,

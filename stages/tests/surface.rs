@@ -218,3 +218,50 @@ fn a_fresh_voxel_cube_keeps_its_volume_and_melting_shrinks_it() {
         "after melting half the top layer: {shrunk} (from {v}, layer {layer})"
     );
 }
+
+/// A cube of n^3 voxels whose outer shell holds `x` of a voxel each.
+fn thinned_cube(n: i32, x: f32) -> (Store, f64) {
+    let mut s = store_of(n as u32 + 4);
+    let mut sum = 0.0;
+    for k in 2..2 + n {
+        for j in 2..2 + n {
+            for i in 2..2 + n {
+                let c = IVec3::new(i, j, k);
+                let open = [i, j, k].iter().filter(|&&v| v == 2 || v == 1 + n).count();
+                let xr = if open > 0 { x } else { 1.0 };
+                sum += xr as f64;
+                add_ice(&mut s, c, xr, open as u32);
+            }
+        }
+    }
+    (s, sum * (SPACING as f64).powi(3))
+}
+
+#[test]
+fn the_calibrated_f_keeps_the_volume_of_a_cube_whose_outer_layer_thins() {
+    // 10^3 voxels, the outer shell (488 particles: faces, edges, corners) at X each, 4 grid
+    // cells per voxel. Measured: calibrated -0.3%, -1.1%, -4.4%, -4.3% for X = 1, 0.75, 0.5,
+    // 0.25 (the edges and corners thin together here, while each was calibrated with the
+    // particles behind it full); the lone-particle exact f +10.6%, +23.7%, +37.0% from X = 0.75.
+    for x in [1.0f32, 0.75, 0.5, 0.25] {
+        let (s, want) = thinned_cube(10, x);
+        let err = |vf: VolumeFunction| {
+            let field = DensityField {
+                volume_function: vf,
+                refine: 4.0,
+                ..DensityField::default()
+            };
+            let m = surface(&s, &field);
+            assert_closed_and_oriented(&m);
+            m.signed_volume() / want - 1.0
+        };
+        let (calibrated, exact) = (err(VolumeFunction::Calibrated), err(VolumeFunction::Exact));
+        assert!(
+            calibrated.abs() < 0.06,
+            "X = {x}: calibrated {calibrated:+.4}"
+        );
+        if x < 1.0 {
+            assert!(exact > 0.09, "X = {x}: exact {exact:+.4}");
+        }
+    }
+}
