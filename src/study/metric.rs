@@ -21,6 +21,11 @@ pub enum Metric {
     /// Largest `|theta_run - theta|` over the frames while `theta > 0.01`; the centre is the
     /// coldest (warming) or warmest (cooling) particle.
     SphereCentre,
+    /// Conduction in a slab, by way of a cube whose faces are held at the air's temperature:
+    /// separation of variables makes the cube's centre the product of three slabs' (edge l),
+    /// `theta = [4/pi sum (-1)^n / (2n+1) exp(-(2n+1)^2 pi^2 alpha t / l^2)]^3`; measured as
+    /// `SphereCentre` (largest departure while `theta > 0.01`).
+    CubeCentre,
     /// RMS over the frames of the relative difference of a report column from the finest
     /// point of the sweep (the last value of every knob), scaled by the finest run's largest
     /// magnitude: e.g. `ice_volume_m3` for a melt curve without an analytic answer. Frames
@@ -29,7 +34,9 @@ pub enum Metric {
     Finest(String),
     /// Largest magnitude of a report column over the run, e.g. `mass_drift_rel`.
     MaxAbs(String),
-    /// Largest `|energy_balance_J|` over the run divided by the largest heat absorbed.
+    /// Largest `|energy_balance_J|` over the run divided by the largest heat absorbed or latent
+    /// heat spent (`latent_converted_J`: heat a reservoir object moves inside the scene is
+    /// absorbed from nowhere outside).
     EnergyBalance,
     /// The one-phase Stefan problem: `objects[0]` a Box of ice at its melting point whose
     /// melt stays and conducts (`PhaseTransition.retain_melt`, `Conduction.melt_layer`),
@@ -76,6 +83,20 @@ pub fn sphere_centre(alpha: f64, radius: f64, t: f64) -> f64 {
         .map(|n| {
             let sign = if n % 2 == 1 { 1.0 } else { -1.0 };
             2.0 * sign * (-(n * n) as f64 * x).exp()
+        })
+        .sum()
+}
+
+/// Centre temperature ratio of a slab of thickness `thickness` with both faces held fixed.
+pub fn slab_centre(alpha: f64, thickness: f64, t: f64) -> f64 {
+    if t <= 0.0 {
+        return 1.0;
+    }
+    let x = std::f64::consts::PI.powi(2) * alpha * t / (thickness * thickness);
+    (0..200)
+        .map(|n| {
+            let (k, sign) = ((2 * n + 1) as f64, if n % 2 == 0 { 1.0 } else { -1.0 });
+            4.0 / std::f64::consts::PI * sign / k * (-k * k * x).exp()
         })
         .sum()
 }
@@ -196,16 +217,32 @@ impl Metric {
                     (va > 0.05 * v0).then(|| (v - va).abs() / v0)
                 })))
             }
-            Metric::SphereCentre => {
+            Metric::SphereCentre | Metric::CubeCentre => {
                 let o = single_object(scene)?;
-                let Shape::Sphere { radius } = o.shape else {
-                    return Err("SphereCentre needs a Sphere object".into());
+                let series: Box<dyn Fn(f64, f64) -> f64> = match (&o.shape, self) {
+                    (Shape::Sphere { radius }, Metric::SphereCentre) => {
+                        let r = *radius as f64;
+                        Box::new(move |alpha, t| sphere_centre(alpha, r, t))
+                    }
+                    (Shape::Box { size }, Metric::CubeCentre)
+                        if size.x == size.y && size.y == size.z =>
+                    {
+                        let l = size.x as f64;
+                        Box::new(move |alpha, t| slab_centre(alpha, l, t).powi(3))
+                    }
+                    _ => {
+                        return Err(
+                            "SphereCentre needs a Sphere object, CubeCentre a cubic Box".into()
+                        )
+                    }
                 };
                 let m = &o.material;
                 let alpha = m.conductivity as f64 / (m.density as f64 * m.specific_heat as f64);
                 let (t0, ts) = (o.temperature as f64, scene.air.temperature as f64);
                 if (t0 - ts).abs() < 1e-9 {
-                    return Err("SphereCentre needs the air at another temperature".into());
+                    return Err(
+                        "SphereCentre and CubeCentre need the air at another temperature".into(),
+                    );
                 }
                 let centre = col(
                     s,
@@ -219,7 +256,7 @@ impl Metric {
                 Ok(t.iter()
                     .zip(&centre)
                     .filter_map(|(&t, &tc)| {
-                        let theta = sphere_centre(alpha, radius as f64, t);
+                        let theta = series(alpha, t);
                         (theta > 0.01).then(|| ((tc - ts) / (t0 - ts) - theta).abs())
                     })
                     .fold(0.0, f64::max))
@@ -292,8 +329,12 @@ impl Metric {
             }
             Metric::EnergyBalance => {
                 let b = col(s, "energy_balance_J");
-                let a = col(s, "energy_absorbed_J");
-                let scale = a.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-300);
+                let (a, l) = (col(s, "energy_absorbed_J"), col(s, "latent_converted_J"));
+                let scale = a
+                    .iter()
+                    .chain(&l)
+                    .fold(0.0f64, |m, x| m.max(x.abs()))
+                    .max(1e-300);
                 Ok(b.iter().fold(0.0f64, |m, x| m.max(x.abs())) / scale)
             }
         }
@@ -489,6 +530,43 @@ mod tests {
     }
 
     #[test]
+    fn the_slab_series_decays_with_the_slowest_modes_time_constant_and_the_cube_metric_uses_its_cube(
+    ) {
+        // method.md Sec. 10: ice, l = 2 cm: the slowest mode decays with l^2 / (pi^2 alpha) =
+        // 35.5 s; late on the series is that mode alone, 4/pi exp(-t / tau).
+        let alpha = 2.2 / (917.0 * 2100.0);
+        let tau = 0.02f64.powi(2) / (std::f64::consts::PI.powi(2) * alpha);
+        assert!((tau - 35.5).abs() < 0.1, "{tau}");
+        let late = slab_centre(alpha, 0.02, 60.0);
+        assert!((late / (4.0 / std::f64::consts::PI * (-60.0 / tau).exp()) - 1.0).abs() < 1e-3);
+        // Before the heat reaches the centre (diffusion length 0.75 mm of 10 mm at 0.5 s).
+        assert!((slab_centre(alpha, 0.02, 0.5) - 1.0).abs() < 1e-9);
+        let text = r#"(name: "c", thermal_speedup: 1.0, domain: (min: (-0.012, -0.012, -0.012), max: (0.012, 0.012, 0.012)),
+               objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.0, 0.0), temperature: 253.15)],
+               air: (temperature: 263.15, coefficient: 100000.0), effects: [], outputs: [], stages: [])"#;
+        let scene: Scene = ron::from_str(text).unwrap();
+        let rows = |bump: f64| -> Vec<FrameRecord> {
+            (0..=30)
+                .map(|i| {
+                    let t = i as f64;
+                    let theta =
+                        slab_centre(alpha, 0.02, t).powi(3) + if i == 5 { bump } else { 0.0 };
+                    let mut r = FrameRecord::default();
+                    r.set("time_s", t, false);
+                    r.set("temperature_min_K", 263.15 - 10.0 * theta, false);
+                    r
+                })
+                .collect()
+        };
+        assert!(Metric::CubeCentre.error(&scene, &rows(0.0), None).unwrap() < 1e-5);
+        let e = Metric::CubeCentre.error(&scene, &rows(0.03), None).unwrap();
+        assert!((e - 0.03).abs() < 1e-5, "{e}");
+        assert!(Metric::SphereCentre
+            .error(&scene, &rows(0.0), None)
+            .is_err());
+    }
+
+    #[test]
     fn energy_balance_and_surface_volume_measure_what_they_say() {
         let scene = cube_scene(1.0);
         // Largest |balance| 3 J over the largest heat absorbed, 300 J.
@@ -499,6 +577,13 @@ mod tests {
         ]);
         let e = Metric::EnergyBalance.error(&scene, &s, None).unwrap();
         assert!((e - 0.01).abs() < 1e-15, "{e}");
+        // Nothing absorbed from outside (a reservoir heats the ice): scaled by the latent heat.
+        let s = records(&[
+            &[("energy_balance_J", 0.0), ("latent_converted_J", 0.0)],
+            &[("energy_balance_J", 2.0), ("latent_converted_J", 400.0)],
+        ]);
+        let e = Metric::EnergyBalance.error(&scene, &s, None).unwrap();
+        assert!((e - 0.005).abs() < 1e-15, "{e}");
         // Mesh volumes 10% over and 10% under sum V + Z (Z as kg of water): RMS 10%; frames
         // without a surface do not count, and none at all is refused.
         let s = records(&[

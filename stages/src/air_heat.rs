@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::compensated;
 use crate::device_tables::{material_table, numbered, opaque_zero};
-use crate::exposure::staircase_factor;
+use crate::exposure::StaircaseNormals;
 use crate::fields::*;
 use crate::heat::{deposit, ENERGY_ABSORBED};
 
@@ -29,6 +29,9 @@ pub struct AirHeat {
     pub coefficient: Option<f32>,
     /// How a particle's exposed area is counted.
     pub area: AreaModel,
+    /// The lattice's staircase normals, kept up to date between calls.
+    #[serde(skip)]
+    pub normals: StaircaseNormals,
 }
 
 /// The exposed area of an external particle.
@@ -228,10 +231,13 @@ impl Stage for AirHeat {
         let objects = &scene.objects;
         let factor: Vec<f64> = {
             let lat = ctx.lattice()?.expect("checked above");
+            if self.area == AreaModel::Normal {
+                self.normals.update(lat);
+            }
             let faces = ctx.read::<u32>(AIR_FACES.name)?;
             (0..ctx.len())
                 .map(|p| match (self.area, faces[p], ctx.cell_of(p)) {
-                    (AreaModel::Normal, f, Ok(Some(c))) if f > 0 => staircase_factor(lat, c),
+                    (AreaModel::Normal, f, Ok(Some(c))) if f > 0 => self.normals.factor(c),
                     _ => 1.0,
                 })
                 .collect()

@@ -94,3 +94,69 @@ fn the_cube_follows_the_analytic_curve() {
         worst * 100.0
     );
 }
+
+/// The staircase factor's normal comes from an isotropic 5x5x5 weight, so the area it gives a
+/// voxelised sphere converges to the sphere's (measured: +0.3% at 10 voxels across the radius;
+/// the face count alone gives +51%).
+#[test]
+fn the_normal_area_of_a_voxelised_sphere_is_the_spheres() {
+    let text = r#"(
+        frames: 1, frame_time: 1.0, substeps: 1,
+        domain: (min: (-0.012, -0.012, -0.012), max: (0.012, 0.012, 0.012)),
+        objects: [(shape: Sphere(radius: 0.01), center: (0.0, 0.0, 0.0), temperature: 273.15)],
+        air: (temperature: 293.15, coefficient: 10.0),
+        effects: ["air"],
+        stages: [(type: "Voxelize", params: (cell: Size(0.001))), (type: "AirHeat")],
+    )"#;
+    let reg = icemelt_stages::registry();
+    let loaded = load_text(text, "sphere.ron", ".".into(), &[], &reg).unwrap();
+    let mut s = Simulation::new(loaded, &reg, "models".into()).unwrap();
+    s.init().unwrap();
+    let sphere = 4.0 * std::f64::consts::PI * 0.01f64.powi(2);
+    let (normal, faces) = (
+        exposed_area(&s, true) / sphere,
+        exposed_area(&s, false) / sphere,
+    );
+    assert!((normal - 1.0).abs() < 0.01, "normal area / sphere {normal}");
+    assert!(faces > 1.4, "face area / sphere {faces}");
+}
+
+/// The incremental normals AirHeat keeps give exactly the direct factor after cells empty.
+#[test]
+fn staircase_normals_kept_up_to_date_equal_the_direct_factor() {
+    use icemelt_framework::glam::{IVec3, Vec3};
+    use icemelt_framework::{Lattice, Store, Value};
+    use icemelt_stages::exposure::StaircaseNormals;
+    use icemelt_stages::fields::PHASE;
+    let lattice_of = |keep: &dyn Fn(IVec3) -> bool| {
+        let mut s = Store::new();
+        s.register(PHASE).unwrap();
+        s.set_lattice(Lattice::new([12, 12, 12], Vec3::ZERO, 0.01));
+        for k in 0..12 {
+            for j in 0..12 {
+                for i in 0..12 {
+                    let c = IVec3::new(i, j, k);
+                    if (c - IVec3::splat(6)).as_vec3().length() < 5.0 && keep(c) {
+                        s.push(&[("phase", Value::U32(0))], Some(c)).unwrap();
+                    }
+                }
+            }
+        }
+        s
+    };
+    let full = lattice_of(&|_| true);
+    // A pseudo-random third of the cells gone, and a whole slice.
+    let part = lattice_of(&|c| (c.x * 7 + c.y * 13 + c.z * 29) % 3 != 0 && c.y != 4);
+    let mut n = StaircaseNormals::default();
+    n.update(full.lattice().unwrap());
+    n.update(part.lattice().unwrap());
+    let lat = part.lattice().unwrap();
+    for k in 0..12 {
+        for j in 0..12 {
+            for i in 0..12 {
+                let c = IVec3::new(i, j, k);
+                assert_eq!(n.factor(c), staircase_factor(lat, c), "{c}");
+            }
+        }
+    }
+}

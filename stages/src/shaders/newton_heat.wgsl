@@ -57,22 +57,24 @@ fn newton_heat(g: f32, c: f32, t: f32, ta: f32, tm: f32, dt: f32) -> f32 {
     return c * (goal - t) * one_minus_exp(dt / tau);
 }
 
-// True over staircase area at cell c (exposure.rs::staircase_factor).
+// True over staircase area at cell c (exposure.rs::staircase_factor: the 5x5x5 block,
+// weights exp(-|d|^2 / 1.44)).
 fn staircase(c: vec3<i32>) -> f32 {
     var g = vec3<f32>(0.0);
-    for (var dz = -1; dz <= 1; dz++) {
-        for (var dy = -1; dy <= 1; dy++) {
-            for (var dx = -1; dx <= 1; dx++) {
+    for (var dz = -2; dz <= 2; dz++) {
+        for (var dy = -2; dy <= 2; dy++) {
+            for (var dx = -2; dx <= 2; dx++) {
                 let d = vec3<i32>(dx, dy, dz);
                 if (any(d != vec3<i32>(0)) && occupant(c + d, P.dims) != NONE) {
                     let v = vec3<f32>(d);
-                    g += v / length(v);
+                    // exposure.rs's WEIGHTS (2^-16 fixed point), rounded alike.
+                    g += v * round(exp(-dot(v, v) / 1.44) * 65536.0);
                 }
             }
         }
     }
     let len = length(g);
-    if (len < 1e-3) {
+    if (len < 65.536) {
         return 1.0;
     }
     let nn = abs(g / len);
