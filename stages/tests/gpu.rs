@@ -387,7 +387,7 @@ fn density_field_on_the_gpu_matches_the_cpu() {
     let text = SCENE
         .replace(
             r#"effects: ["air", "conduction", "melting"],"#,
-            r#"effects: ["air", "conduction", "melting", "surface"], outputs: ["surface_vtk"], output_every: 1,"#,
+            r#"effects: ["air", "conduction", "melting", "surface"], outputs: ["surface_stats"], output_every: 1,"#,
         )
         .replace(
             r#"(type: "Diagnostics")"#,
