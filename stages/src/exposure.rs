@@ -107,7 +107,8 @@ const WEIGHTS: [i32; 13] = [
 #[derive(Clone, Debug, Default)]
 pub struct StaircaseNormals {
     dims: [u32; 3],
-    occupied: Vec<bool>,
+    /// The lattice's map at the last update.
+    seen: Vec<u32>,
     grad: Vec<IVec3>,
 }
 
@@ -118,20 +119,29 @@ impl PartialEq for StaircaseNormals {
 }
 
 impl StaircaseNormals {
+    /// Cells compared at once (a chunk that did not change costs one slice comparison).
+    const CHUNK: usize = 256;
+
     /// Brings the gradients up to date with `lat`.
     pub fn update(&mut self, lat: &Lattice) {
         let map = lat.map();
-        if self.dims != lat.dims || self.occupied.len() != map.len() {
+        if self.dims != lat.dims || self.seen.len() != map.len() {
             self.dims = lat.dims;
-            self.occupied = vec![false; map.len()];
+            self.seen = vec![NONE; map.len()];
             self.grad = vec![IVec3::ZERO; map.len()];
         }
-        for (i, &m) in map.iter().enumerate() {
-            let now = m != NONE;
-            if now != self.occupied[i] {
-                self.occupied[i] = now;
-                self.spread(lat.coords(i as u32), if now { 1 } else { -1 });
+        for start in (0..map.len()).step_by(Self::CHUNK) {
+            let end = (start + Self::CHUNK).min(map.len());
+            if map[start..end] == self.seen[start..end] {
+                continue;
             }
+            for (i, &m) in map.iter().enumerate().take(end).skip(start) {
+                let (now, was) = (m != NONE, self.seen[i] != NONE);
+                if now != was {
+                    self.spread(lat.coords(i as u32), if now { 1 } else { -1 });
+                }
+            }
+            self.seen[start..end].copy_from_slice(&map[start..end]);
         }
     }
 
