@@ -477,6 +477,21 @@ mod tests {
             .collect()
     }
 
+    /// One record per second 0..=`last` of a body warming from 253.15 K in 263.15 K air as
+    /// `theta(t)` says, `bump` (in theta) added at second `at`.
+    fn centre_rows(last: u32, at: u32, bump: f64, theta: impl Fn(f64) -> f64) -> Vec<FrameRecord> {
+        (0..=last)
+            .map(|i| {
+                let t = i as f64;
+                let th = theta(t) + if i == at { bump } else { 0.0 };
+                let mut r = FrameRecord::default();
+                r.set("time_s", t, false);
+                r.set("temperature_min_K", 263.15 - 10.0 * th, false);
+                r
+            })
+            .collect()
+    }
+
     #[test]
     fn the_exact_sphere_melt_curve_has_zero_error() {
         let text = r#"(name: "s", thermal_speedup: 100.0, domain: (min: (-0.1, -0.1, -0.1), max: (0.1, 0.1, 0.1)),
@@ -507,18 +522,7 @@ mod tests {
         let scene: Scene = ron::from_str(text).unwrap();
         let alpha = 2.2 / (917.0 * 2100.0);
         // The centre warming exactly as the series says, then 0.05 (in theta) too cold at 10 s.
-        let rows = |bump: f64| -> Vec<FrameRecord> {
-            (0..=60)
-                .map(|i| {
-                    let t = i as f64;
-                    let theta = sphere_centre(alpha, 0.01, t) + if i == 10 { bump } else { 0.0 };
-                    let mut r = FrameRecord::default();
-                    r.set("time_s", t, false);
-                    r.set("temperature_min_K", 263.15 - 10.0 * theta, false);
-                    r
-                })
-                .collect()
-        };
+        let rows = |bump: f64| centre_rows(60, 10, bump, |t| sphere_centre(alpha, 0.01, t));
         let e = Metric::SphereCentre
             .error(&scene, &rows(0.0), None)
             .unwrap();
@@ -545,19 +549,7 @@ mod tests {
                objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.0, 0.0), temperature: 253.15)],
                air: (temperature: 263.15, coefficient: 100000.0), effects: [], outputs: [], stages: [])"#;
         let scene: Scene = ron::from_str(text).unwrap();
-        let rows = |bump: f64| -> Vec<FrameRecord> {
-            (0..=30)
-                .map(|i| {
-                    let t = i as f64;
-                    let theta =
-                        slab_centre(alpha, 0.02, t).powi(3) + if i == 5 { bump } else { 0.0 };
-                    let mut r = FrameRecord::default();
-                    r.set("time_s", t, false);
-                    r.set("temperature_min_K", 263.15 - 10.0 * theta, false);
-                    r
-                })
-                .collect()
-        };
+        let rows = |bump: f64| centre_rows(30, 5, bump, |t| slab_centre(alpha, 0.02, t).powi(3));
         assert!(Metric::CubeCentre.error(&scene, &rows(0.0), None).unwrap() < 1e-5);
         let e = Metric::CubeCentre.error(&scene, &rows(0.03), None).unwrap();
         assert!((e - 0.03).abs() < 1e-5, "{e}");
