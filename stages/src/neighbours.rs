@@ -41,14 +41,32 @@ impl Grid {
     }
 
     fn coords(&self, p: Vec3) -> IVec3 {
+        // Truncation equals floor wherever the clamp keeps the value (at and above zero).
         ((p - self.origin) / self.cell)
-            .floor()
             .as_ivec3()
             .clamp(IVec3::ZERO, self.dims - IVec3::ONE)
     }
 
     fn key(&self, c: IVec3) -> u32 {
         (c.x + self.dims.x * (c.y + self.dims.y * c.z)) as u32
+    }
+
+    /// The 9 runs of the sorted order that make up the 27 cells around `p` (the three cells
+    /// along x of each (y, z) row are consecutive in [`Grid::sorted`]; rows outside the grid
+    /// are empty runs), in a fixed order. After the points are permuted into sorted order the
+    /// runs index them directly, so a query reads contiguous memory.
+    pub fn rows(&self, p: Vec3) -> [std::ops::Range<usize>; 9] {
+        let c = self.coords(p);
+        let (x0, x1) = ((c.x - 1).max(0), (c.x + 1).min(self.dims.x - 1));
+        std::array::from_fn(|k| {
+            let (y, z) = (c.y + k as i32 % 3 - 1, c.z + k as i32 / 3 - 1);
+            if y < 0 || z < 0 || y >= self.dims.y || z >= self.dims.z {
+                return 0..0;
+            }
+            let a = self.start[self.key(IVec3::new(x0, y, z)) as usize] as usize;
+            let b = self.start[self.key(IVec3::new(x1, y, z)) as usize + 1] as usize;
+            a..b
+        })
     }
 
     /// Calls `f(j)` for every point in the 27 cells around `p` (a superset of those within one
@@ -99,6 +117,15 @@ mod tests {
                 .filter(|&j| pts[j as usize].distance(p) < 0.1)
                 .collect();
             assert_eq!(near, brute, "point {i}");
+            let mut rows = vec![];
+            for r in g.rows(p) {
+                rows.extend(r.map(|k| g.sorted[k]));
+            }
+            let mut cells = vec![];
+            g.for_near(p, |j| cells.push(j));
+            rows.sort();
+            cells.sort();
+            assert_eq!(rows, cells, "point {i}: the rows are the 27 cells");
         }
     }
 }

@@ -91,14 +91,6 @@ impl StageType for SphFluid {
     ];
 }
 
-fn poly6(r2: f32, h: f32) -> f32 {
-    let h2 = h * h;
-    if r2 >= h2 {
-        return 0.0;
-    }
-    315.0 / (64.0 * std::f32::consts::PI * h.powi(9)) * (h2 - r2).powi(3)
-}
-
 /// The WGSL kernels of [`SphFluid`]'s device path.
 const SPH_WGSL: &str = concat!(
     include_str!("shaders/grid.wgsl"),
@@ -390,49 +382,72 @@ impl Stage for SphFluid {
         let planes = scene.planes.clone();
         let mut t = 0.0f32;
         let (mut steps, mut fastest) = (0u32, 0.0f32);
+        // `ids[k]`: the frame's water index of the particle now at slot k (slots are re-sorted
+        // by grid cell every substep so that neighbour queries read contiguous memory).
+        let mut ids: Vec<u32> = (0..nw as u32).collect();
+        let (mut mass, mut ext) = (mass, ext);
+        let mut near: Vec<NearChunk> = vec![];
         while t < dt_total {
-            let grid = Grid::build(&x, lo, hi, h);
-            // Neighbour lists once per substep, shared by density and forces.
-            let h2 = h * h;
-            let near: Vec<Vec<u32>> = (0..nw)
+            // Cells of h over the water's bounding box (not the domain: a tall domain with a
+            // thin pool would otherwise mostly count empty cells). Cells of h/2, or rows
+            // split along x and trimmed to the support, read 40-60% fewer candidates but
+            // measured no faster: the runs get short.
+            let (blo, bhi) = x.iter().fold((hi, lo), |(a, b), &p| (a.min(p), b.max(p)));
+            let grid = Grid::build(&x, blo.max(lo), bhi.min(hi).max(blo.max(lo)), h);
+            let order = &grid.sorted;
+            let gather =
+                |a: &[Vec3]| -> Vec<Vec3> { order.iter().map(|&k| a[k as usize]).collect() };
+            (x, v, ext) = (gather(&x), gather(&v), gather(&ext));
+            mass = order.iter().map(|&k| mass[k as usize]).collect();
+            ids = order.iter().map(|&k| ids[k as usize]).collect();
+            // Density (poly6, exact zero beyond h, so every candidate is summed without a
+            // branch) and the neighbour lists, in one pass over the 9 contiguous rows.
+            let poly6_scale = 315.0 / (64.0 * std::f32::consts::PI * h.powi(9));
+            near.resize_with(nw.div_ceil(NEAR_CHUNK), NearChunk::default);
+            rho.par_chunks_mut(NEAR_CHUNK)
+                .zip(near.par_iter_mut())
+                .enumerate()
+                .for_each(|(c, (rc, lc))| {
+                    lc.fill(c * NEAR_CHUNK, rc, &grid, &x, &mass, h, poly6_scale)
+                });
+            // Everything a neighbour contributes, in one 32-byte record per particle.
+            let me: Vec<Neighbour> = (0..nw)
                 .into_par_iter()
-                .map(|i| {
-                    let mut l = Vec::with_capacity(48);
-                    grid.for_near(x[i], |j| {
-                        if x[i].distance_squared(x[j as usize]) < h2 {
-                            l.push(j);
-                        }
-                    });
-                    l
+                .map(|i| Neighbour {
+                    x: x[i],
+                    p: cs2 * (rho[i] - rho0).max(0.0),
+                    v: v[i],
+                    vol: mass[i] / rho[i],
                 })
                 .collect();
-            rho.par_iter_mut().enumerate().for_each(|(i, r)| {
-                let s: f32 = near[i]
-                    .iter()
-                    .map(|&j| mass[j as usize] * poly6(x[i].distance_squared(x[j as usize]), h))
-                    .sum();
-                *r = s.max(1e-6);
-            });
-            let acc: Vec<Vec3> = (0..nw)
-                .into_par_iter()
-                .map(|i| {
-                    let pi = cs2 * (rho[i] - rho0).max(0.0);
-                    let mut a = Vec3::ZERO;
-                    for &j in &near[i] {
-                        let j = j as usize;
-                        if j == i {
-                            continue;
+            let acc: Vec<Vec3> = near
+                .par_iter()
+                .enumerate()
+                .flat_map_iter(|(c, lc)| {
+                    let (me, rho, ext) = (&me, &rho, &ext);
+                    let viscosity = self.viscosity;
+                    (0..lc.ends.len()).map(move |k| {
+                        let i = c * NEAR_CHUNK + k;
+                        let o = &me[i];
+                        // Spiky pressure gradient and viscosity Laplacian, constants outside.
+                        let (mut ap, mut av) = (Vec3::ZERO, Vec3::ZERO);
+                        for &j in lc.list(k) {
+                            if j as usize == i {
+                                continue;
+                            }
+                            let n = &me[j as usize];
+                            let d = o.x - n.x;
+                            let r = d.length();
+                            let q = h - r;
+                            let dir = if r > 1e-9 { d / r } else { Vec3::Y };
+                            ap += (n.vol * (o.p + n.p) * q * q) * dir;
+                            av += (n.vol * q) * (n.v - o.v);
                         }
-                        let d = x[i] - x[j];
-                        let r = d.length();
-                        let pj = cs2 * (rho[j] - rho0).max(0.0);
-                        let dir = if r > 1e-9 { d / r } else { Vec3::Y };
-                        let w = (h - r) * (h - r);
-                        a -= mass[j] * (pi + pj) / (2.0 * rho[j]) * spiky * w * dir / rho[i];
-                        a += self.viscosity * mass[j] * (v[j] - v[i]) / rho[j] * visc * (h - r)
-                            / rho[i];
-                    }
-                    a + g + ext[i]
+                        ap * (-spiky / (2.0 * rho[i]))
+                            + av * (viscosity * visc / rho[i])
+                            + g
+                            + ext[i]
+                    })
                 })
                 .collect();
             let vmax = v.iter().map(|u| u.length()).fold(0.0f32, f32::max);
@@ -518,7 +533,8 @@ impl Stage for SphFluid {
             let mut u = ctx.write::<Vec3>(VELOCITY.name)?;
             let mut r = ctx.write::<f32>(DENSITY.name)?;
             let mut age = ctx.write::<f32>(AGE.name)?;
-            for (k, &i) in water.iter().enumerate() {
+            for (k, &id) in ids.iter().enumerate() {
+                let i = water[id as usize];
                 p[i] = x[k];
                 u[i] = v[k];
                 r[i] = rho[k];
@@ -527,6 +543,76 @@ impl Stage for SphFluid {
         }
         record_substeps(ctx, steps, fastest);
         Ok(())
+    }
+}
+
+/// Particles per task of the density and force passes.
+const NEAR_CHUNK: usize = 128;
+
+/// What one particle contributes to its neighbours' SPH forces.
+struct Neighbour {
+    /// Position, m.
+    x: Vec3,
+    /// Pressure c_s^2 max(rho - rho_0, 0), Pa.
+    p: f32,
+    /// Velocity, m/s.
+    v: Vec3,
+    /// Volume m / rho, m^3.
+    vol: f32,
+}
+
+/// The neighbour lists (within h, self included) of [`NEAR_CHUNK`] consecutive particles.
+#[derive(Default)]
+struct NearChunk {
+    /// The lists one after another.
+    flat: Vec<u32>,
+    /// End of each particle's list in `flat`.
+    ends: Vec<u32>,
+}
+
+impl NearChunk {
+    /// Fills the lists of particles `first..first + rho.len()` and their poly6 densities, kg/m^3.
+    #[allow(clippy::too_many_arguments)]
+    fn fill(
+        &mut self,
+        first: usize,
+        rho: &mut [f32],
+        grid: &Grid,
+        x: &[Vec3],
+        mass: &[f32],
+        h: f32,
+        poly6_scale: f32,
+    ) {
+        self.ends.clear();
+        let h2 = h * h;
+        let mut n = 0usize;
+        for (k, r) in rho.iter_mut().enumerate() {
+            let xi = x[first + k];
+            let rows = grid.rows(xi);
+            let most = n + rows.iter().map(|r| r.len()).sum::<usize>();
+            if self.flat.len() < most {
+                self.flat.resize(most + 1024, 0);
+            }
+            let mut s = 0.0f32;
+            for run in rows {
+                for j in run {
+                    let r2 = xi.distance_squared(x[j]);
+                    let q = (h2 - r2).max(0.0);
+                    s += mass[j] * (q * q * q);
+                    // Branch-free append: the slot is kept only when j is within h.
+                    self.flat[n] = j as u32;
+                    n += (r2 < h2) as usize;
+                }
+            }
+            *r = (s * poly6_scale).max(1e-6);
+            self.ends.push(n as u32);
+        }
+    }
+
+    /// The list of the chunk's `k`-th particle.
+    fn list(&self, k: usize) -> &[u32] {
+        let a = if k == 0 { 0 } else { self.ends[k - 1] as usize };
+        &self.flat[a..self.ends[k] as usize]
     }
 }
 
