@@ -214,35 +214,43 @@ impl Stage for IceWaterAttraction {
         let water: Vec<usize> = (0..phase.len()).filter(|&i| phase[i] == WATER).collect();
         let wx: Vec<Vec3> = water.iter().map(|&i| pos[i]).collect();
         let grid = Grid::build(&wx, scene.domain.min, scene.domain.max, r);
+        // Ice sits at voxel centres and the water particle within half a diagonal of its own
+        // cell's centre, so only offsets shorter than radius + sqrt(3)/2 voxels can hold ice
+        // in reach (57 of the 125 for the default 1.5); (z, y, x) order as the full block.
+        let offsets: Vec<IVec3> = (-reach..=reach)
+            .flat_map(|z| {
+                (-reach..=reach)
+                    .flat_map(move |y| (-reach..=reach).map(move |x| IVec3::new(x, y, z)))
+            })
+            .filter(|o| (o.as_vec3().length() - 0.75f32.sqrt()) < self.radius)
+            .collect();
         let acc: Vec<Vec3> = (0..water.len())
             .into_par_iter()
             .map(|k| {
                 let xi = wx[k];
                 let mut a = Vec3::ZERO;
                 let c = lat.cell_of_point(xi);
-                for dz in -reach..=reach {
-                    for dy in -reach..=reach {
-                        for dxx in -reach..=reach {
-                            if let Some(j) = lat.at(c + IVec3::new(dxx, dy, dz)) {
-                                let d = pos[j as usize] - xi;
-                                let d2 = d.length_squared();
-                                if d2 < r * r {
-                                    a += k_ice * d / d2.max(floor_d2);
-                                }
-                            }
+                for &o in &offsets {
+                    if let Some(j) = lat.at(c + o) {
+                        let d = pos[j as usize] - xi;
+                        let d2 = d.length_squared();
+                        if d2 < r * r {
+                            a += k_ice * d / d2.max(floor_d2);
                         }
                     }
                 }
-                grid.for_near(xi, |j| {
-                    if j as usize == k {
-                        return;
+                for run in grid.rows(xi) {
+                    for &j in &grid.sorted[run] {
+                        if j as usize == k {
+                            continue;
+                        }
+                        let d = wx[j as usize] - xi;
+                        let d2 = d.length_squared();
+                        if d2 < r * r {
+                            a += k_water * d / d2.max(floor_d2);
+                        }
                     }
-                    let d = wx[j as usize] - xi;
-                    let d2 = d.length_squared();
-                    if d2 < r * r {
-                        a += k_water * d / d2.max(floor_d2);
-                    }
-                });
+                }
                 a
             })
             .collect();
