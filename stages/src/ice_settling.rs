@@ -89,9 +89,10 @@ pub fn pieces(lat: &Lattice, cells: &[Option<IVec3>]) -> (Vec<Vec<usize>>, Vec<u
 
 /// Whether emptying the cells `removed` (linear indices, one at a time in this order, from
 /// the occupancy in which all of them were still filled) can neither split a piece of ice
-/// nor take away what one rests on: for each cell, its filled face neighbours are still
-/// connected to one another within its 3x3x3 block (then every path through it has a way
-/// round), and it did not rest on a plane or the lattice's bottom or hang from a ceiling.
+/// nor take away the last thing one rests on: for each cell, its filled face neighbours are
+/// still connected to one another within its 3x3x3 block (then every path through it has a
+/// way round), and if it was a support (on a floor or table, on the lattice's bottom, or
+/// frozen to a ceiling) another support is among the cells that joined them in the block.
 /// `filled` tells the current occupancy. False means: check the whole lattice.
 pub fn removal_is_harmless(
     lat: &Lattice,
@@ -104,15 +105,18 @@ pub fn removal_is_harmless(
     for &l in removed {
         let r = lat.coords(l);
         later.remove(&r);
-        if r.y == 0
-            || face_on_plane(lat, r, DOWN, planes)
-            || face_on_plane(lat, r, IVec3::Y, planes)
-        {
-            return false;
-        }
         let occ = |c: IVec3| c != r && (filled(c) || later.contains(&c));
+        // What stops a piece falling in `drop_distance`: a cell frozen to a ceiling, or a
+        // bottom cell on the lattice's floor or on an upward plane.
+        let supports = |c: IVec3| {
+            face_on_plane(lat, c, IVec3::Y, planes)
+                || (!occ(c + DOWN) && (c.y == 0 || face_on_plane(lat, c, DOWN, planes)))
+        };
+        let was_support = r.y == 0
+            || face_on_plane(lat, r, DOWN, planes)
+            || face_on_plane(lat, r, IVec3::Y, planes);
         let near: Vec<IVec3> = FACES.iter().map(|&d| r + d).filter(|&c| occ(c)).collect();
-        if near.len() <= 1 {
+        if near.is_empty() || (near.len() == 1 && !was_support) {
             continue;
         }
         // Face-connected search inside the block from the first neighbour.
@@ -130,6 +134,9 @@ pub fn removal_is_harmless(
             }
         }
         if !near.iter().all(|c| seen.contains(c)) {
+            return false;
+        }
+        if was_support && !seen.iter().any(|&c| supports(c)) {
             return false;
         }
     }
@@ -316,7 +323,101 @@ impl Stage for IceSettling {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use icemelt_framework::glam::Vec2;
+    use icemelt_framework::scene::Facing;
+    use proptest::prelude::*;
     use std::collections::HashSet;
+
+    /// Face-connected pieces of `filled`, each sorted.
+    fn pieces_of(filled: &HashSet<IVec3>) -> Vec<Vec<IVec3>> {
+        let mut cells: Vec<IVec3> = filled.iter().copied().collect();
+        cells.sort_by_key(|c| (c.z, c.y, c.x));
+        let mut seen: HashSet<IVec3> = HashSet::new();
+        let mut out = vec![];
+        for &c in &cells {
+            if !seen.insert(c) {
+                continue;
+            }
+            let mut piece = vec![c];
+            let mut head = 0;
+            while head < piece.len() {
+                let q = piece[head];
+                head += 1;
+                for d in FACES {
+                    if filled.contains(&(q + d)) && seen.insert(q + d) {
+                        piece.push(q + d);
+                    }
+                }
+            }
+            out.push(piece);
+        }
+        out
+    }
+
+    fn fall(lat: &Lattice, piece: &[IVec3], planes: &[Plane], filled: &HashSet<IVec3>) -> i32 {
+        let own: HashSet<IVec3> = piece.iter().copied().collect();
+        drop_distance(
+            lat,
+            piece,
+            planes,
+            |c| own.contains(&c),
+            |c| !filled.contains(&c) || own.contains(&c),
+        )
+    }
+
+    proptest! {
+        /// Whatever the block check calls harmless leaves every piece resting on something,
+        /// if every piece did before: the skipped whole-lattice check would have moved nothing.
+        #[test]
+        fn a_removal_called_harmless_leaves_every_piece_supported(
+            bits in proptest::collection::vec(proptest::bool::weighted(0.6), 125),
+            picks in proptest::collection::vec(0usize..125, 1..8),
+            ceiling in any::<bool>(),
+        ) {
+            let lat = Lattice::new([5, 5, 5], Vec3::ZERO, 1.0);
+            let plane = |height, facing, rect| Plane {
+                name: String::new(),
+                height,
+                facing,
+                rect,
+                temperature: None,
+                contact_coefficient: 0.0,
+            };
+            // A table under part of the lattice, and perhaps a ceiling on top.
+            let mut planes = vec![plane(2.0, Facing::Up, Some((Vec2::ZERO, Vec2::new(2.0, 2.0))))];
+            if ceiling {
+                planes.push(plane(5.0, Facing::Down, None));
+            }
+            let mut filled: HashSet<IVec3> = (0..125u32)
+                .filter(|&l| bits[l as usize])
+                .map(|l| lat.coords(l))
+                .collect();
+            // Start from a settled state: drop the pieces that would fall.
+            for piece in pieces_of(&filled.clone()) {
+                if fall(&lat, &piece, &planes, &filled) > 0 {
+                    for c in piece {
+                        filled.remove(&c);
+                    }
+                }
+            }
+            let mut removed: Vec<u32> = vec![];
+            for &l in &picks {
+                if filled.contains(&lat.coords(l as u32)) && !removed.contains(&(l as u32)) {
+                    removed.push(l as u32);
+                }
+            }
+            let after: HashSet<IVec3> = filled
+                .iter()
+                .copied()
+                .filter(|c| !removed.iter().any(|&l| lat.coords(l) == *c))
+                .collect();
+            if removal_is_harmless(&lat, &removed, &planes, |c| after.contains(&c)) {
+                for piece in pieces_of(&after) {
+                    prop_assert_eq!(fall(&lat, &piece, &planes, &after), 0, "{:?} falls", piece);
+                }
+            }
+        }
+    }
 
     fn lattice() -> Lattice {
         Lattice::new([6, 6, 6], Vec3::ZERO, 1.0)
@@ -348,8 +449,24 @@ mod tests {
         assert!(check(&slab, &[IVec3::new(1, 2, 1)]));
         // The centre of a 3x3 slab: its four neighbours are joined round the ring.
         assert!(check(&slab, &[IVec3::new(2, 2, 2)]));
-        // A cell on the lattice's bottom may be what a piece rests on.
+        // A cell on the lattice's bottom may be what a piece rests on: the foot of a column
+        // is, the end of a bar lying on the bottom is not (its neighbour lies there too).
+        let column: Vec<IVec3> = (0..4).map(|y| IVec3::new(2, y, 2)).collect();
+        assert!(!check(&column, &[IVec3::new(2, 0, 2)]));
         let low: Vec<IVec3> = (0..3).map(|x| IVec3::new(x, 0, 2)).collect();
-        assert!(!check(&low, &[IVec3::new(2, 0, 2)]));
+        assert!(check(&low, &[IVec3::new(2, 0, 2)]));
+        // A bench on a two-cell foot and a one-cell foot: losing half of the wide foot is
+        // harmless; losing all of it is not known from the block (the far foot is out of
+        // sight), so the whole lattice is checked.
+        let bench: Vec<IVec3> = (0..5)
+            .map(|x| IVec3::new(x, 1, 2))
+            .chain([
+                IVec3::new(0, 0, 2),
+                IVec3::new(1, 0, 2),
+                IVec3::new(4, 0, 2),
+            ])
+            .collect();
+        assert!(check(&bench, &[IVec3::new(1, 0, 2)]));
+        assert!(!check(&bench, &[IVec3::new(1, 0, 2), IVec3::new(0, 0, 2)]));
     }
 }

@@ -16,28 +16,43 @@ pub struct Grid {
 impl Grid {
     /// Buckets `points` (all inside `lo .. hi`, others clamped to the border cells).
     pub fn build(points: &[Vec3], lo: Vec3, hi: Vec3, cell: f32) -> Grid {
-        let dims = (((hi - lo) / cell).ceil().as_ivec3()).max(IVec3::ONE);
-        let ncell = (dims.x * dims.y * dims.z) as usize;
         let mut g = Grid {
             origin: lo,
             cell,
-            dims,
-            start: vec![0; ncell + 1],
-            sorted: vec![0; points.len()],
+            dims: IVec3::ONE,
+            start: vec![],
+            sorted: vec![],
         };
-        let keys: Vec<u32> = points.iter().map(|&p| g.key(g.coords(p))).collect();
-        for &k in &keys {
-            g.start[k as usize + 1] += 1;
-        }
-        for i in 0..ncell {
-            g.start[i + 1] += g.start[i];
-        }
-        let mut fill = g.start.clone();
-        for (i, &k) in keys.iter().enumerate() {
-            g.sorted[fill[k as usize] as usize] = i as u32;
-            fill[k as usize] += 1;
-        }
+        g.rebuild(points, lo, hi, cell);
         g
+    }
+
+    /// [`Grid::build`] again, reusing this grid's buffers (a loop of substeps then allocates
+    /// nothing once the grid has reached its largest size).
+    pub fn rebuild(&mut self, points: &[Vec3], lo: Vec3, hi: Vec3, cell: f32) {
+        self.origin = lo;
+        self.cell = cell;
+        self.dims = (((hi - lo) / cell).ceil().as_ivec3()).max(IVec3::ONE);
+        let ncell = (self.dims.x * self.dims.y * self.dims.z) as usize;
+        self.start.clear();
+        self.start.resize(ncell + 1, 0);
+        self.sorted.clear();
+        self.sorted.resize(points.len(), 0);
+        // Count into start[k + 1], turn that into each cell's first slot, then place the
+        // points, which moves start[k + 1] to the cell's end: the next cell's first slot.
+        let keys: Vec<u32> = points.iter().map(|&p| self.key(self.coords(p))).collect();
+        for &k in &keys {
+            self.start[k as usize + 1] += 1;
+        }
+        let mut first = 0;
+        for c in &mut self.start[1..] {
+            (*c, first) = (first, first + *c);
+        }
+        for (i, &k) in keys.iter().enumerate() {
+            let slot = &mut self.start[k as usize + 1];
+            self.sorted[*slot as usize] = i as u32;
+            *slot += 1;
+        }
     }
 
     fn coords(&self, p: Vec3) -> IVec3 {

@@ -387,13 +387,15 @@ impl Stage for SphFluid {
         let mut ids: Vec<u32> = (0..nw as u32).collect();
         let (mut mass, mut ext) = (mass, ext);
         let mut near: Vec<NearChunk> = vec![];
+        let mut grid = Grid::build(&[], lo, hi, h);
         while t < dt_total {
             // Cells of h over the water's bounding box (not the domain: a tall domain with a
             // thin pool would otherwise mostly count empty cells). Cells of h/2, or rows
             // split along x and trimmed to the support, read 40-60% fewer candidates but
             // measured no faster: the runs get short.
             let (blo, bhi) = x.iter().fold((hi, lo), |(a, b), &p| (a.min(p), b.max(p)));
-            let grid = Grid::build(&x, blo.max(lo), bhi.min(hi).max(blo.max(lo)), h);
+            grid.rebuild(&x, blo.max(lo), bhi.min(hi).max(blo.max(lo)), h);
+            let grid = &grid;
             let order = &grid.sorted;
             let gather =
                 |a: &[Vec3]| -> Vec<Vec3> { order.iter().map(|&k| a[k as usize]).collect() };
@@ -408,7 +410,7 @@ impl Stage for SphFluid {
                 .zip(near.par_iter_mut())
                 .enumerate()
                 .for_each(|(c, (rc, lc))| {
-                    lc.fill(c * NEAR_CHUNK, rc, &grid, &x, &mass, h, poly6_scale)
+                    lc.fill(c * NEAR_CHUNK, rc, grid, &x, &mass, h, poly6_scale)
                 });
             // Everything a neighbour contributes, in one 32-byte record per particle.
             let me: Vec<Neighbour> = (0..nw)
