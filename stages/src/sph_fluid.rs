@@ -441,7 +441,7 @@ impl Stage for SphFluid {
                             let d = o.x - n.x;
                             let r = d.length();
                             let q = h - r;
-                            let dir = if r > 1e-9 { d / r } else { Vec3::Y };
+                            let dir = if r > 1e-9 { d * (1.0 / r) } else { Vec3::Y };
                             ap += (n.vol * (o.p + n.p) * q * q) * dir;
                             av += (n.vol * q) * (n.v - o.v);
                         }
