@@ -160,11 +160,20 @@ impl Bvh {
             return;
         }
         let inv = d.recip();
-        let mut stack: Vec<u32> = Vec::with_capacity(64);
+        // A fixed stack (no allocation per ray): the depth of a Morton-split tree is at most
+        // 31 levels of code bits plus the equal-code halvings, far below 128.
+        let mut stack = [0u32; 128];
+        let mut top = 0usize;
+        let push = |stack: &mut [u32; 128], top: &mut usize, i: u32| {
+            stack[*top] = i;
+            *top += 1;
+        };
         if self.nodes[0].bounds.hit(o, inv, t0, t_max).is_some() {
-            stack.push(0);
+            push(&mut stack, &mut top, 0);
         }
-        while let Some(i) = stack.pop() {
+        while top > 0 {
+            top -= 1;
+            let i = stack[top];
             let n = self.nodes[i as usize];
             if n.bounds.hit(o, inv, t0, t_max).is_none() {
                 continue;
@@ -186,15 +195,15 @@ impl Bvh {
                 (Some(a), Some(b)) => {
                     // Push the farther first so the nearer is visited first.
                     if a <= b {
-                        stack.push(n.right);
-                        stack.push(n.left);
+                        push(&mut stack, &mut top, n.right);
+                        push(&mut stack, &mut top, n.left);
                     } else {
-                        stack.push(n.left);
-                        stack.push(n.right);
+                        push(&mut stack, &mut top, n.left);
+                        push(&mut stack, &mut top, n.right);
                     }
                 }
-                (Some(_), None) => stack.push(n.left),
-                (None, Some(_)) => stack.push(n.right),
+                (Some(_), None) => push(&mut stack, &mut top, n.left),
+                (None, Some(_)) => push(&mut stack, &mut top, n.right),
                 (None, None) => {}
             }
         }

@@ -31,6 +31,10 @@ pub struct RayTracer {
     pub preview: bool,
     /// Most reflection / refraction bounces.
     pub max_depth: u32,
+    /// Adaptive depth control [Hall & Greenberg 1983]: a reflected or refracted branch whose
+    /// share of the pixel (the product of the Fresnel factors above it) is below this is not
+    /// traced, and the sky in its direction stands in; 0 traces the whole tree to `max_depth`.
+    pub min_weight: f32,
     /// Samples per pixel along each axis (1 = one ray per pixel).
     pub supersample: u32,
     /// Iso-level of the water metaballs, (0, 1).
@@ -42,6 +46,7 @@ impl Default for RayTracer {
         RayTracer {
             preview: false,
             max_depth: 6,
+            min_weight: 0.01,
             supersample: 1,
             threshold: 0.5,
         }
@@ -62,6 +67,11 @@ impl StageType for RayTracer {
             name: "max_depth",
             unit: "-",
             doc: "most secondary bounces, 0..=16",
+        },
+        ParamDoc {
+            name: "min_weight",
+            unit: "-",
+            doc: "smallest share of a pixel a branch must carry to be traced, [0, 0.5]",
         },
         ParamDoc {
             name: "supersample",
@@ -129,6 +139,7 @@ pub struct Tracer<'a> {
     lights: Vec<(Vec3, f32)>,
     preview: bool,
     max_depth: u32,
+    min_weight: f32,
     /// Wall time of the mesh BVH build, ms.
     pub mesh_bvh_ms: f64,
     /// Wall time of the metaball BVH build, ms.
@@ -148,6 +159,7 @@ impl<'a> Tracer<'a> {
         lights: Vec<(Vec3, f32)>,
         preview: bool,
         max_depth: u32,
+        min_weight: f32,
     ) -> Self {
         let t0 = Instant::now();
         let boxes: Vec<Aabb> = mesh
@@ -174,6 +186,7 @@ impl<'a> Tracer<'a> {
             lights,
             preview,
             max_depth,
+            min_weight,
             mesh_bvh_ms,
             ball_bvh_ms,
         }
@@ -274,6 +287,11 @@ impl<'a> Tracer<'a> {
 
     /// Colour seen along the ray `o + t d` (unit `d`), linear RGB.
     pub fn trace(&self, o: Vec3, d: Vec3, depth: u32) -> Vec3 {
+        self.trace_share(o, d, depth, 1.0)
+    }
+
+    /// [`Tracer::trace`] for a ray that carries `share` of its pixel.
+    fn trace_share(&self, o: Vec3, d: Vec3, depth: u32, share: f32) -> Vec3 {
         let Some(h) = self.intersect(o, d, f32::INFINITY) else {
             return Self::sky(d);
         };
@@ -333,10 +351,18 @@ impl<'a> Tracer<'a> {
                 let cos_i = -d.dot(n);
                 let r = fresnel(cos_i, n1, n2);
                 let refl_dir = (d + 2.0 * cos_i * n).normalize();
-                let mut c = r * self.trace(x + n * EPS, refl_dir, depth + 1);
+                // Each branch is traced when it carries enough of the pixel, else the sky.
+                let branch = |from: Vec3, dir: Vec3, w: f32| {
+                    if share * w >= self.min_weight {
+                        self.trace_share(from, dir, depth + 1, share * w)
+                    } else {
+                        Self::sky(dir)
+                    }
+                };
+                let mut c = r * branch(x + n * EPS, refl_dir, r);
                 if r < 1.0 {
                     if let Some(t_dir) = refract(d, n, n1 / n2) {
-                        c += (1.0 - r) * self.trace(x - n * EPS, t_dir, depth + 1);
+                        c += (1.0 - r) * branch(x - n * EPS, t_dir, 1.0 - r);
                     }
                 }
                 // Absorption of the path just travelled inside the medium.
@@ -470,6 +496,7 @@ impl Stage for RayTracer {
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
         c.range("max_depth", self.max_depth as f64, 0.0, 16.0, "-");
+        c.range("min_weight", self.min_weight as f64, 0.0, 0.5, "-");
         c.range("supersample", self.supersample as f64, 1.0, 4.0, "-");
         c.range("threshold", self.threshold as f64, 0.01, 0.99, "-");
         c.finish()
@@ -498,6 +525,7 @@ impl Stage for RayTracer {
             lights,
             self.preview,
             self.max_depth,
+            self.min_weight,
         );
         let t0 = Instant::now();
         let projection = Projection::new(&scene.view, &scene.domain);

@@ -3,7 +3,7 @@
 
 use icemelt_framework::glam::{IVec3, Vec3};
 use icemelt_framework::mesh::TriangleMesh;
-use icemelt_framework::scene::{Camera, Domain, View};
+use icemelt_framework::scene::{Camera, Domain, Facing, Plane, View};
 use icemelt_stages::bvh::{hit_triangle, Aabb, Bvh};
 use icemelt_stages::marching_cubes::polygonise;
 use icemelt_stages::metaballs::{support_radius, Metaballs};
@@ -162,17 +162,15 @@ fn a_metaball_sphere_has_the_expected_silhouette_area() {
         vec![],
         true,
         0,
+        0.0,
     );
     let area = silhouette(&tracer, &axis_view(dist, size), Surface::Water);
     let want = expected_area(r, dist, size);
     assert!((area / want - 1.0).abs() < 0.01, "{area} px vs {want}");
 }
 
-#[test]
-fn a_meshed_sphere_has_the_expected_silhouette_area() {
-    // The sphere's surface by marching cubes at 1/40 of its radius.
-    let (r, dist, size) = (0.1f32, 0.6f32, 400);
-    let n = 100;
+/// A sphere of radius `r` at the origin by marching cubes on an `n`^3 grid over 2.4 r.
+fn meshed_sphere(r: f32, n: i32) -> TriangleMesh {
     let s = 2.4 * r / n as f32;
     let origin = Vec3::splat(-1.2 * r);
     let mut values = icemelt_stages::sparse_grid::Values::default();
@@ -188,15 +186,81 @@ fn a_meshed_sphere_has_the_expected_silhouette_area() {
             }
         }
     }
-    let mesh = polygonise(&SparseGrid {
+    polygonise(&SparseGrid {
         origin,
         spacing: s,
         iso: 0.0,
         cubes,
         values,
-    });
-    let tracer = Tracer::new(&mesh, (vec![], vec![], 0.5), &[], vec![], true, 0);
+    })
+}
+
+#[test]
+fn a_meshed_sphere_has_the_expected_silhouette_area() {
+    // The sphere's surface by marching cubes at 1/40 of its radius.
+    let (r, dist, size) = (0.1f32, 0.6f32, 400);
+    let mesh = meshed_sphere(r, 100);
+    let tracer = Tracer::new(&mesh, (vec![], vec![], 0.5), &[], vec![], true, 0, 0.0);
     let area = silhouette(&tracer, &axis_view(dist, size), Surface::Ice);
     let want = expected_area(r, dist, size);
     assert!((area / want - 1.0).abs() < 0.01, "{area} px vs {want}");
+}
+
+#[test]
+fn adaptive_depth_control_changes_a_frame_by_well_under_one_level() {
+    // An ice sphere over a floor, lit, traced to depth 6 with and without pruning.
+    let mesh = meshed_sphere(0.1, 40);
+    let floor = [Plane {
+        name: "floor".into(),
+        height: -0.1,
+        facing: Facing::Up,
+        rect: None,
+        temperature: None,
+        contact_coefficient: 50.0,
+    }];
+    let view = View {
+        camera: Some(Camera {
+            position: Vec3::new(0.0, 0.2, 0.6),
+            look_at: Vec3::ZERO,
+            fov_deg: 40.0,
+        }),
+        lights: vec![],
+        size: Some((96, 96)),
+    };
+    let frame = |min_weight: f32| {
+        let lights = vec![(Vec3::new(0.4, 0.8, 0.5), 1.0)];
+        let tracer = Tracer::new(
+            &mesh,
+            (vec![], vec![], 0.5),
+            &floor,
+            lights,
+            false,
+            6,
+            min_weight,
+        );
+        tracer.render(&Projection::new(&view, &Domain::default()), 1)
+    };
+    let full = frame(0.0);
+    let diff = |other: &[u8]| {
+        let d: Vec<f64> = full
+            .iter()
+            .zip(other)
+            .map(|(&a, &b)| (a as f64 - b as f64).abs())
+            .collect();
+        (
+            d.iter().sum::<f64>() / d.len() as f64,
+            d.iter().cloned().fold(0.0, f64::max),
+        )
+    };
+    let (mean, max) = diff(&frame(0.01));
+    assert!(
+        mean < 0.05 && max <= 4.0,
+        "1% pruning: mean {mean}, max {max} levels"
+    );
+    // Pruning half the pixel away is visible: the knob does prune.
+    let (coarse, _) = diff(&frame(0.5));
+    assert!(
+        coarse > 4.0 * mean.max(0.05),
+        "50% pruning: mean {coarse} levels against {mean}"
+    );
 }
