@@ -83,26 +83,6 @@ impl Grid {
             a..b
         })
     }
-
-    /// Calls `f(j)` for every point in the 27 cells around `p` (a superset of those within one
-    /// cell edge), in a fixed order.
-    pub fn for_near(&self, p: Vec3, mut f: impl FnMut(u32)) {
-        let c = self.coords(p);
-        for dz in -1..=1 {
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let q = c + IVec3::new(dx, dy, dz);
-                    if q.cmplt(IVec3::ZERO).any() || q.cmpge(self.dims).any() {
-                        continue;
-                    }
-                    let k = self.key(q) as usize;
-                    for &j in &self.sorted[self.start[k] as usize..self.start[k + 1] as usize] {
-                        f(j);
-                    }
-                }
-            }
-        }
-    }
 }
 
 #[cfg(test)]
@@ -119,28 +99,34 @@ mod tests {
             (x % 10_000) as f32 / 10_000.0
         };
         let pts: Vec<Vec3> = (0..500).map(|_| Vec3::new(rnd(), rnd(), rnd())).collect();
-        let g = Grid::build(&pts, Vec3::ZERO, Vec3::ONE, 0.1);
-        for (i, &p) in pts.iter().enumerate().take(50) {
-            let mut near = vec![];
-            g.for_near(p, |j| {
-                if pts[j as usize].distance(p) < 0.1 {
-                    near.push(j)
-                }
-            });
-            near.sort();
+        // A grid rebuilt from another point set gives the same as one built afresh.
+        let mut g = Grid::build(&pts[..100], Vec3::splat(0.2), Vec3::ONE, 0.3);
+        g.rebuild(&pts, Vec3::ZERO, Vec3::ONE, 0.1);
+        let fresh = Grid::build(&pts, Vec3::ZERO, Vec3::ONE, 0.1);
+        assert_eq!((&g.start, &g.sorted), (&fresh.start, &fresh.sorted));
+        for (i, &p) in pts.iter().enumerate() {
+            let mut read: Vec<u32> = g
+                .rows(p)
+                .into_iter()
+                .flat_map(|r| r.map(|k| g.sorted[k]))
+                .collect();
+            read.sort();
+            // The runs are exactly the points of the 27 cells around p's cell ...
+            let c = g.coords(p);
+            let block: Vec<u32> = (0..pts.len() as u32)
+                .filter(|&j| (g.coords(pts[j as usize]) - c).abs().max_element() <= 1)
+                .collect();
+            assert_eq!(read, block, "point {i}: the rows are the 27 cells");
+            // ... so they hold every point within one cell edge.
+            let near: Vec<u32> = read
+                .iter()
+                .copied()
+                .filter(|&j| pts[j as usize].distance(p) < 0.1)
+                .collect();
             let brute: Vec<u32> = (0..pts.len() as u32)
                 .filter(|&j| pts[j as usize].distance(p) < 0.1)
                 .collect();
             assert_eq!(near, brute, "point {i}");
-            let mut rows = vec![];
-            for r in g.rows(p) {
-                rows.extend(r.map(|k| g.sorted[k]));
-            }
-            let mut cells = vec![];
-            g.for_near(p, |j| cells.push(j));
-            rows.sort();
-            cells.sort();
-            assert_eq!(rows, cells, "point {i}: the rows are the 27 cells");
         }
     }
 }
