@@ -138,11 +138,32 @@ pub fn fluxes(
     z: &[f64],
     r: Rates,
 ) -> Vec<(u32, u32, f64)> {
-    let target = |c: IVec3| lat.at(c).filter(|&q| holds[q as usize]);
     // Only external particles holding water give (most of a lattice is interior and dry).
     let givers: Vec<usize> = (0..z.len())
         .filter(|&a| holds[a] && z[a] > 0.0 && cell[a].is_some())
         .collect();
+    fluxes_of(
+        lat,
+        &givers,
+        |a| cell[a].expect("a giver is on the lattice"),
+        |q| holds[q],
+        |q| z[q],
+        r,
+    )
+}
+
+/// [`fluxes`] from the givers (external particles on the lattice with Z > 0, in index order)
+/// and lookups of a giver's cell and of any particle's `holds` and Z, so that a step reads
+/// only the wet particles and their neighbours.
+fn fluxes_of(
+    lat: &Lattice,
+    givers: &[usize],
+    cell: impl Fn(usize) -> IVec3 + Sync,
+    holds: impl Fn(usize) -> bool + Sync,
+    z: impl Fn(usize) -> f64 + Sync,
+    r: Rates,
+) -> Vec<(u32, u32, f64)> {
+    let target = |c: IVec3| lat.at(c).filter(|&q| holds(q as usize));
     // At most five transfers out of one particle (four sides and down), kept inline.
     type Out = ([(u32, u32, f64); 5], usize);
     let per: Vec<Out> = givers
@@ -153,13 +174,13 @@ pub fn fluxes(
                 out.0[out.1] = f;
                 out.1 += 1;
             };
-            let za = z[a];
-            let c = cell[a].expect("a giver is on the lattice");
+            let za = z(a);
+            let c = cell(a);
             let mut sides_empty = 0;
             for s in SIDES {
                 if lat.occupied(c + s) {
                     if let Some(b) = target(c + s) {
-                        let zb = z[b as usize];
+                        let zb = z(b as usize);
                         if zb < za && r.i > 0.0 {
                             push((a as u32, b, r.i * (za - zb)));
                         }
@@ -230,26 +251,36 @@ impl Stage for VirtualWaterTransfer {
             StageError::Other("VirtualWaterTransfer needs the ice lattice".into())
         })?;
         let n = ctx.len();
-        let cell: Vec<Option<IVec3>> = ctx.cells()?;
-        let holds: Vec<bool> = {
-            let (phase, open) = (
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<u32>(OPEN_FACES.name)?,
-            );
-            (0..n).map(|p| phase[p] == ICE && open[p] > 0).collect()
-        };
+        let cells = ctx.cell_indices()?;
+        let (phase_col, open_col) = (
+            ctx.read::<u32>(PHASE.name)?,
+            ctx.read::<u32>(OPEN_FACES.name)?,
+        );
+        let (phase, open): (&[u32], &[u32]) = (&phase_col, &open_col);
         let mut zh = ctx.write::<f32>(VIRTUAL_WATER.name)?;
         let mut zl = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
-        let z: Vec<f64> = (0..n).map(|p| compensated::value(zh[p], zl[p])).collect();
-        let flows = fluxes(lat, &cell, &holds, &z, Rates::new(self, ctx.dt()));
+        let holds = |q: usize| phase[q] == ICE && open[q] > 0;
+        let none = icemelt_framework::lattice::NONE;
+        let flows = {
+            let (zh, zl) = (&*zh, &*zl);
+            let z = |q: usize| compensated::value(zh[q], zl[q]);
+            let givers: Vec<usize> = (0..n)
+                .filter(|&a| z(a) > 0.0 && holds(a) && cells[a] != none)
+                .collect();
+            let cell = |a: usize| lat.coords(cells[a]);
+            fluxes_of(lat, &givers, cell, holds, z, Rates::new(self, ctx.dt()))
+        };
+        // Each particle a flow touches is set once, from its start-of-step Z.
         let mut delta = vec![0.0f64; n];
         for &(a, b, v) in &flows {
             delta[a as usize] -= v;
             delta[b as usize] += v;
         }
-        for p in 0..n {
+        for p in flows.iter().flat_map(|&(a, b, _)| [a as usize, b as usize]) {
             if delta[p] != 0.0 {
-                compensated::set(&mut zh[p], &mut zl[p], (z[p] + delta[p]).max(0.0));
+                let z = compensated::value(zh[p], zl[p]);
+                compensated::set(&mut zh[p], &mut zl[p], (z + delta[p]).max(0.0));
+                delta[p] = 0.0;
             }
         }
         Ok(())
