@@ -66,6 +66,15 @@ impl Grid {
         (c.x + self.dims.x * (c.y + self.dims.y * c.z)) as u32
     }
 
+    /// One past the last slot of [`Grid::sorted`] that the 27 cells around any point at or
+    /// before `p`'s cell (in the sorted order) can hold.
+    pub fn reach(&self, p: Vec3) -> usize {
+        // The block's highest cell is (x + 1, y + 1, z + 1); its end is the next cell's start.
+        let top =
+            self.key(self.coords(p)) as usize + 1 + (self.dims.x * (1 + self.dims.y)) as usize;
+        self.start[(top + 1).min(self.start.len() - 1)] as usize
+    }
+
     /// The 9 runs of the sorted order that make up the 27 cells around `p` (the three cells
     /// along x of each (y, z) row are consecutive in [`Grid::sorted`]; rows outside the grid
     /// are empty runs), in a fixed order. After the points are permuted into sorted order the
@@ -104,6 +113,13 @@ mod tests {
         g.rebuild(&pts, Vec3::ZERO, Vec3::ONE, 0.1);
         let fresh = Grid::build(&pts, Vec3::ZERO, Vec3::ONE, 0.1);
         assert_eq!((&g.start, &g.sorted), (&fresh.start, &fresh.sorted));
+        // The reach of a point bounds the rows of every point sorted before it.
+        let mut furthest = 0;
+        for &k in &g.sorted {
+            let p = pts[k as usize];
+            furthest = g.rows(p).iter().fold(furthest, |a, r| a.max(r.end));
+            assert!(furthest <= g.reach(p), "point {k}");
+        }
         for (i, &p) in pts.iter().enumerate() {
             let mut read: Vec<u32> = g
                 .rows(p)

@@ -386,7 +386,7 @@ impl Stage for SphFluid {
         // by grid cell every substep so that neighbour queries read contiguous memory).
         let mut ids: Vec<u32> = (0..nw as u32).collect();
         let (mut mass, mut ext) = (mass, ext);
-        let mut near: Vec<NearChunk> = vec![];
+        let mut pairs = HalfPairs::default();
         let mut grid = Grid::build(&[], lo, hi, h);
         while t < dt_total {
             // Cells of h over the water's bounding box (not the domain: a tall domain with a
@@ -402,16 +402,12 @@ impl Stage for SphFluid {
             (x, v, ext) = (gather(&x), gather(&v), gather(&ext));
             mass = order.iter().map(|&k| mass[k as usize]).collect();
             ids = order.iter().map(|&k| ids[k as usize]).collect();
-            // Density (poly6, exact zero beyond h, so every candidate is summed without a
-            // branch) and the neighbour lists, in one pass over the 9 contiguous rows.
+            // Each pair within h is visited once, from its lower slot (see [`HalfPairs`]).
             let poly6_scale = 315.0 / (64.0 * std::f32::consts::PI * h.powi(9));
-            near.resize_with(nw.div_ceil(NEAR_CHUNK), NearChunk::default);
-            rho.par_chunks_mut(NEAR_CHUNK)
-                .zip(near.par_iter_mut())
-                .enumerate()
-                .for_each(|(c, (rc, lc))| {
-                    lc.fill(c * NEAR_CHUNK, rc, grid, &x, &mass, h, poly6_scale)
-                });
+            pairs.densities(grid, &x, &mass, h, &mut rho);
+            for r in &mut rho {
+                *r = (*r * poly6_scale).max(1e-6);
+            }
             // Everything a neighbour contributes, in one 32-byte record per particle.
             let me: Vec<Neighbour> = (0..nw)
                 .into_par_iter()
@@ -422,34 +418,15 @@ impl Stage for SphFluid {
                     vol: mass[i] / rho[i],
                 })
                 .collect();
-            let acc: Vec<Vec3> = near
-                .par_iter()
-                .enumerate()
-                .flat_map_iter(|(c, lc)| {
-                    let (me, rho, ext) = (&me, &rho, &ext);
-                    let viscosity = self.viscosity;
-                    (0..lc.ends.len()).map(move |k| {
-                        let i = c * NEAR_CHUNK + k;
-                        let o = &me[i];
-                        // Spiky pressure gradient and viscosity Laplacian, constants outside.
-                        let (mut ap, mut av) = (Vec3::ZERO, Vec3::ZERO);
-                        for &j in lc.list(k) {
-                            if j as usize == i {
-                                continue;
-                            }
-                            let n = &me[j as usize];
-                            let d = o.x - n.x;
-                            let r = d.length();
-                            let q = h - r;
-                            let dir = if r > 1e-9 { d * (1.0 / r) } else { Vec3::Y };
-                            ap += (n.vol * (o.p + n.p) * q * q) * dir;
-                            av += (n.vol * q) * (n.v - o.v);
-                        }
-                        ap * (-spiky / (2.0 * rho[i]))
-                            + av * (viscosity * visc / rho[i])
-                            + g
-                            + ext[i]
-                    })
+            let sums = pairs.forces(&me, h);
+            // Spiky pressure gradient and viscosity Laplacian, constants applied here.
+            let acc: Vec<Vec3> = (0..nw)
+                .into_par_iter()
+                .map(|i| {
+                    sums[i][0] * (-spiky / (2.0 * rho[i]))
+                        + sums[i][1] * (self.viscosity * visc / rho[i])
+                        + g
+                        + ext[i]
                 })
                 .collect();
             let vmax = v.iter().map(|u| u.length()).fold(0.0f32, f32::max);
@@ -548,9 +525,6 @@ impl Stage for SphFluid {
     }
 }
 
-/// Particles per task of the density and force passes.
-const NEAR_CHUNK: usize = 128;
-
 /// What one particle contributes to its neighbours' SPH forces.
 struct Neighbour {
     /// Position, m.
@@ -563,59 +537,149 @@ struct Neighbour {
     vol: f32,
 }
 
-/// The neighbour lists (within h, self included) of [`NEAR_CHUNK`] consecutive particles.
+/// Particles per task of the pair passes.
+const PAIR_CHUNK: usize = 256;
+
+/// Visits every pair of particles within `h` once, from the lower of its two slots in the
+/// grid's sorted order, and adds what the pair gives to both particles: half the distance
+/// computations of a per-particle gather.
+///
+/// The tasks are fixed runs of [`PAIR_CHUNK`] slots. Sorted by cell (x fastest, z slowest),
+/// the partners above a slot lie less than one z-layer of cells after it, so each task adds
+/// into a buffer of its own that spans its slots and that reach; the buffers are then summed
+/// slot by slot in task order, so the sums are the same on any thread count.
 #[derive(Default)]
-struct NearChunk {
-    /// The lists one after another.
+struct HalfPairs {
+    /// One per task.
+    tasks: Vec<PairTask>,
+}
+
+/// One task's partner lists and partial sums.
+#[derive(Default)]
+struct PairTask {
+    /// First slot of the task.
+    first: usize,
+    /// The partners (slots above the particle's, within h) of each particle, one after another.
     flat: Vec<u32>,
     /// End of each particle's list in `flat`.
     ends: Vec<u32>,
+    /// Partial densities of slots `first ..`.
+    rho: Vec<f32>,
+    /// Partial pressure and viscosity sums of slots `first ..`.
+    forces: Vec<[Vec3; 2]>,
 }
 
-impl NearChunk {
-    /// Fills the lists of particles `first..first + rho.len()` and their poly6 densities, kg/m^3.
-    #[allow(clippy::too_many_arguments)]
-    fn fill(
-        &mut self,
-        first: usize,
-        rho: &mut [f32],
-        grid: &Grid,
-        x: &[Vec3],
-        mass: &[f32],
-        h: f32,
-        poly6_scale: f32,
-    ) {
-        self.ends.clear();
+impl HalfPairs {
+    /// Unscaled poly6 sums `sum_j m_j (h^2 - r_ij^2)^3` (self included) into `rho`, and the
+    /// partner lists that [`HalfPairs::forces`] then reads. `x` must be in the grid's order.
+    fn densities(&mut self, grid: &Grid, x: &[Vec3], mass: &[f32], h: f32, rho: &mut [f32]) {
         let h2 = h * h;
-        let mut n = 0usize;
-        for (k, r) in rho.iter_mut().enumerate() {
-            let xi = x[first + k];
-            let rows = grid.rows(xi);
-            let most = n + rows.iter().map(|r| r.len()).sum::<usize>();
-            if self.flat.len() < most {
-                self.flat.resize(most + 1024, 0);
-            }
-            let mut s = 0.0f32;
-            for run in rows {
-                for j in run {
-                    let r2 = xi.distance_squared(x[j]);
-                    let q = (h2 - r2).max(0.0);
-                    s += mass[j] * (q * q * q);
-                    // Branch-free append: the slot is kept only when j is within h.
-                    self.flat[n] = j as u32;
-                    n += (r2 < h2) as usize;
+        let n = x.len();
+        self.tasks
+            .resize_with(n.div_ceil(PAIR_CHUNK), PairTask::default);
+        self.tasks.par_iter_mut().enumerate().for_each(|(t, task)| {
+            let (first, last) = (t * PAIR_CHUNK, ((t + 1) * PAIR_CHUNK).min(n));
+            task.first = first;
+            task.ends.clear();
+            task.rho.clear();
+            task.rho.resize(grid.reach(x[last - 1]) - first, 0.0);
+            let mut k = 0usize;
+            for i in first..last {
+                let (xi, mi) = (x[i], mass[i]);
+                let rows = grid.rows(xi).map(|r| r.start.max(i + 1)..r.end);
+                let most = k + rows.iter().map(|r| r.len()).sum::<usize>();
+                if task.flat.len() < most {
+                    task.flat.resize(most + 1024, 0);
                 }
+                let mut s = mi * (h2 * h2 * h2);
+                for run in rows {
+                    for j in run {
+                        let r2 = xi.distance_squared(x[j]);
+                        // Poly6 is exactly zero beyond h: every candidate is summed without a
+                        // branch, and kept in the list only when within h.
+                        let q = (h2 - r2).max(0.0);
+                        let w = q * q * q;
+                        s += mass[j] * w;
+                        task.rho[j - first] += mi * w;
+                        task.flat[k] = j as u32;
+                        k += (r2 < h2) as usize;
+                    }
+                }
+                task.rho[i - first] += s;
+                task.ends.push(k as u32);
             }
-            *r = (s * poly6_scale).max(1e-6);
-            self.ends.push(n as u32);
-        }
+        });
+        rho.fill(0.0);
+        gather_partials(rho, &self.tasks, |t| &t.rho, |a, b| *a += b);
     }
 
-    /// The list of the chunk's `k`-th particle.
-    fn list(&self, k: usize) -> &[u32] {
-        let a = if k == 0 { 0 } else { self.ends[k - 1] as usize };
-        &self.flat[a..self.ends[k] as usize]
+    /// Per slot, the unscaled sums `sum_j V_j (p_i + p_j) (h - r)^2 r_hat_ij` (pressure) and
+    /// `sum_j V_j (h - r) (v_j - v_i)` (viscosity) over the partners found by the last
+    /// [`HalfPairs::densities`].
+    fn forces(&mut self, me: &[Neighbour], h: f32) -> Vec<[Vec3; 2]> {
+        self.tasks.par_iter_mut().for_each(|task| {
+            let first = task.first;
+            task.forces.clear();
+            task.forces.resize(task.rho.len(), [Vec3::ZERO; 2]);
+            let mut a = 0usize;
+            for (i, &end) in (first..).zip(&task.ends) {
+                let o = &me[i];
+                let (mut ap, mut av) = (Vec3::ZERO, Vec3::ZERO);
+                for &j in &task.flat[a..end as usize] {
+                    let j = j as usize;
+                    let n = &me[j];
+                    let d = o.x - n.x;
+                    let r = d.length();
+                    let q = h - r;
+                    let dir = if r > 1e-9 { d * (1.0 / r) } else { Vec3::Y };
+                    let t = ((o.p + n.p) * q * q) * dir;
+                    let u = q * (n.v - o.v);
+                    ap += n.vol * t;
+                    av += n.vol * u;
+                    let other = &mut task.forces[j - first];
+                    other[0] -= o.vol * t;
+                    other[1] -= o.vol * u;
+                }
+                let own = &mut task.forces[i - first];
+                own[0] += ap;
+                own[1] += av;
+                a = end as usize;
+            }
+        });
+        let mut out = vec![[Vec3::ZERO; 2]; me.len()];
+        gather_partials(
+            &mut out,
+            &self.tasks,
+            |t| &t.forces,
+            |a, b| {
+                a[0] += b[0];
+                a[1] += b[1];
+            },
+        );
+        out
     }
+}
+
+/// Adds every task's partial sums into `out`, slot by slot in task order (parallel over runs
+/// of [`PAIR_CHUNK`] output slots).
+fn gather_partials<T: Copy + Send + Sync>(
+    out: &mut [T],
+    tasks: &[PairTask],
+    part: impl Fn(&PairTask) -> &[T] + Sync,
+    add: impl Fn(&mut T, T) + Sync,
+) {
+    out.par_chunks_mut(PAIR_CHUNK)
+        .enumerate()
+        .for_each(|(k, run)| {
+            let (lo, hi) = (k * PAIR_CHUNK, k * PAIR_CHUNK + run.len());
+            for task in &tasks[..=k] {
+                let p = part(task);
+                let (a, b) = (lo.max(task.first), hi.min(task.first + p.len()));
+                for s in a..b {
+                    add(&mut run[s - lo], p[s - task.first]);
+                }
+            }
+        });
 }
 
 /// Report keys: SPH substeps summed over the frame (the summary averages them per frame), and
@@ -623,4 +687,100 @@ impl NearChunk {
 fn record_substeps(ctx: &mut StageCtx<'_>, steps: u32, fastest: f32) {
     ctx.record_sum("sph_substeps", steps as f64);
     ctx.record_max("water_speed_max_m_s", fastest as f64);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Random particles in a box, about 33 within `h` of each,, sorted into a grid of cell `h`.
+    fn cloud(n: usize, h: f32) -> (Grid, Vec<Vec3>, Vec<f32>, Vec<Neighbour>) {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+        let side = (n as f32 / 8.0).cbrt() * h;
+        let pts: Vec<Vec3> = (0..n)
+            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random()) * side)
+            .collect();
+        let grid = Grid::build(&pts, Vec3::ZERO, Vec3::splat(side), h);
+        let x: Vec<Vec3> = grid.sorted.iter().map(|&k| pts[k as usize]).collect();
+        let mass: Vec<f32> = (0..n).map(|_| rng.random_range(0.5..1.5)).collect();
+        let me = x
+            .iter()
+            .map(|&x| Neighbour {
+                x,
+                p: rng.random_range(0.0..2.0),
+                v: Vec3::new(rng.random(), rng.random(), rng.random()),
+                vol: rng.random_range(0.5..1.5),
+            })
+            .collect();
+        (grid, x, mass, me)
+    }
+
+    #[test]
+    fn half_pairs_give_every_particle_the_sums_over_all_its_neighbours() {
+        let (n, h) = (3000, 1.0f32);
+        let (grid, x, mass, me) = cloud(n, h);
+        let mut pairs = HalfPairs::default();
+        let mut rho = vec![0.0; n];
+        pairs.densities(&grid, &x, &mass, h, &mut rho);
+        let sums = pairs.forces(&me, h);
+        let mut counted = 0usize;
+        for i in 0..n {
+            let (mut r, mut p, mut v) = (0.0f64, [0.0f64; 3], [0.0f64; 3]);
+            for j in 0..n {
+                let d = x[i] - x[j];
+                let dist = d.length();
+                if dist >= h {
+                    continue;
+                }
+                r += mass[j] as f64 * ((h * h - dist * dist) as f64).powi(3);
+                if i == j {
+                    continue;
+                }
+                counted += 1;
+                let (a, b) = (&me[i], &me[j]);
+                let q = (h - dist) as f64;
+                for k in 0..3 {
+                    p[k] += (b.vol * (a.p + b.p) * d[k] / dist) as f64 * q * q;
+                    v[k] += (b.vol * (b.v[k] - a.v[k])) as f64 * q;
+                }
+            }
+            assert!(
+                (rho[i] as f64 - r).abs() <= 1e-5 * r,
+                "density {i}: {} vs {r}",
+                rho[i]
+            );
+            for k in 0..3 {
+                assert!((sums[i][0][k] as f64 - p[k]).abs() < 1e-4, "pressure {i}");
+                assert!((sums[i][1][k] as f64 - v[k]).abs() < 1e-4, "viscosity {i}");
+            }
+        }
+        // The cloud is dense enough that the sums are not trivially zero.
+        assert!(counted > 20 * n, "{counted} pairs");
+    }
+
+    #[test]
+    fn half_pairs_add_in_the_same_order_on_any_thread_count() {
+        let (n, h) = (3000, 1.0f32);
+        let (grid, x, mass, me) = cloud(n, h);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut pairs = HalfPairs::default();
+                let mut rho = vec![0.0; n];
+                pairs.densities(&grid, &x, &mass, h, &mut rho);
+                let sums = pairs.forces(&me, h);
+                let bits = |v: Vec3| v.to_array().map(f32::to_bits);
+                let rho: Vec<u32> = rho.iter().map(|r| r.to_bits()).collect();
+                let sums: Vec<_> = sums.iter().map(|s| (bits(s[0]), bits(s[1]))).collect();
+                (rho, sums)
+            })
+        };
+        let one = run(1);
+        assert_eq!(one, run(2));
+        assert_eq!(one, run(5));
+    }
 }
