@@ -573,41 +573,12 @@ impl HalfPairs {
     /// Unscaled poly6 sums `sum_j m_j (h^2 - r_ij^2)^3` (self included) into `rho`, and the
     /// partner lists that [`HalfPairs::forces`] then reads. `x` must be in the grid's order.
     fn densities(&mut self, grid: &Grid, x: &[Vec3], mass: &[f32], h: f32, rho: &mut [f32]) {
-        let h2 = h * h;
         let n = x.len();
         self.tasks
             .resize_with(n.div_ceil(PAIR_CHUNK), PairTask::default);
         self.tasks.par_iter_mut().enumerate().for_each(|(t, task)| {
-            let (first, last) = (t * PAIR_CHUNK, ((t + 1) * PAIR_CHUNK).min(n));
-            task.first = first;
-            task.ends.clear();
-            task.rho.clear();
-            task.rho.resize(grid.reach(x[last - 1]) - first, 0.0);
-            let mut k = 0usize;
-            for i in first..last {
-                let (xi, mi) = (x[i], mass[i]);
-                let rows = grid.rows(xi).map(|r| r.start.max(i + 1)..r.end);
-                let most = k + rows.iter().map(|r| r.len()).sum::<usize>();
-                if task.flat.len() < most {
-                    task.flat.resize(most + 1024, 0);
-                }
-                let mut s = mi * (h2 * h2 * h2);
-                for run in rows {
-                    for j in run {
-                        let r2 = xi.distance_squared(x[j]);
-                        // Poly6 is exactly zero beyond h: every candidate is summed without a
-                        // branch, and kept in the list only when within h.
-                        let q = (h2 - r2).max(0.0);
-                        let w = q * q * q;
-                        s += mass[j] * w;
-                        task.rho[j - first] += mi * w;
-                        task.flat[k] = j as u32;
-                        k += (r2 < h2) as usize;
-                    }
-                }
-                task.rho[i - first] += s;
-                task.ends.push(k as u32);
-            }
+            let slots = t * PAIR_CHUNK..((t + 1) * PAIR_CHUNK).min(n);
+            task.densities(slots, grid, x, mass, h)
         });
         rho.fill(0.0);
         gather_partials(rho, &self.tasks, |t| &t.rho, |a, b| *a += b);
@@ -617,35 +588,9 @@ impl HalfPairs {
     /// `sum_j V_j (h - r) (v_j - v_i)` (viscosity) over the partners found by the last
     /// [`HalfPairs::densities`].
     fn forces(&mut self, me: &[Neighbour], h: f32) -> Vec<[Vec3; 2]> {
-        self.tasks.par_iter_mut().for_each(|task| {
-            let first = task.first;
-            task.forces.clear();
-            task.forces.resize(task.rho.len(), [Vec3::ZERO; 2]);
-            let mut a = 0usize;
-            for (i, &end) in (first..).zip(&task.ends) {
-                let o = &me[i];
-                let (mut ap, mut av) = (Vec3::ZERO, Vec3::ZERO);
-                for &j in &task.flat[a..end as usize] {
-                    let j = j as usize;
-                    let n = &me[j];
-                    let d = o.x - n.x;
-                    let r = d.length();
-                    let q = h - r;
-                    let dir = if r > 1e-9 { d * (1.0 / r) } else { Vec3::Y };
-                    let t = ((o.p + n.p) * q * q) * dir;
-                    let u = q * (n.v - o.v);
-                    ap += n.vol * t;
-                    av += n.vol * u;
-                    let other = &mut task.forces[j - first];
-                    other[0] -= o.vol * t;
-                    other[1] -= o.vol * u;
-                }
-                let own = &mut task.forces[i - first];
-                own[0] += ap;
-                own[1] += av;
-                a = end as usize;
-            }
-        });
+        self.tasks
+            .par_iter_mut()
+            .for_each(|task| task.forces(me, h));
         let mut out = vec![[Vec3::ZERO; 2]; me.len()];
         gather_partials(
             &mut out,
@@ -657,6 +602,84 @@ impl HalfPairs {
             },
         );
         out
+    }
+}
+
+impl PairTask {
+    /// [`HalfPairs::densities`] for the particles in `slots` (kept out of line, as is
+    /// [`PairTask::forces`], so that profiles name the two passes).
+    #[inline(never)]
+    fn densities(
+        &mut self,
+        slots: std::ops::Range<usize>,
+        grid: &Grid,
+        x: &[Vec3],
+        mass: &[f32],
+        h: f32,
+    ) {
+        let h2 = h * h;
+        let first = slots.start;
+        self.first = first;
+        self.ends.clear();
+        self.rho.clear();
+        self.rho.resize(grid.reach(x[slots.end - 1]) - first, 0.0);
+        let mut k = 0usize;
+        for i in slots {
+            let (xi, mi) = (x[i], mass[i]);
+            let rows = grid.rows(xi).map(|r| r.start.max(i + 1)..r.end);
+            let most = k + rows.iter().map(|r| r.len()).sum::<usize>();
+            if self.flat.len() < most {
+                self.flat.resize(most + 1024, 0);
+            }
+            let mut s = mi * (h2 * h2 * h2);
+            for run in rows {
+                for j in run {
+                    let r2 = xi.distance_squared(x[j]);
+                    // Poly6 is exactly zero beyond h: every candidate is summed without a
+                    // branch, and kept in the list only when within h.
+                    let q = (h2 - r2).max(0.0);
+                    let w = q * q * q;
+                    s += mass[j] * w;
+                    self.rho[j - first] += mi * w;
+                    self.flat[k] = j as u32;
+                    k += (r2 < h2) as usize;
+                }
+            }
+            self.rho[i - first] += s;
+            self.ends.push(k as u32);
+        }
+    }
+
+    /// [`HalfPairs::forces`] for this task's particles.
+    #[inline(never)]
+    fn forces(&mut self, me: &[Neighbour], h: f32) {
+        let first = self.first;
+        self.forces.clear();
+        self.forces.resize(self.rho.len(), [Vec3::ZERO; 2]);
+        let mut a = 0usize;
+        for (i, &end) in (first..).zip(&self.ends) {
+            let o = &me[i];
+            let (mut ap, mut av) = (Vec3::ZERO, Vec3::ZERO);
+            for &j in &self.flat[a..end as usize] {
+                let j = j as usize;
+                let n = &me[j];
+                let d = o.x - n.x;
+                let r = d.length();
+                let q = h - r;
+                let dir = if r > 1e-9 { d * (1.0 / r) } else { Vec3::Y };
+                let t = ((o.p + n.p) * q * q) * dir;
+                let u = q * (n.v - o.v);
+                ap += n.vol * t;
+                av += n.vol * u;
+                let other = &mut self.forces[j - first];
+                other[0] -= o.vol * t;
+                other[1] -= o.vol * u;
+            }
+            let own = &mut self.forces[i - first];
+            own[0] += ap;
+            own[1] += av;
+            a = end as usize;
+        }
     }
 }
 
@@ -694,7 +717,7 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    /// Random particles in a box, about 33 within `h` of each,, sorted into a grid of cell `h`.
+    /// Random particles in a box, about 33 within `h` of each, sorted into a grid of cell `h`.
     fn cloud(n: usize, h: f32) -> (Grid, Vec<Vec3>, Vec<f32>, Vec<Neighbour>) {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
         let side = (n as f32 / 8.0).cbrt() * h;
