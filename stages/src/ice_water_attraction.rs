@@ -224,10 +224,13 @@ impl Stage for IceWaterAttraction {
             })
             .filter(|o| (o.as_vec3().length() - 0.75f32.sqrt()) < self.radius)
             .collect();
+        // Positions in the grid's order, so that the 9 rows around a particle are read as
+        // contiguous memory; `acc` is in that order too.
+        let xs: Vec<Vec3> = grid.sorted.iter().map(|&k| wx[k as usize]).collect();
         let acc: Vec<Vec3> = (0..water.len())
             .into_par_iter()
-            .map(|k| {
-                let xi = wx[k];
+            .map(|slot| {
+                let xi = xs[slot];
                 let mut a = Vec3::ZERO;
                 let c = lat.cell_of_point(xi);
                 for &o in &offsets {
@@ -240,11 +243,11 @@ impl Stage for IceWaterAttraction {
                     }
                 }
                 for run in grid.rows(xi) {
-                    for &j in &grid.sorted[run] {
-                        if j as usize == k {
+                    for (j, &xj) in run.clone().zip(&xs[run]) {
+                        if j == slot {
                             continue;
                         }
-                        let d = wx[j as usize] - xi;
+                        let d = xj - xi;
                         let d2 = d.length_squared();
                         if d2 < r * r {
                             a += k_water * d / d2.max(floor_d2);
@@ -257,8 +260,8 @@ impl Stage for IceWaterAttraction {
         drop((phase_col, pos_col));
 
         let mut ext = ctx.write::<Vec3>(EXTERNAL_ACCEL.name)?;
-        for (k, &i) in water.iter().enumerate() {
-            ext[i] = acc[k];
+        for (&k, a) in grid.sorted.iter().zip(acc) {
+            ext[water[k as usize]] = a;
         }
         Ok(())
     }

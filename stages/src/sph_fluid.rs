@@ -632,18 +632,24 @@ impl PairTask {
                 self.flat.resize(most + 1024, 0);
             }
             let mut s = mi * (h2 * h2 * h2);
-            for run in rows {
-                for j in run {
-                    let r2 = xi.distance_squared(x[j]);
+            let (rho, flat) = (&mut self.rho[..], &mut self.flat[..]);
+            for run in rows.into_iter().filter(|r| !r.is_empty()) {
+                let candidates = x[run.clone()].iter().zip(&mass[run.clone()]);
+                let out = &mut rho[run.start - first..run.end - first];
+                let list = &mut flat[k..k + run.len()];
+                let mut kept = 0usize;
+                for (((xj, mj), o), j) in candidates.zip(out).zip(run.start as u32..) {
+                    let r2 = xi.distance_squared(*xj);
                     // Poly6 is exactly zero beyond h: every candidate is summed without a
                     // branch, and kept in the list only when within h.
                     let q = (h2 - r2).max(0.0);
                     let w = q * q * q;
-                    s += mass[j] * w;
-                    self.rho[j - first] += mi * w;
-                    self.flat[k] = j as u32;
-                    k += (r2 < h2) as usize;
+                    s += mj * w;
+                    *o += mi * w;
+                    list[kept] = j;
+                    kept += (r2 < h2) as usize;
                 }
+                k += kept;
             }
             self.rho[i - first] += s;
             self.ends.push(k as u32);
