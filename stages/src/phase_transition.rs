@@ -141,88 +141,113 @@ impl Stage for PhaseTransition {
             let mut mass = ctx.write::<f32>(MASS.name)?;
             let mut water = ctx.write::<f32>(VIRTUAL_WATER.name)?;
             let mut water_lo = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
-            let melts: Vec<Melt> = (
-                latent.par_iter_mut(),
-                volume.par_iter_mut(),
-                volume_lo.par_iter_mut(),
-                mass.par_iter_mut(),
-                water.par_iter_mut(),
-                water_lo.par_iter_mut(),
-            )
-                .into_par_iter()
-                .enumerate()
-                .map(|(p, (e, v, v_lo, m, z, z_lo))| {
-                    let none = Melt {
+            let melt_one = |p: usize,
+                            e: &mut f32,
+                            v: &mut f32,
+                            v_lo: &mut f32,
+                            m: &mut f32,
+                            z: &mut f32,
+                            z_lo: &mut f32| {
+                let none = Melt {
+                    converted: 0.0,
+                    excess: 0.0,
+                    gone: false,
+                };
+                let retained = retain && phase[p] == ICE && *m == 0.0;
+                if retained && compensated::value(*z, *z_lo) <= 0.0 {
+                    // Its water has left: nothing remains in the voxel.
+                    return Melt {
                         converted: 0.0,
+                        excess: *e as f64,
+                        gone: true,
+                    };
+                }
+                if phase[p] != ICE || *e <= 0.0 || retained {
+                    return none;
+                }
+                let mat = &objects[object[p] as usize].material;
+                let (rho, l) = (mat.density as f64, mat.latent_heat as f64);
+                let e0 = *e as f64;
+                let m_ice = rho * compensated::value(*v, *v_lo);
+                if e0 >= m_ice * l && retain {
+                    // Melts away and stays as water in its voxel, warmed by the excess.
+                    compensated::add(z, z_lo, m_ice / RHO_WATER);
+                    compensated::set(v, v_lo, 0.0);
+                    *m = 0.0;
+                    *e = (e0 - m_ice * l) as f32;
+                    return Melt {
+                        converted: m_ice * l,
                         excess: 0.0,
                         gone: false,
                     };
-                    let retained = retain && phase[p] == ICE && *m == 0.0;
-                    if retained && compensated::value(*z, *z_lo) <= 0.0 {
-                        // Its water has left: nothing remains in the voxel.
-                        return Melt {
-                            converted: 0.0,
-                            excess: *e as f64,
-                            gone: true,
-                        };
-                    }
-                    if phase[p] != ICE || *e <= 0.0 || retained {
-                        return none;
-                    }
-                    let mat = &objects[object[p] as usize].material;
-                    let (rho, l) = (mat.density as f64, mat.latent_heat as f64);
-                    let e0 = *e as f64;
-                    let m_ice = rho * compensated::value(*v, *v_lo);
-                    if e0 >= m_ice * l && retain {
-                        // Melts away and stays as water in its voxel, warmed by the excess.
-                        compensated::add(z, z_lo, m_ice / RHO_WATER);
-                        compensated::set(v, v_lo, 0.0);
-                        *m = 0.0;
-                        *e = (e0 - m_ice * l) as f32;
-                        return Melt {
-                            converted: m_ice * l,
-                            excess: 0.0,
-                            gone: false,
-                        };
-                    }
-                    if e0 >= m_ice * l {
-                        // Melts away this step: all its ice becomes virtual water.
-                        compensated::add(z, z_lo, m_ice / RHO_WATER);
-                        compensated::set(v, v_lo, 0.0);
-                        *m = 0.0;
-                        *e = 0.0;
-                        return Melt {
-                            converted: m_ice * l,
-                            excess: e0 - m_ice * l,
-                            gone: true,
-                        };
-                    }
-                    let dm = e0 / l; // Eq. 2: ratio = dE / (m L); Eq. 3: V loses ratio * V
-                    compensated::add(v, v_lo, -dm / rho);
-                    compensated::add(z, z_lo, dm / RHO_WATER); // gamma = rho_ice / rho_water
-                    *m = (rho * compensated::value(*v, *v_lo)) as f32;
+                }
+                if e0 >= m_ice * l {
+                    // Melts away this step: all its ice becomes virtual water.
+                    compensated::add(z, z_lo, m_ice / RHO_WATER);
+                    compensated::set(v, v_lo, 0.0);
+                    *m = 0.0;
                     *e = 0.0;
-                    Melt {
-                        converted: e0,
-                        excess: 0.0,
-                        gone: false,
+                    return Melt {
+                        converted: m_ice * l,
+                        excess: e0 - m_ice * l,
+                        gone: true,
+                    };
+                }
+                let dm = e0 / l; // Eq. 2: ratio = dE / (m L); Eq. 3: V loses ratio * V
+                compensated::add(v, v_lo, -dm / rho);
+                compensated::add(z, z_lo, dm / RHO_WATER); // gamma = rho_ice / rho_water
+                *m = (rho * compensated::value(*v, *v_lo)) as f32;
+                *e = 0.0;
+                Melt {
+                    converted: e0,
+                    excess: 0.0,
+                    gone: false,
+                }
+            };
+            // Fixed runs of particles, each summed in order and the runs' sums in order, so
+            // the total is the same on any thread count; only the particles gone are kept.
+            const RUN: usize = 4096;
+            let runs: Vec<(f64, Vec<(usize, f64)>)> = (
+                latent.par_chunks_mut(RUN),
+                volume.par_chunks_mut(RUN),
+                volume_lo.par_chunks_mut(RUN),
+                mass.par_chunks_mut(RUN),
+                water.par_chunks_mut(RUN),
+                water_lo.par_chunks_mut(RUN),
+            )
+                .into_par_iter()
+                .enumerate()
+                .map(|(r, (e, v, v_lo, m, z, z_lo))| {
+                    let (mut converted, mut gone) = (0.0f64, vec![]);
+                    for k in 0..e.len() {
+                        let p = r * RUN + k;
+                        let melt = melt_one(
+                            p,
+                            &mut e[k],
+                            &mut v[k],
+                            &mut v_lo[k],
+                            &mut m[k],
+                            &mut z[k],
+                            &mut z_lo[k],
+                        );
+                        converted += melt.converted;
+                        if melt.gone {
+                            gone.push((p, melt.excess));
+                        }
                     }
+                    (converted, gone)
                 })
                 .collect();
-            let converted: f64 = melts.iter().map(|m| m.converted).sum();
-            let gone: Vec<usize> = melts
-                .iter()
-                .enumerate()
-                .filter(|(_, m)| m.gone)
-                .map(|(p, _)| p)
-                .collect();
+            let converted: f64 = runs.iter().map(|r| r.0).sum();
+            let gone_excess: Vec<(usize, f64)> = runs.into_iter().flat_map(|r| r.1).collect();
+            let gone: Vec<usize> = gone_excess.iter().map(|g| g.0).collect();
             // Hand-off to ice neighbours (Sec. 5.2, case 1), in index order.
             let lat = ctx
                 .lattice()?
                 .ok_or_else(|| StageError::Other("PhaseTransition needs the ice lattice".into()))?;
             let is_gone = |q: u32| gone.binary_search(&(q as usize)).is_ok();
             let mut orphans = vec![];
-            for &p in &gone {
+            for &(p, excess) in &gone_excess {
                 let Some(c) = ctx.cell_of(p)? else { continue };
                 let heirs: Vec<usize> = FACES
                     .iter()
@@ -230,7 +255,7 @@ impl Stage for PhaseTransition {
                     .filter(|&q| !is_gone(q) && phase[q as usize] == ICE)
                     .map(|q| q as usize)
                     .collect();
-                let (z, excess) = (compensated::value(water[p], water_lo[p]), melts[p].excess);
+                let z = compensated::value(water[p], water_lo[p]);
                 if heirs.is_empty() {
                     orphans.push(Orphan {
                         centre: lat.centre(c),
