@@ -157,7 +157,8 @@ impl Stage for WaterEmission {
             let mut zh = ctx.write::<f32>(VIRTUAL_WATER.name)?;
             let mut zl = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
             for p in 0..n {
-                if phase[p] != ICE || open[p] == 0 {
+                // Most exterior particles hold less than V_wp: skip them before the cell lookup.
+                if phase[p] != ICE || open[p] == 0 || compensated::value(zh[p], zl[p]) <= vwp {
                     continue;
                 }
                 let Some(c) = ctx.cell_of(p)? else { continue };
