@@ -1,6 +1,7 @@
 //! Triangle meshes passed between stages (a surface from marching cubes, ...).
 
-use glam::Vec3;
+use glam::{DVec3, Vec3};
+use rayon::prelude::*;
 
 /// Name of the resource holding the current ice surface, read by the surface exporters.
 pub const SURFACE_MESH: &str = "surface_mesh";
@@ -19,23 +20,28 @@ pub struct TriangleMesh {
 impl TriangleMesh {
     /// Total triangle area, m^2.
     pub fn area(&self) -> f64 {
-        self.triangles
-            .iter()
-            .map(|t| {
-                let [a, b, c] = t.map(|i| self.positions[i as usize].as_dvec3());
-                0.5 * (b - a).cross(c - a).length()
-            })
-            .sum()
+        self.sum_over_triangles(|[a, b, c]| 0.5 * (b - a).cross(c - a).length())
     }
 
     /// Enclosed volume by the divergence theorem, m^3 (positive for outward winding).
     pub fn signed_volume(&self) -> f64 {
-        self.triangles
-            .iter()
-            .map(|t| {
-                let [a, b, c] = t.map(|i| self.positions[i as usize].as_dvec3());
-                a.dot(b.cross(c)) / 6.0
+        self.sum_over_triangles(|[a, b, c]| a.dot(b.cross(c)) / 6.0)
+    }
+
+    /// The sum of `f` over the triangles (corners in f64), in parallel: fixed runs of
+    /// triangles are summed in order and the runs' sums added in order, so the result does
+    /// not depend on the thread count.
+    fn sum_over_triangles(&self, f: impl Fn([DVec3; 3]) -> f64 + Sync) -> f64 {
+        const RUN: usize = 4096;
+        let runs: Vec<f64> = self
+            .triangles
+            .par_chunks(RUN)
+            .map(|run| {
+                run.iter()
+                    .map(|t| f(t.map(|i| self.positions[i as usize].as_dvec3())))
+                    .sum()
             })
-            .sum()
+            .collect();
+        runs.into_iter().sum()
     }
 }

@@ -8,14 +8,12 @@
 //! cubes within h of an external or partly melted ice particle (where the surface can be),
 //! in parallel.
 
-use rustc_hash::FxHashMap;
-
 use icemelt_framework::glam::{IVec3, Vec3};
+use icemelt_framework::lattice::NONE;
 use icemelt_framework::{
     Activity, Checks, Key, Lattice, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError,
     StageInfo, StageType,
 };
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::device_tables::numbered;
@@ -24,6 +22,7 @@ use crate::sparse_grid::{SparseGrid, DENSITY_FIELD};
 use icemelt_framework::bytemuck;
 use icemelt_framework::gpu::{groups, Gpu};
 use icemelt_framework::wgpu;
+use rayon::prelude::*;
 
 /// The volume function f(X) of Eq. 4.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -272,15 +271,14 @@ impl DensityField {
     ) -> SparseGrid {
         let band = self.band(lat, phase, pos, vol, z, open);
         let h = self.radius * lat.spacing;
-        let values: FxHashMap<IVec3, f32> = band
-            .corners
-            .par_iter()
-            .map(|&q| (q, self.phi(band.grid.point(q), lat, h, pos, &band.weights)))
-            .collect();
-        SparseGrid {
-            values,
-            ..band.grid
-        }
+        let mut grid = band.grid;
+        let (origin, spacing) = (grid.origin, grid.spacing);
+        grid.sample_rows(&band.marked, |first, marked, out| {
+            let point =
+                |i: usize| origin + (first + IVec3::new(i as i32, 0, 0)).as_vec3() * spacing;
+            self.phi_row(point, marked, out, lat, h, pos, &band.weights)
+        });
+        grid
     }
 
     /// The narrow band: the cubes and corners to sample and f(X) per particle.
@@ -296,86 +294,103 @@ impl DensityField {
         let v_init = lat.cell_volume();
         let h = self.radius * lat.spacing;
         // f(X) per particle (0 for water: it is drawn as metaballs, not by this field).
-        let mut weights = vec![0.0f32; phase.len()];
-        let mut near_surface = vec![];
         let table = (self.volume_function == VolumeFunction::Calibrated)
             .then(|| self.calibrated.get(self.radius, self.iso));
-        for p in 0..phase.len() {
-            if phase[p] != ICE {
-                continue;
-            }
-            let ratio = (vol[p] + z[p]) / v_init;
-            weights[p] = match &table {
-                Some(t) if (1..=3).contains(&open[p]) => t.f(open[p], ratio),
-                _ => self.volume_function.f(ratio, self.iso),
-            };
-            if open[p] > 0 || ratio < 0.999 {
-                near_surface.push(pos[p]);
-            }
-        }
+        let ratio = |p: usize| (vol[p] + z[p]) / v_init;
+        let weights: Vec<f32> = (0..phase.len())
+            .into_par_iter()
+            .map(|p| match (phase[p] == ICE, &table) {
+                (false, _) => 0.0,
+                (true, Some(t)) if (1..=3).contains(&open[p]) => t.f(open[p], ratio(p)),
+                (true, _) => self.volume_function.f(ratio(p), self.iso),
+            })
+            .collect();
         // The narrow band: grid cubes within h of a particle next to the surface.
         let gs = lat.spacing / self.refine;
         // Grid points half a cell off the voxel faces, where a fresh solid's surface lies:
         // a surface on a grid plane would be cut into slivers.
         let origin = lat.origin + Vec3::splat(0.5 * gs);
         let g = |x: Vec3| ((x - origin) / gs).floor().as_ivec3();
-        // Marked in a dense box over the band's extent (a byte per cube: the band's cubes
-        // come out in (z, y, x) order by scanning it, corners likewise).
-        let boxes: Vec<(IVec3, IVec3)> = near_surface
-            .iter()
-            .map(|&c| (g(c - Vec3::splat(h)), g(c + Vec3::splat(h))))
+        let boxes: Vec<(IVec3, IVec3)> = (0..phase.len())
+            .into_par_iter()
+            .filter(|&p| phase[p] == ICE && (open[p] > 0 || ratio(p) < 0.999))
+            .map(|p| (g(pos[p] - Vec3::splat(h)), g(pos[p] + Vec3::splat(h))))
             .collect();
         let lo = boxes.iter().fold(IVec3::MAX, |m, b| m.min(b.0));
         let hi = boxes.iter().fold(IVec3::MIN, |m, b| m.max(b.1)) + IVec3::ONE;
-        let (mut cubes, mut corners) = (vec![], vec![]);
+        let (mut cubes, mut corners, mut marked) = (vec![], vec![], vec![]);
         if !boxes.is_empty() {
+            // Marked in a dense box over the band's extent (a byte per cube or corner), one
+            // z-layer per task: the band's cubes come out in (z, y, x) order by scanning it,
+            // corners likewise.
             let n = (hi - lo + IVec3::ONE).as_uvec3();
-            let (nx, ny) = (n.x as usize, n.y as usize);
-            let at = |q: IVec3| {
-                let r = (q - lo).as_uvec3();
-                r.x as usize + nx * (r.y as usize + ny * r.z as usize)
-            };
+            let (nx, ny, nz) = (n.x as usize, n.y as usize, n.z as usize);
+            let layer = nx * ny;
             let scan = |mark: &[bool]| -> Vec<IVec3> {
-                let mut out = vec![];
-                for k in lo.z..=hi.z {
-                    for j in lo.y..=hi.y {
-                        let row = at(IVec3::new(lo.x, j, k));
-                        for (i, &m) in mark[row..row + nx].iter().enumerate() {
-                            if m {
-                                out.push(IVec3::new(lo.x + i as i32, j, k));
+                let layers: Vec<Vec<IVec3>> = mark
+                    .par_chunks(layer)
+                    .enumerate()
+                    .map(|(k, m)| {
+                        let mut out = vec![];
+                        for (r, &on) in m.iter().enumerate() {
+                            if on {
+                                let (i, j) = ((r % nx) as i32, (r / nx) as i32);
+                                out.push(lo + IVec3::new(i, j, k as i32));
                             }
                         }
-                    }
-                }
-                out
+                        out
+                    })
+                    .collect();
+                layers.concat()
             };
-            let mut mark = vec![false; nx * ny * n.z as usize];
-            for &(a, b) in &boxes {
-                for k in a.z..=b.z {
-                    for j in a.y..=b.y {
-                        let row = at(IVec3::new(a.x, j, k));
-                        mark[row..=row + (b.x - a.x) as usize].fill(true);
+            // The boxes that reach each z-layer.
+            let mut by_layer: Vec<Vec<u32>> = vec![vec![]; nz];
+            for (b, &(a, c)) in boxes.iter().enumerate() {
+                for k in a.z..=c.z {
+                    by_layer[(k - lo.z) as usize].push(b as u32);
+                }
+            }
+            let mut cube = vec![false; layer * nz];
+            cube.par_chunks_mut(layer)
+                .zip(&by_layer)
+                .for_each(|(m, reach)| {
+                    for &b in reach {
+                        let (a, c) = boxes[b as usize];
+                        for j in a.y..=c.y {
+                            let row = (a.x - lo.x) as usize + nx * (j - lo.y) as usize;
+                            m[row..=row + (c.x - a.x) as usize].fill(true);
+                        }
                     }
-                }
-            }
-            cubes = scan(&mark);
-            let mut corner = vec![false; mark.len()];
-            for &c in &cubes {
-                for i in 0..8 {
-                    corner[at(c + IVec3::new(i & 1, (i >> 1) & 1, (i >> 2) & 1))] = true;
-                }
-            }
+                });
+            cubes = scan(&cube);
+            // The corners of the band cubes, one z-layer of grid points per task: layer k
+            // holds corners of the cubes of layers k - 1 and k (a run of the sorted cubes).
+            let mut corner = vec![false; cube.len()];
+            let first_of = |k: i32| cubes.partition_point(|c| c.z < k);
+            corner
+                .par_chunks_mut(layer)
+                .enumerate()
+                .for_each(|(kk, out)| {
+                    let k = lo.z + kk as i32;
+                    for c in &cubes[first_of(k - 1)..first_of(k + 1)] {
+                        let r = (c.x - lo.x) as usize + nx * (c.y - lo.y) as usize;
+                        for q in [r, r + 1, r + nx, r + nx + 1] {
+                            out[q] = true;
+                        }
+                    }
+                });
             corners = scan(&corner);
+            marked = corner;
         }
+        let (lo, hi) = if boxes.is_empty() {
+            (IVec3::ZERO, -IVec3::ONE)
+        } else {
+            (lo, hi)
+        };
         Band {
-            grid: SparseGrid {
-                origin,
-                spacing: gs,
-                iso: self.iso,
-                cubes,
-                values: FxHashMap::default(),
-            },
+            grid: SparseGrid::new(origin, gs, self.iso, cubes, lo, hi),
             corners,
+            marked,
             weights,
         }
     }
@@ -454,30 +469,72 @@ impl DensityField {
             .map_err(fail)?;
         let out = ctx.read_back(&[(&values, m as u64 * 4)])?;
         let vals: &[f32] = bytemuck::cast_slice(&out[0]);
-        let values = band
-            .corners
-            .iter()
-            .copied()
-            .zip(vals.iter().copied())
-            .collect();
-        Ok(SparseGrid {
-            values,
-            ..band.grid
-        })
+        let mut grid = band.grid;
+        for (&q, &v) in band.corners.iter().zip(vals) {
+            grid.set(q, v);
+        }
+        Ok(grid)
     }
 
-    /// Phi at `x`: the particles of the lattice cells within h, with their centres and f(X)
-    /// by particle index.
-    fn phi(&self, x: Vec3, lat: &Lattice, h: f32, centres: &[Vec3], weights: &[f32]) -> f32 {
-        let lo = lat.cell_of_point(x - Vec3::splat(h));
-        let hi = lat.cell_of_point(x + Vec3::splat(h));
-        let mut s = 0.0f32;
-        for k in lo.z..=hi.z {
-            for j in lo.y..=hi.y {
-                for i in lo.x..=hi.x {
-                    let Some(a) = lat.at(IVec3::new(i, j, k)) else {
+    /// Phi (Eq. 4) at the marked points of one row of grid points along x (`point(i)`
+    /// gives the i-th): the sum over the ice particles of the lattice cells within h, with
+    /// their centres and f(X) by particle index. The row's points share their y and z, so the
+    /// lattice rows (along x) within h of them, and how far along x each reaches, are found
+    /// once per row; each point then reads a run of each lattice row from the lattice's map
+    /// (trimmed by a bound 0.1% loose: an ice particle sits at its cell's centre) and the
+    /// exact test `r < h` decides, so each sum, in (z, y, x) order of the cells, is what a
+    /// test of every cell would give.
+    #[allow(clippy::too_many_arguments)]
+    fn phi_row(
+        &self,
+        point: impl Fn(usize) -> Vec3,
+        marked: &[bool],
+        out: &mut [f32],
+        lat: &Lattice,
+        h: f32,
+        centres: &[Vec3],
+        weights: &[f32],
+    ) {
+        let Some(first) = marked.iter().position(|&m| m) else {
+            return;
+        };
+        let (map, o, step) = (lat.map(), lat.origin, lat.spacing);
+        let top = IVec3::from_array(lat.dims.map(|d| d as i32)) - IVec3::ONE;
+        let reach2 = (h * 1.001) * (h * 1.001);
+        // Offsets from the centres of cells 0, in cells (x varies along the row, y and z not).
+        let cells = |p: Vec3| (p - o) / step - Vec3::splat(0.5);
+        let u = cells(point(first));
+        let reach = h * 1.001 / step;
+        // The lattice rows near the grid row: (linear index of cell x = 0, half-width along
+        // x in cells), in (z, y) order.
+        let mut rows: Vec<(usize, f32)> = vec![];
+        for k in ceil(u.z - reach).max(0)..=floor(u.z + reach).min(top.z) {
+            let dz = (u.z - k as f32) * step;
+            for j in ceil(u.y - reach).max(0)..=floor(u.y + reach).min(top.y) {
+                let dy = (u.y - j as f32) * step;
+                let rest = reach2 - dy * dy - dz * dz;
+                if rest > 0.0 {
+                    let base = lat.linear(IVec3::new(0, j, k)).unwrap_or(0) as usize;
+                    rows.push((base, rest.sqrt() / step));
+                }
+            }
+        }
+        for (i, (o, &m)) in out.iter_mut().zip(marked).enumerate().skip(first) {
+            if !m {
+                continue;
+            }
+            let x = point(i);
+            let ux = cells(x).x;
+            let mut s = 0.0f32;
+            for &(base, half) in &rows {
+                let (i0, i1) = (ceil(ux - half).max(0), floor(ux + half).min(top.x));
+                if i0 > i1 {
+                    continue;
+                }
+                for &a in &map[base + i0 as usize..=base + i1 as usize] {
+                    if a == NONE {
                         continue;
-                    };
+                    }
                     let r = x.distance(centres[a as usize]);
                     if r < h {
                         let t = weights[a as usize] * (1.0 - r / h);
@@ -485,16 +542,32 @@ impl DensityField {
                     }
                 }
             }
+            *o = s.sqrt();
         }
-        s.sqrt()
     }
 }
 
+/// `v.floor() as i32` (saturating likewise) without a call into libm, which the baseline
+/// x86-64 target makes for `floor`.
+#[inline]
+fn floor(v: f32) -> i32 {
+    let t = v as i32;
+    t.saturating_sub((v < t as f32) as i32)
+}
+
+/// `v.ceil() as i32`, likewise.
+#[inline]
+fn ceil(v: f32) -> i32 {
+    let t = v as i32;
+    t.saturating_add((v > t as f32) as i32)
+}
+
 /// What [`DensityField::band`] finds: the grid without values, the corners to sample in
-/// (z, y, x) order, and f(X) per particle.
+/// (z, y, x) order and marked over the grid's box, and f(X) per particle.
 struct Band {
     grid: SparseGrid,
     corners: Vec<IVec3>,
+    marked: Vec<bool>,
     weights: Vec<f32>,
 }
 

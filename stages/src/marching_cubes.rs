@@ -139,56 +139,78 @@ fn table() -> &'static [Vec<[u8; 3]>; 256] {
 /// Polygonises the grid's cubes: vertices on cube edges (shared between the cubes meeting
 /// there), linear interpolation of the iso-crossing, normals along minus the interpolated
 /// field gradient (the field is larger inside).
+///
+/// The cases are found in parallel; the vertices are then numbered in the order the triangles
+/// first use them (cube order, then the case table's), through a dense map over the cubes'
+/// box (three entries per grid point, one per axis), and placed in parallel.
 pub fn polygonise(grid: &SparseGrid) -> TriangleMesh {
     let edges = edges();
     let tab = table();
-    // Per cube, in parallel: triangles as (grid point, axis) edge keys.
-    type EdgeKey = (IVec3, u8);
-    let per_cube: Vec<Vec<[EdgeKey; 3]>> = grid
+    let cases: Vec<u8> = grid
         .cubes
         .par_iter()
         .map(|&c| {
-            let mut case = 0usize;
+            let mut case = 0u8;
             for i in 0..8 {
                 if grid.value(c + corner(i)) > grid.iso {
                     case |= 1 << i;
                 }
             }
-            tab[case]
-                .iter()
-                .map(|t| {
-                    t.map(|e| {
-                        let (a, b) = edges[e as usize];
-                        let axis = (b ^ a).trailing_zeros() as u8;
-                        (c + corner(a), axis)
-                    })
-                })
-                .collect()
+            case
         })
         .collect();
-    let mut index: FxHashMap<EdgeKey, u32> = FxHashMap::default();
     let mut mesh = TriangleMesh::default();
-    for tris in per_cube {
-        for t in tris {
-            let tri = t.map(|key| {
-                *index.entry(key).or_insert_with(|| {
-                    let (a, axis) = key;
-                    let b = a + IVec3::AXES[axis as usize];
-                    let (va, vb) = (grid.value(a), grid.value(b));
-                    let s = if va != vb {
-                        ((grid.iso - va) / (vb - va)).clamp(0.0, 1.0)
-                    } else {
-                        0.5
-                    };
-                    mesh.positions.push(grid.point(a).lerp(grid.point(b), s));
-                    let g = grid.gradient(a).lerp(grid.gradient(b), s);
-                    mesh.normals.push((-g).try_normalize().unwrap_or(Vec3::Y));
-                    (mesh.positions.len() - 1) as u32
-                })
+    let Some((lo, hi)) = grid
+        .cubes
+        .iter()
+        .fold(None, |b: Option<(IVec3, IVec3)>, &c| {
+            Some(b.map_or((c, c), |(l, h)| (l.min(c), h.max(c))))
+        })
+    else {
+        return mesh;
+    };
+    // Edge (grid point a, axis) -> vertex, over the grid points lo ..= hi + 1.
+    let d = (hi - lo + IVec3::splat(2)).as_uvec3();
+    let slot = |a: IVec3, axis: u8| {
+        let r = (a - lo).as_uvec3();
+        3 * (r.x as usize + d.x as usize * (r.y as usize + d.y as usize * r.z as usize))
+            + axis as usize
+    };
+    let mut vertex_of = vec![u32::MAX; 3 * (d.x * d.y * d.z) as usize];
+    let mut keys: Vec<(IVec3, u8)> = vec![];
+    for (&c, &case) in grid.cubes.iter().zip(&cases) {
+        for t in &tab[case as usize] {
+            let tri = t.map(|e| {
+                let (a, b) = edges[e as usize];
+                let axis = (b ^ a).trailing_zeros() as u8;
+                let a = c + corner(a);
+                let v = &mut vertex_of[slot(a, axis)];
+                if *v == u32::MAX {
+                    *v = keys.len() as u32;
+                    keys.push((a, axis));
+                }
+                *v
             });
             mesh.triangles.push(tri);
         }
     }
+    (mesh.positions, mesh.normals) = keys
+        .par_iter()
+        .map(|&(a, axis)| {
+            let b = a + IVec3::AXES[axis as usize];
+            let (va, vb) = (grid.value(a), grid.value(b));
+            let s = if va != vb {
+                ((grid.iso - va) / (vb - va)).clamp(0.0, 1.0)
+            } else {
+                0.5
+            };
+            let g = grid.gradient(a).lerp(grid.gradient(b), s);
+            (
+                grid.point(a).lerp(grid.point(b), s),
+                (-g).try_normalize().unwrap_or(Vec3::Y),
+            )
+        })
+        .unzip();
     mesh
 }
 

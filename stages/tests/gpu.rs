@@ -407,15 +407,19 @@ fn density_field_on_the_gpu_matches_the_cpu() {
     };
     let (a, b) = (field(None), field(Some(g)));
     assert_eq!(a.cubes, b.cubes, "{adapter}: different bands");
-    assert!(a.values.len() > 1000);
+    assert!(a.sample_count() > 1000);
+    assert_eq!(
+        a.sample_count(),
+        b.sample_count(),
+        "{adapter}: different corners"
+    );
     let worst = a
-        .values
-        .iter()
-        .map(|(k, v)| (v - b.values[k]).abs())
+        .samples()
+        .map(|(k, v)| (v - b.get(k).unwrap_or(f32::INFINITY)).abs())
         .fold(0.0f32, f32::max);
     eprintln!(
         "{adapter}: density field CPU vs GPU at {} corners: {worst}",
-        a.values.len()
+        a.sample_count()
     );
     assert!(
         worst < 1e-4,

@@ -173,26 +173,20 @@ fn a_metaball_sphere_has_the_expected_silhouette_area() {
 fn meshed_sphere(r: f32, n: i32) -> TriangleMesh {
     let s = 2.4 * r / n as f32;
     let origin = Vec3::splat(-1.2 * r);
-    let mut values = icemelt_stages::sparse_grid::Values::default();
+    let mut values = vec![];
     let mut cubes = vec![];
     for k in 0..=n {
         for j in 0..=n {
             for i in 0..=n {
                 let g = IVec3::new(i, j, k);
-                values.insert(g, r - (origin + g.as_vec3() * s).length());
+                values.push((g, r - (origin + g.as_vec3() * s).length()));
                 if i < n && j < n && k < n {
                     cubes.push(g);
                 }
             }
         }
     }
-    polygonise(&SparseGrid {
-        origin,
-        spacing: s,
-        iso: 0.0,
-        cubes,
-        values,
-    })
+    polygonise(&SparseGrid::from_samples(origin, s, 0.0, cubes, &values))
 }
 
 #[test]

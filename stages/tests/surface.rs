@@ -28,25 +28,19 @@ fn assert_closed_and_oriented(mesh: &TriangleMesh) {
 /// A grid over all cubes of `[0, n)^3` with values from `f` at the grid points.
 fn full_grid(n: i32, spacing: f32, iso: f32, f: impl Fn(IVec3) -> f32) -> SparseGrid {
     let mut cubes = vec![];
-    let mut values = icemelt_stages::sparse_grid::Values::default();
+    let mut values = vec![];
     for k in 0..=n {
         for j in 0..=n {
             for i in 0..=n {
                 let g = IVec3::new(i, j, k);
-                values.insert(g, f(g));
+                values.push((g, f(g)));
                 if i < n && j < n && k < n {
                     cubes.push(g);
                 }
             }
         }
     }
-    SparseGrid {
-        origin: Vec3::ZERO,
-        spacing,
-        iso,
-        cubes,
-        values,
-    }
+    SparseGrid::from_samples(Vec3::ZERO, spacing, iso, cubes, &values)
 }
 
 #[test]
@@ -88,7 +82,7 @@ proptest! {
         });
         let mesh = polygonise(&grid);
         assert_closed_and_oriented(&mesh);
-        let inside = grid.values.values().any(|&v| v > 0.0);
+        let inside = grid.samples().any(|(_, v)| v > 0.0);
         prop_assert_eq!(mesh.triangles.is_empty(), !inside);
         if inside {
             prop_assert!(mesh.signed_volume() > 0.0);
