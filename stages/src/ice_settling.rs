@@ -93,7 +93,9 @@ pub fn pieces(lat: &Lattice, cells: &[Option<IVec3>]) -> (Vec<Vec<usize>>, Vec<u
 /// still connected to one another within its 3x3x3 block (then every path through it has a
 /// way round), and if it was a support (on a floor or table, on the lattice's bottom, or
 /// frozen to a ceiling) another support is among the cells that joined them in the block.
-/// `filled` tells the current occupancy. False means: check the whole lattice.
+/// A cell that fails this in its 3x3x3 block is tried again in its 7x7x7 block (any block
+/// proves it: the paths round it found there exist in the whole lattice). `filled` tells the
+/// current occupancy. False means: check the whole lattice.
 pub fn removal_is_harmless(
     lat: &Lattice,
     removed: &[u32],
@@ -119,24 +121,34 @@ pub fn removal_is_harmless(
         if near.is_empty() || (near.len() == 1 && !was_support) {
             continue;
         }
-        // Face-connected search inside the block from the first neighbour.
-        let inside = |c: IVec3| (c - r).abs().max_element() <= 1;
-        let mut seen = vec![near[0]];
-        let mut head = 0;
-        while head < seen.len() {
-            let c = seen[head];
-            head += 1;
-            for d in FACES {
-                let n = c + d;
-                if inside(n) && occ(n) && !seen.contains(&n) {
-                    seen.push(n);
+        let joined = |radius: i32| {
+            // Face-connected search inside the block from the first neighbour, with a mark
+            // per cell of the block.
+            let side = 2 * radius + 1;
+            let slot = |c: IVec3| {
+                let o = c - r + IVec3::splat(radius);
+                (o.x + side * (o.y + side * o.z)) as usize
+            };
+            let inside = |c: IVec3| (c - r).abs().max_element() <= radius;
+            let mut mark = vec![false; (side * side * side) as usize];
+            let mut seen = vec![near[0]];
+            mark[slot(near[0])] = true;
+            let mut head = 0;
+            while head < seen.len() {
+                let c = seen[head];
+                head += 1;
+                for d in FACES {
+                    let n = c + d;
+                    if inside(n) && !mark[slot(n)] && occ(n) {
+                        mark[slot(n)] = true;
+                        seen.push(n);
+                    }
                 }
             }
-        }
-        if !near.iter().all(|c| seen.contains(c)) {
-            return false;
-        }
-        if was_support && !seen.iter().any(|&c| supports(c)) {
+            near.iter().all(|&c| mark[slot(c)])
+                && (!was_support || seen.iter().any(|&c| supports(c)))
+        };
+        if !joined(1) && !joined(3) {
             return false;
         }
     }
@@ -216,28 +228,34 @@ impl Stage for IceSettling {
             .ok_or_else(|| StageError::Other("IceSettling needs the ice lattice".into()))?;
         let planes = ctx.scene().planes.clone();
         let none = icemelt_framework::lattice::NONE;
-        let now: Vec<u32> = ctx
-            .cell_indices()?
-            .iter()
-            .copied()
-            .filter(|&l| l != none)
-            .collect();
-        let previous = self.last_cells.replace(now);
+        let map = lat.map();
         self.checked = Some(lat.occupied_count());
-        if let Some(before) = previous {
+        if let Some(mut cells) = self.last_cells.take() {
             // Only cells emptied since the last check can let ice loose (a cell filled since
-            // then, which only settling does, asks for the whole check).
-            let map = lat.map();
-            let removed: Vec<u32> = before
-                .iter()
-                .copied()
-                .filter(|&l| map[l as usize] == none)
-                .collect();
-            let added = lat.occupied_count() + removed.len() != before.len();
+            // then, which only settling does, asks for the whole check). The cells are kept
+            // in particle order, which is nearly the lattice's (voxelised in linear order),
+            // so this reads its map nearly front to back.
+            let mut removed: Vec<u32> = vec![];
+            cells.retain(|&l| {
+                let gone = map[l as usize] == none;
+                if gone {
+                    removed.push(l);
+                }
+                !gone
+            });
+            let added = lat.occupied_count() != cells.len();
             if !added && removal_is_harmless(lat, &removed, &planes, |c| lat.occupied(c)) {
+                self.last_cells = Some(cells);
                 return Ok(());
             }
         }
+        self.last_cells = Some(
+            ctx.cell_indices()?
+                .iter()
+                .copied()
+                .filter(|&l| l != none)
+                .collect(),
+        );
         let cells: Vec<Option<IVec3>> = ctx.cells()?;
         let (mut pieces, label) = pieces(lat, &cells);
         // Lowest pieces first, so that a piece can come to rest on one that has just settled.
@@ -310,11 +328,16 @@ impl Stage for IceSettling {
                 pos[p].y -= d as f32 * spacing;
             }
         }
+        // The relocations apply after this stage; the pieces moved now rest, so the next
+        // check starts from the occupancy they leave.
+        let mut after: Vec<u32> = ctx.cell_indices()?.to_vec();
+        for &(p, c, _) in &moves {
+            after[p] = lat.linear(c).unwrap_or(none);
+        }
+        self.last_cells = Some(after.into_iter().filter(|&l| l != none).collect());
         for (p, c, _) in moves {
             ctx.relocate(p, c)?;
         }
-        // The relocations apply after this stage: the next check looks at the whole lattice.
-        self.last_cells = None;
         ctx.ledger_add(SETTLED_VOXELS, layers);
         Ok(())
     }
