@@ -8,7 +8,6 @@
 //! sharing a face join their polygons along the same segments and the mesh has no cracks; the
 //! segments of a cube close into loops, each loop is fanned into triangles.
 
-use rustc_hash::FxHashMap;
 use std::sync::OnceLock;
 
 use icemelt_framework::glam::{IVec3, Vec3};
@@ -89,7 +88,7 @@ fn table() -> &'static [Vec<[u8; 3]>; 256] {
             let inside = |c: usize| case >> c & 1 == 1;
             // Directed segments, edge -> edge: on each face, from where its counter-clockwise
             // boundary enters a run of inside corners to where it leaves it.
-            let mut next: FxHashMap<usize, usize> = FxHashMap::default();
+            let mut next: [Option<usize>; 12] = [None; 12];
             for f in &faces {
                 for k in 0..4 {
                     let prev = f[(k + 3) % 4];
@@ -102,12 +101,11 @@ fn table() -> &'static [Vec<[u8; 3]>; 256] {
                     }
                     let entry = edge_index(prev, f[k]);
                     let exit = edge_index(f[m], f[(m + 1) % 4]);
-                    next.insert(entry, exit);
+                    next[entry] = Some(exit);
                 }
             }
             // Close the segments into loops; fan each loop.
-            let mut starts: Vec<usize> = next.keys().copied().collect();
-            starts.sort_unstable();
+            let starts = (0..12).filter(|&e| next[e].is_some());
             let mut used = [false; 12];
             for s in starts {
                 if used[s] {
@@ -118,7 +116,7 @@ fn table() -> &'static [Vec<[u8; 3]>; 256] {
                 while !used[e] {
                     used[e] = true;
                     lp.push(e as u8);
-                    e = next[&e];
+                    e = next[e].expect("every segment continues");
                 }
                 // Fan from an apex whose diagonals leave the cube's faces: a diagonal lying
                 // in a face could coincide with one of the neighbouring cube's, which would
