@@ -2,7 +2,7 @@
 //! the hierarchy split where the highest bit of the codes changes (a binary radix tree), then
 //! boxes fitted bottom-up. Built in O(n log n) with a parallel sort; traversed front to back.
 
-use icemelt_framework::glam::Vec3;
+use icemelt_framework::glam::{Vec3, Vec3A};
 use rayon::prelude::*;
 
 /// An axis-aligned box.
@@ -62,10 +62,38 @@ pub fn morton(p: Vec3) -> u32 {
     spread(q.x) | (spread(q.y) << 1) | (spread(q.z) << 2)
 }
 
+/// A box in 4-lane vectors (the traversal's box test in SIMD; the same arithmetic per lane).
+#[derive(Clone, Copy, Debug)]
+struct Bounds {
+    min: Vec3A,
+    max: Vec3A,
+}
+
+impl Bounds {
+    /// [`Aabb::hit`] for this box.
+    #[inline]
+    fn hit(&self, o: Vec3A, inv: Vec3A, t0: f32, t1: f32) -> Option<f32> {
+        let a = (self.min - o) * inv;
+        let b = (self.max - o) * inv;
+        let near = a.min(b).max_element().max(t0);
+        let far = a.max(b).min_element().min(t1);
+        (near <= far).then_some(near)
+    }
+}
+
+impl From<Aabb> for Bounds {
+    fn from(b: Aabb) -> Bounds {
+        Bounds {
+            min: b.min.into(),
+            max: b.max.into(),
+        }
+    }
+}
+
 /// A node: a box and either two children or a run of primitives.
 #[derive(Clone, Copy, Debug)]
 struct Node {
-    bounds: Aabb,
+    bounds: Bounds,
     /// Internal: the children's node indices.
     left: u32,
     right: u32,
@@ -113,7 +141,7 @@ impl Bvh {
     fn split(&mut self, codes: &[u32], boxes: &[Aabb], lo: usize, hi: usize) -> u32 {
         let id = self.nodes.len() as u32;
         self.nodes.push(Node {
-            bounds: Aabb::EMPTY,
+            bounds: Aabb::EMPTY.into(),
             left: 0,
             right: 0,
             first: lo as u32,
@@ -123,7 +151,7 @@ impl Bvh {
             let b = self.order[lo..hi]
                 .iter()
                 .fold(Aabb::EMPTY, |a, &i| a.union(boxes[i as usize]));
-            self.nodes[id as usize].bounds = b;
+            self.nodes[id as usize].bounds = b.into();
             return id;
         }
         // Split where the highest differing bit of the range's codes flips (mid if all equal).
@@ -137,9 +165,11 @@ impl Bvh {
         };
         let l = self.split(codes, boxes, lo, mid);
         let r = self.split(codes, boxes, mid, hi);
-        let bounds = self.nodes[l as usize]
-            .bounds
-            .union(self.nodes[r as usize].bounds);
+        let (bl, br) = (self.nodes[l as usize].bounds, self.nodes[r as usize].bounds);
+        let bounds = Bounds {
+            min: bl.min.min(br.min),
+            max: bl.max.max(br.max),
+        };
         let n = &mut self.nodes[id as usize];
         (n.left, n.right, n.count, n.bounds) = (l, r, 0, bounds);
         id
@@ -159,25 +189,29 @@ impl Bvh {
         if self.nodes.is_empty() {
             return;
         }
-        let inv = d.recip();
-        // A fixed stack (no allocation per ray): the depth of a Morton-split tree is at most
-        // 31 levels of code bits plus the equal-code halvings, far below 128.
-        let mut stack = [0u32; 128];
+        let (o, inv) = (Vec3A::from(o), Vec3A::from(d.recip()));
+        // A fixed stack (no allocation per ray) of nodes and the ray parameter where the ray
+        // enters their boxes: the depth of a Morton-split tree is at most 31 levels of code
+        // bits plus the equal-code halvings, far below 128. A node popped once `t_max` has
+        // fallen below its entry is skipped without reading it (the test of its box against
+        // the smaller `t_max` would fail).
+        let mut stack = [(0u32, 0.0f32); 128];
         let mut top = 0usize;
-        let push = |stack: &mut [u32; 128], top: &mut usize, i: u32| {
-            stack[*top] = i;
+        let push = |stack: &mut [(u32, f32); 128], top: &mut usize, i: u32, t: f32| {
+            stack[*top] = (i, t);
             *top += 1;
         };
-        if self.nodes[0].bounds.hit(o, inv, t0, t_max).is_some() {
-            push(&mut stack, &mut top, 0);
+        match self.nodes[0].bounds.hit(o, inv, t0, t_max) {
+            Some(t) => push(&mut stack, &mut top, 0, t),
+            None => return,
         }
         while top > 0 {
             top -= 1;
-            let i = stack[top];
-            let n = self.nodes[i as usize];
-            if n.bounds.hit(o, inv, t0, t_max).is_none() {
+            let (i, entry) = stack[top];
+            if entry > t_max {
                 continue;
             }
+            let n = self.nodes[i as usize];
             if n.count > 0 {
                 for &p in &self.order[n.first as usize..(n.first + n.count) as usize] {
                     if let Some(t) = visit(p, t_max) {
@@ -195,15 +229,15 @@ impl Bvh {
                 (Some(a), Some(b)) => {
                     // Push the farther first so the nearer is visited first.
                     if a <= b {
-                        push(&mut stack, &mut top, n.right);
-                        push(&mut stack, &mut top, n.left);
+                        push(&mut stack, &mut top, n.right, b);
+                        push(&mut stack, &mut top, n.left, a);
                     } else {
-                        push(&mut stack, &mut top, n.left);
-                        push(&mut stack, &mut top, n.right);
+                        push(&mut stack, &mut top, n.left, a);
+                        push(&mut stack, &mut top, n.right, b);
                     }
                 }
-                (Some(_), None) => push(&mut stack, &mut top, n.left),
-                (None, Some(_)) => push(&mut stack, &mut top, n.right),
+                (Some(a), None) => push(&mut stack, &mut top, n.left, a),
+                (None, Some(b)) => push(&mut stack, &mut top, n.right, b),
                 (None, None) => {}
             }
         }
@@ -258,5 +292,61 @@ mod tests {
         assert!((hit_triangle(o, -Vec3::Z, a, b, c, 0.0, 10.0).unwrap() - 1.0).abs() < 1e-6);
         assert!(hit_triangle(o, Vec3::Z, a, b, c, 0.0, 10.0).is_none());
         assert!(hit_triangle(Vec3::new(0.8, 0.8, 1.0), -Vec3::Z, a, b, c, 0.0, 10.0).is_none());
+    }
+
+    #[test]
+    fn the_nearest_hit_and_the_any_hit_agree_with_testing_every_triangle() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let mut p = || Vec3::new(rng.random(), rng.random(), rng.random());
+        let tris: Vec<[Vec3; 3]> = (0..2000)
+            .map(|_| {
+                let c = p();
+                [c, c + 0.2 * (p() - 0.5), c + 0.2 * (p() - 0.5)]
+            })
+            .collect();
+        let boxes: Vec<Aabb> = tris
+            .iter()
+            .map(|t| Aabb {
+                min: t[0].min(t[1]).min(t[2]),
+                max: t[0].max(t[1]).max(t[2]),
+            })
+            .collect();
+        let bvh = Bvh::build(&boxes);
+        let (mut hits, mut blocked) = (0, 0);
+        for _ in 0..500 {
+            let o = p() * 2.0 - Vec3::splat(0.5);
+            let d = (p() - o).normalize();
+            let limit = 0.3 + p().x;
+            let hit = |i: usize, t1: f32| {
+                let [a, b, c] = tris[i];
+                hit_triangle(o, d, a, b, c, 1e-6, t1)
+            };
+            let brute = (0..tris.len())
+                .filter_map(|i| hit(i, limit))
+                .fold(None, |m: Option<f32>, t| Some(m.map_or(t, |m| m.min(t))));
+            let mut nearest: Option<f32> = None;
+            bvh.traverse(o, d, 1e-6, limit, |i, tm| {
+                let t = hit(i as usize, tm)?;
+                nearest = Some(t);
+                Some(t)
+            });
+            assert_eq!(nearest, brute, "ray from {o} along {d}");
+            // Any hit: stop at the first triangle found.
+            let mut any = false;
+            bvh.traverse(o, d, 1e-6, limit, |i, tm| {
+                hit(i as usize, tm)?;
+                any = true;
+                Some(0.5e-6)
+            });
+            assert_eq!(any, brute.is_some());
+            hits += brute.is_some() as usize;
+            blocked += any as usize;
+        }
+        assert!(
+            hits > 100 && hits < 480,
+            "{hits} of 500 rays hit: a weak test"
+        );
+        assert_eq!(blocked, hits);
     }
 }

@@ -268,16 +268,43 @@ impl<'a> Tracer<'a> {
 
     /// Light from `l` that reaches `x`: 1 unobstructed, 0.55 through ice or water (they pass
     /// most light), 0 behind a plane.
+    ///
+    /// What the nearest hit along the shadow ray would say, found as an any-hit query: ice or
+    /// water before the nearest plane in the way (any triangle ends the mesh's traversal),
+    /// else that plane, else nothing.
     fn visibility(&self, x: Vec3, l: Vec3) -> f32 {
         let to = l - x;
         let dist = to.length();
-        match self.intersect(x, to / dist, dist) {
-            None => 1.0,
-            Some(Hit {
-                what: Surface::Plane(_),
-                ..
-            }) => 0.0,
-            Some(_) => 0.55,
+        let d = to / dist;
+        let plane = self
+            .planes
+            .iter()
+            .filter(|p| p.facing == Facing::Up && d.y.abs() >= 1e-9)
+            .filter_map(|p| {
+                let t = (p.height - x.y) / d.y;
+                let y = x + d * t;
+                let inside = p.rect.is_none_or(|(lo, hi)| {
+                    y.x >= lo.x && y.x <= hi.x && y.z >= lo.y && y.z <= hi.y
+                });
+                (t > EPS && t < dist && inside).then_some(t)
+            })
+            .fold(None, |m: Option<f32>, t| Some(m.map_or(t, |m| m.min(t))));
+        let limit = plane.unwrap_or(dist);
+        let m = self.mesh;
+        let mut blocked = false;
+        self.mesh_bvh.traverse(x, d, EPS, limit, |i, tm| {
+            let [a, b, c] = m.triangles[i as usize].map(|k| m.positions[k as usize]);
+            hit_triangle(x, d, a, b, c, EPS, tm)?;
+            blocked = true;
+            // A t_max below t0: every box left on the stack now fails its test.
+            Some(0.5 * EPS)
+        });
+        if blocked || self.balls.first_hit(x, d, EPS, limit).is_some() {
+            0.55
+        } else if plane.is_some() {
+            0.0
+        } else {
+            1.0
         }
     }
 
