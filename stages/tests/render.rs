@@ -71,6 +71,19 @@ fn the_bvh_finds_the_same_nearest_triangle_as_brute_force() {
                 Some(h)
             });
             assert_eq!(found.map(|f| f.1), brute.map(|b| b.1), "scene {scene}");
+            // The shadow rays' any-hit query: the first triangle found ends the traversal
+            // (a `t_max` below `t0` fails every box left on the stack).
+            let mut any = false;
+            bvh.traverse(o, d, 1e-6, 10.0, |i, tm| {
+                let t = &tris[i as usize];
+                hit_triangle(o, d, t[0], t[1], t[2], 1e-6, tm)?;
+                any = true;
+                Some(0.5e-6)
+            });
+            let blocked = tris
+                .iter()
+                .any(|t| hit_triangle(o, d, t[0], t[1], t[2], 1e-6, 10.0).is_some());
+            assert_eq!(any, blocked, "scene {scene}: any-hit");
         }
     }
 }
