@@ -543,17 +543,31 @@ impl Stage for Conduction {
             .collect();
         let mut ef: Vec<f64> = latent.iter().map(|&e| e as f64).collect();
         let mut q = vec![0.0f64; n];
+        // Per link, constant over the substeps: the conductance times the substep, J/K, and
+        // the clip's capacity min(C_a / n_a, C_b / n_b), J/K (so a substep reads only the
+        // particle's own links and its partners' temperatures).
+        let per_link: Vec<[(f64, f64); 6]> = (0..n)
+            .into_par_iter()
+            .map(|a| {
+                let l = &links[a];
+                let mut out = [(0.0, 0.0); 6];
+                for (i, o) in out.iter_mut().enumerate().take(l.n as usize) {
+                    let b = l.to[i] as usize;
+                    let nb = links[b].n as f64;
+                    *o = (l.g[i] * h, (cap[a] / l.n as f64).min(cap[b] / nb));
+                }
+                out
+            })
+            .collect();
         for _ in 0..steps {
             let t: &[f64] = &tf;
             q.par_iter_mut().enumerate().for_each(|(a, qa)| {
-                let l = &links[a];
+                let (l, c) = (&links[a], &per_link[a]);
                 let mut sum = 0.0;
                 for i in 0..l.n as usize {
-                    let b = l.to[i] as usize;
-                    let dtemp = t[b] - t[a];
-                    let flux = l.g[i] * h * dtemp;
-                    let nb = links[b].n as f64;
-                    let clip = dtemp.abs() * (cap[a] / l.n as f64).min(cap[b] / nb);
+                    let dtemp = t[l.to[i] as usize] - t[a];
+                    let flux = c[i].0 * dtemp;
+                    let clip = dtemp.abs() * c[i].1;
                     sum += flux.clamp(-clip, clip);
                 }
                 *qa = sum;
