@@ -318,31 +318,19 @@ impl DensityField {
             .collect();
         let lo = boxes.iter().fold(IVec3::MAX, |m, b| m.min(b.0));
         let hi = boxes.iter().fold(IVec3::MIN, |m, b| m.max(b.1)) + IVec3::ONE;
-        let (mut cubes, mut corners, mut marked) = (vec![], vec![], vec![]);
+        let (lo, hi) = if boxes.is_empty() {
+            (IVec3::ZERO, -IVec3::ONE)
+        } else {
+            (lo, hi)
+        };
+        let mut grid = SparseGrid::new(origin, gs, self.iso, vec![], lo, hi);
+        let mut marked = vec![];
         if !boxes.is_empty() {
-            // Marked in a dense box over the band's extent (a byte per cube or corner), one
-            // z-layer per task: the band's cubes come out in (z, y, x) order by scanning it,
-            // corners likewise.
+            // Marked in a dense box over the band's extent, the grid's (a byte per cube or
+            // corner), one z-layer per task: the band's cubes come out in (z, y, x) order.
             let n = (hi - lo + IVec3::ONE).as_uvec3();
             let (nx, ny, nz) = (n.x as usize, n.y as usize, n.z as usize);
             let layer = nx * ny;
-            let scan = |mark: &[bool]| -> Vec<IVec3> {
-                let layers: Vec<Vec<IVec3>> = mark
-                    .par_chunks(layer)
-                    .enumerate()
-                    .map(|(k, m)| {
-                        let mut out = vec![];
-                        for (r, &on) in m.iter().enumerate() {
-                            if on {
-                                let (i, j) = ((r % nx) as i32, (r / nx) as i32);
-                                out.push(lo + IVec3::new(i, j, k as i32));
-                            }
-                        }
-                        out
-                    })
-                    .collect();
-                layers.concat()
-            };
             // The boxes that reach each z-layer.
             let mut by_layer: Vec<Vec<u32>> = vec![vec![]; nz];
             for (b, &(a, c)) in boxes.iter().enumerate() {
@@ -362,7 +350,8 @@ impl DensityField {
                         }
                     }
                 });
-            cubes = scan(&cube);
+            grid.cubes = grid.marked_points(&cube);
+            let cubes = &grid.cubes;
             // The corners of the band cubes, one z-layer of grid points per task: layer k
             // holds corners of the cubes of layers k - 1 and k (a run of the sorted cubes).
             let mut corner = vec![false; cube.len()];
@@ -379,17 +368,10 @@ impl DensityField {
                         }
                     }
                 });
-            corners = scan(&corner);
             marked = corner;
         }
-        let (lo, hi) = if boxes.is_empty() {
-            (IVec3::ZERO, -IVec3::ONE)
-        } else {
-            (lo, hi)
-        };
         Band {
-            grid: SparseGrid::new(origin, gs, self.iso, cubes, lo, hi),
-            corners,
+            grid,
             marked,
             weights,
         }
@@ -420,7 +402,8 @@ impl DensityField {
                 .collect();
             self.band(lat, &phase, &pos, &vol, &z, &open)
         };
-        let m = band.corners.len();
+        let corners = band.grid.marked_points(&band.marked);
+        let m = corners.len();
         if m == 0 {
             return Ok(band.grid);
         }
@@ -444,8 +427,8 @@ impl DensityField {
         p.extend_from_slice(&[0u8; 12]);
         let storage = wgpu::BufferUsages::STORAGE;
         let params = ctx.upload("density params", &p, wgpu::BufferUsages::UNIFORM)?;
-        let corners: Vec<i32> = band.corners.iter().flat_map(|c| [c.x, c.y, c.z]).collect();
-        let corners_buf = ctx.upload("corners", bytemuck::cast_slice(&corners), storage)?;
+        let coords: Vec<i32> = corners.iter().flat_map(|c| [c.x, c.y, c.z]).collect();
+        let corners_buf = ctx.upload("corners", bytemuck::cast_slice(&coords), storage)?;
         let weights = ctx.upload("weights", bytemuck::cast_slice(&band.weights), storage)?;
         let values = gpu.storage("density values", m as u64 * 4);
         let (_, lattice) = ctx.device_structure()?;
@@ -470,7 +453,7 @@ impl DensityField {
         let out = ctx.read_back(&[(&values, m as u64 * 4)])?;
         let vals: &[f32] = bytemuck::cast_slice(&out[0]);
         let mut grid = band.grid;
-        for (&q, &v) in band.corners.iter().zip(vals) {
+        for (&q, &v) in corners.iter().zip(vals) {
             grid.set(q, v);
         }
         Ok(grid)
@@ -562,11 +545,10 @@ fn ceil(v: f32) -> i32 {
     t.saturating_add((v > t as f32) as i32)
 }
 
-/// What [`DensityField::band`] finds: the grid without values, the corners to sample in
-/// (z, y, x) order and marked over the grid's box, and f(X) per particle.
+/// What [`DensityField::band`] finds: the grid without values, the corners to sample marked
+/// over the grid's box, and f(X) per particle.
 struct Band {
     grid: SparseGrid,
-    corners: Vec<IVec3>,
     marked: Vec<bool>,
     weights: Vec<f32>,
 }

@@ -110,16 +110,24 @@ impl SparseGrid {
         self.values[i] = v;
     }
 
-    /// Samples `f` at every grid point of the box whose entry of `marked` (in the box's
-    /// (z, y, x) order) is true, in parallel over the box's rows.
-    pub fn sample_marked(&mut self, marked: &[bool], f: impl Fn(IVec3) -> f32 + Sync) {
-        self.sample_rows(marked, |first, mark, out| {
-            for (i, (o, &m)) in out.iter_mut().zip(mark).enumerate() {
-                if m {
-                    *o = f(first + IVec3::new(i as i32, 0, 0));
-                }
-            }
-        });
+    /// The grid points of the box whose entry of `marked` (in the box's (z, y, x) order) is
+    /// true, in that order (one z-layer per task).
+    pub fn marked_points(&self, marked: &[bool]) -> Vec<IVec3> {
+        let (lo, nx, ny) = (self.lo, self.dims.x as usize, self.dims.y as usize);
+        if nx * ny == 0 {
+            return vec![];
+        }
+        assert_eq!(marked.len(), self.values.len(), "marks over another box");
+        let layers: Vec<Vec<IVec3>> = marked
+            .par_chunks(nx * ny)
+            .enumerate()
+            .map(|(k, m)| {
+                let on = m.iter().enumerate().filter(|(_, &on)| on);
+                on.map(|(r, _)| lo + IVec3::new((r % nx) as i32, (r / nx) as i32, k as i32))
+                    .collect()
+            })
+            .collect();
+        layers.concat()
     }
 
     /// Hands each row of the box along x to `f`, in parallel: its first grid point, its
@@ -212,13 +220,22 @@ mod tests {
     }
 
     #[test]
-    fn marked_points_are_sampled_with_their_own_coordinates() {
+    fn marked_rows_are_sampled_with_their_own_coordinates() {
         let (lo, hi) = (IVec3::new(-1, 2, 5), IVec3::new(3, 4, 6));
         let mut g = SparseGrid::new(Vec3::ZERO, 1.0, 0.5, vec![], lo, hi);
         let n = 5 * 3 * 2;
         let marked: Vec<bool> = (0..n).map(|i| i % 3 == 0).collect();
-        g.sample_marked(&marked, |p| (p.x + 10 * p.y + 100 * p.z) as f32);
+        g.sample_rows(&marked, |first, mark, out| {
+            for (i, (o, &m)) in out.iter_mut().zip(mark).enumerate() {
+                if m {
+                    let p = first + IVec3::new(i as i32, 0, 0);
+                    *o = (p.x + 10 * p.y + 100 * p.z) as f32;
+                }
+            }
+        });
         assert_eq!(g.sample_count(), n / 3);
+        let points = g.marked_points(&marked);
+        assert_eq!(points, g.samples().map(|(p, _)| p).collect::<Vec<_>>());
         for (p, v) in g.samples() {
             assert_eq!(v, (p.x + 10 * p.y + 100 * p.z) as f32);
         }
