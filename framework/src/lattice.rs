@@ -87,7 +87,8 @@ impl Lattice {
     /// The cell containing a point (may be outside the lattice).
     #[inline]
     pub fn cell_of_point(&self, p: Vec3) -> IVec3 {
-        ((p - self.origin) / self.spacing).floor().as_ivec3()
+        let u = (p - self.origin) / self.spacing;
+        IVec3::new(floor_i32(u.x), floor_i32(u.y), floor_i32(u.z))
     }
 
     /// Particle at (i, j, k), if any.
@@ -134,5 +135,55 @@ impl Lattice {
     /// Number of occupied cells.
     pub fn occupied_count(&self) -> usize {
         self.occupied
+    }
+}
+
+/// `v.floor() as i32` (saturating likewise, NaN to 0) without the call into libm that the
+/// baseline x86-64 target makes for `floor`.
+#[inline]
+pub fn floor_i32(v: f32) -> i32 {
+    let t = v as i32;
+    t.saturating_sub((v < t as f32) as i32)
+}
+
+/// `v.ceil() as i32`, likewise.
+#[inline]
+pub fn ceil_i32(v: f32) -> i32 {
+    let t = v as i32;
+    t.saturating_add((v > t as f32) as i32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn floor_and_ceil_match_the_library_on_every_kind_of_value() {
+        let mut values = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            2.999_999_8,
+            -2.999_999_8,
+            1e-30,
+            -1e-30,
+            16_777_217.0,
+            -16_777_217.0,
+            3e9,
+            -3e9,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ];
+        values.extend((-2000..2000).map(|k| k as f32 * 0.013_7));
+        for v in values {
+            assert_eq!(floor_i32(v), v.floor() as i32, "floor {v}");
+            assert_eq!(ceil_i32(v), v.ceil() as i32, "ceil {v}");
+        }
     }
 }

@@ -9,7 +9,7 @@
 //! in parallel.
 
 use icemelt_framework::glam::{IVec3, Vec3};
-use icemelt_framework::lattice::NONE;
+use icemelt_framework::lattice::{ceil_i32, floor_i32, NONE};
 use icemelt_framework::{
     Activity, Checks, Key, Lattice, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError,
     StageInfo, StageType,
@@ -491,9 +491,9 @@ impl DensityField {
         // The lattice rows near the grid row: (linear index of cell x = 0, half-width along
         // x in cells), in (z, y) order.
         let mut rows: Vec<(usize, f32)> = vec![];
-        for k in ceil(u.z - reach).max(0)..=floor(u.z + reach).min(top.z) {
+        for k in ceil_i32(u.z - reach).max(0)..=floor_i32(u.z + reach).min(top.z) {
             let dz = (u.z - k as f32) * step;
-            for j in ceil(u.y - reach).max(0)..=floor(u.y + reach).min(top.y) {
+            for j in ceil_i32(u.y - reach).max(0)..=floor_i32(u.y + reach).min(top.y) {
                 let dy = (u.y - j as f32) * step;
                 let rest = reach2 - dy * dy - dz * dz;
                 if rest > 0.0 {
@@ -510,7 +510,7 @@ impl DensityField {
             let ux = cells(x).x;
             let mut s = 0.0f32;
             for &(base, half) in &rows {
-                let (i0, i1) = (ceil(ux - half).max(0), floor(ux + half).min(top.x));
+                let (i0, i1) = (ceil_i32(ux - half).max(0), floor_i32(ux + half).min(top.x));
                 if i0 > i1 {
                     continue;
                 }
@@ -528,21 +528,6 @@ impl DensityField {
             *o = s.sqrt();
         }
     }
-}
-
-/// `v.floor() as i32` (saturating likewise) without a call into libm, which the baseline
-/// x86-64 target makes for `floor`.
-#[inline]
-fn floor(v: f32) -> i32 {
-    let t = v as i32;
-    t.saturating_sub((v < t as f32) as i32)
-}
-
-/// `v.ceil() as i32`, likewise.
-#[inline]
-fn ceil(v: f32) -> i32 {
-    let t = v as i32;
-    t.saturating_add((v > t as f32) as i32)
 }
 
 /// What [`DensityField::band`] finds: the grid without values, the corners to sample marked

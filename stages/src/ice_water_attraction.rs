@@ -5,7 +5,8 @@
 //! feels nothing (the paper's ice is static). Written to `external_acceleration`, which the
 //! fluid solver applies.
 
-use icemelt_framework::glam::{IVec3, Vec3};
+use icemelt_framework::glam::{BVec4A, IVec3, Vec3, Vec4};
+use icemelt_framework::lattice::NONE;
 use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
     StageType,
@@ -15,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::device_tables::{kernel, DeviceGrid, GRID_KERNELS};
 use crate::fields::*;
-use crate::neighbours::Grid;
+use crate::neighbours::{splat3, Columns, Grid};
 use icemelt_framework::gpu::{groups, Gpu};
 use icemelt_framework::wgpu;
 
@@ -224,26 +225,65 @@ impl Stage for IceWaterAttraction {
             })
             .filter(|o| (o.as_vec3().length() - 0.75f32.sqrt()) < self.radius)
             .collect();
+        let dims = IVec3::from_array(lat.dims.map(|d| d as i32));
+        let deltas: Vec<i64> = offsets
+            .iter()
+            .map(|o| o.x as i64 + dims.x as i64 * (o.y as i64 + dims.y as i64 * o.z as i64))
+            .collect();
         // Positions in the grid's order, so that the 9 rows around a particle are read as
         // contiguous memory; `acc` is in that order too.
         let xs: Vec<Vec3> = grid.sorted.iter().map(|&k| wx[k as usize]).collect();
+        let mut columns = Columns::default();
+        columns.fill(&xs);
+        let (r2v, floor_v, k_water_v) = (
+            Vec4::splat(r * r),
+            Vec4::splat(floor_d2),
+            Vec4::splat(k_water),
+        );
         let acc: Vec<Vec3> = (0..water.len())
             .into_par_iter()
             .map(|slot| {
                 let xi = xs[slot];
                 let mut a = Vec3::ZERO;
+                let mut pull = |j: u32| {
+                    let d = pos[j as usize] - xi;
+                    let d2 = d.length_squared();
+                    if d2 < r * r {
+                        a += k_ice * d / d2.max(floor_d2);
+                    }
+                };
                 let c = lat.cell_of_point(xi);
-                for &o in &offsets {
-                    if let Some(j) = lat.at(c + o) {
-                        let d = pos[j as usize] - xi;
-                        let d2 = d.length_squared();
-                        if d2 < r * r {
-                            a += k_ice * d / d2.max(floor_d2);
+                if c.cmpge(IVec3::splat(reach)).all() && (c + reach).cmplt(dims).all() {
+                    // The whole block is inside the lattice: linear offsets, no bounds tests.
+                    let base =
+                        c.x as i64 + dims.x as i64 * (c.y as i64 + dims.y as i64 * c.z as i64);
+                    for &delta in &deltas {
+                        let j = lat.get_linear((base + delta) as u32);
+                        if j != NONE {
+                            pull(j);
                         }
                     }
+                } else {
+                    offsets.iter().filter_map(|&o| lat.at(c + o)).for_each(pull);
                 }
+                // Four water candidates at a time, the pull summed in four lanes.
+                let centre = splat3(xi);
+                let mut lanes = [Vec4::ZERO; 3];
                 for run in grid.rows(xi) {
-                    for (j, &xj) in run.clone().zip(&xs[run]) {
+                    let mut j = run.start;
+                    while j + 4 <= run.end {
+                        let d = columns.offsets4(j, centre);
+                        let d2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+                        let others =
+                            BVec4A::new(j != slot, j + 1 != slot, j + 2 != slot, j + 3 != slot);
+                        let near = d2.cmplt(r2v) & others;
+                        let m = d2.max(floor_v);
+                        for (l, dk) in lanes.iter_mut().zip(d) {
+                            *l += Vec4::select(near, (k_water_v * dk) / m, Vec4::ZERO);
+                        }
+                        j += 4;
+                    }
+                    for (j, &xj) in (j..run.end).zip(&xs[j..run.end]) {
                         if j == slot {
                             continue;
                         }
@@ -254,7 +294,7 @@ impl Stage for IceWaterAttraction {
                         }
                     }
                 }
-                a
+                a + Vec3::from_array(lanes.map(Vec4::element_sum))
             })
             .collect();
         drop((phase_col, pos_col));

@@ -1,7 +1,7 @@
 //! A uniform grid over points, built by counting sort (deterministic, O(n)), for fixed-radius
 //! neighbour queries in SPH and particle interactions.
 
-use icemelt_framework::glam::{IVec3, Vec3};
+use icemelt_framework::glam::{IVec3, Vec3, Vec4};
 
 /// Points bucketed into cubic cells of edge `cell`.
 pub struct Grid {
@@ -82,16 +82,62 @@ impl Grid {
     pub fn rows(&self, p: Vec3) -> [std::ops::Range<usize>; 9] {
         let c = self.coords(p);
         let (x0, x1) = ((c.x - 1).max(0), (c.x + 1).min(self.dims.x - 1));
+        // The first cell of the middle row, and the steps to the rows around it.
+        let mid = self.key(IVec3::new(x0, c.y, c.z)) as isize;
+        let (len, dy, dz) = (
+            (x1 - x0 + 1) as isize,
+            self.dims.x as isize,
+            (self.dims.x * self.dims.y) as isize,
+        );
         std::array::from_fn(|k| {
-            let (y, z) = (c.y + k as i32 % 3 - 1, c.z + k as i32 / 3 - 1);
+            let (oy, oz) = (k as i32 % 3 - 1, k as i32 / 3 - 1);
+            let (y, z) = (c.y + oy, c.z + oz);
             if y < 0 || z < 0 || y >= self.dims.y || z >= self.dims.z {
                 return 0..0;
             }
-            let a = self.start[self.key(IVec3::new(x0, y, z)) as usize] as usize;
-            let b = self.start[self.key(IVec3::new(x1, y, z)) as usize + 1] as usize;
-            a..b
+            let first = (mid + oy as isize * dy + oz as isize * dz) as usize;
+            self.start[first] as usize..self.start[first + len as usize] as usize
         })
     }
+}
+
+/// Points, m, one column per axis, so that a pass over candidates can load four of them at a
+/// time into 4-lane vectors.
+#[derive(Default)]
+pub struct Columns {
+    /// x of each point.
+    pub x: Vec<f32>,
+    /// y of each point.
+    pub y: Vec<f32>,
+    /// z of each point.
+    pub z: Vec<f32>,
+}
+
+impl Columns {
+    /// The columns of `points`, reusing these buffers.
+    pub fn fill(&mut self, points: &[Vec3]) {
+        for (c, k) in [&mut self.x, &mut self.y, &mut self.z].into_iter().zip(0..) {
+            c.clear();
+            c.extend(points.iter().map(|p| p[k]));
+        }
+    }
+
+    /// Points `j .. j + 4` minus `origin` (given splatted, one vector per axis), as three
+    /// 4-lane vectors.
+    #[inline]
+    pub fn offsets4(&self, j: usize, origin: [Vec4; 3]) -> [Vec4; 3] {
+        [
+            Vec4::from_slice(&self.x[j..j + 4]) - origin[0],
+            Vec4::from_slice(&self.y[j..j + 4]) - origin[1],
+            Vec4::from_slice(&self.z[j..j + 4]) - origin[2],
+        ]
+    }
+}
+
+/// `p` splatted, one 4-lane vector per axis.
+#[inline]
+pub fn splat3(p: Vec3) -> [Vec4; 3] {
+    [Vec4::splat(p.x), Vec4::splat(p.y), Vec4::splat(p.z)]
 }
 
 #[cfg(test)]

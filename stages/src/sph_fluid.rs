@@ -5,7 +5,7 @@
 //! walls and the ice voxels (ice is static, as in the paper). Symplectic Euler with adaptive
 //! substeps limited by CFL and by the largest acceleration; the count is in the report.
 
-use icemelt_framework::glam::Vec3;
+use icemelt_framework::glam::{BVec4A, Mat4, Vec3, Vec4};
 use icemelt_framework::lattice::FACES;
 use icemelt_framework::scene::Facing;
 use icemelt_framework::{
@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::constants::RHO_WATER;
 use crate::device_tables::{kernel, DeviceGrid, GRID_KERNELS};
 use crate::fields::*;
-use crate::neighbours::Grid;
+use crate::neighbours::{splat3, Columns, Grid};
 use icemelt_framework::gpu::{groups, Gpu};
 use icemelt_framework::wgpu;
 
@@ -341,97 +341,97 @@ impl Stage for SphFluid {
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
-        let g = scene.gravity;
         let (lo, hi) = (scene.domain.min, scene.domain.max);
         let water: Vec<usize> = water_indices(&ctx.read::<u32>(PHASE.name)?)
             .into_iter()
             .map(|i| i as usize)
             .collect();
         let nw = water.len();
-        let (mass, ext): (Vec<f32>, Vec<Vec3>) = {
-            let (m, e) = (
+        // `slots.ids[k]`: the frame's water index of the particle now at slot k (slots are
+        // re-sorted by grid cell every substep so that neighbour queries read contiguous memory).
+        let mut slots = {
+            let (p, u, m, e) = (
+                ctx.read::<Vec3>(POSITION.name)?,
+                ctx.read::<Vec3>(VELOCITY.name)?,
                 ctx.read::<f32>(MASS.name)?,
                 ctx.read::<Vec3>(EXTERNAL_ACCEL.name)?,
             );
-            (
-                water.iter().map(|&i| m[i]).collect(),
-                water.iter().map(|&i| e[i]).collect(),
-            )
+            Slots {
+                x: water.iter().map(|&i| p[i]).collect(),
+                v: water.iter().map(|&i| u[i]).collect(),
+                ext: water.iter().map(|&i| e[i]).collect(),
+                mass: water.iter().map(|&i| m[i]).collect(),
+                ids: (0..nw as u32).collect(),
+                columns: Columns::default(),
+            }
         };
         // Particle spacing from the (largest) water-particle volume.
-        let vmax_particle = mass.iter().fold(0.0f32, |a, &m| a.max(m)) as f64 / RHO_WATER;
+        let vmax_particle = slots.mass.iter().fold(0.0f32, |a, &m| a.max(m)) as f64 / RHO_WATER;
         let spacing = vmax_particle.cbrt() as f32;
         let h = self.support * spacing;
-        let radius = 0.5 * spacing;
-        let (mut x, mut v): (Vec<Vec3>, Vec<Vec3>) = {
-            let (p, u) = (
-                ctx.read::<Vec3>(POSITION.name)?,
-                ctx.read::<Vec3>(VELOCITY.name)?,
-            );
-            (
-                water.iter().map(|&i| p[i]).collect(),
-                water.iter().map(|&i| u[i]).collect(),
-            )
-        };
         let mut rho = vec![RHO_WATER as f32; nw];
         let cs2 = self.sound_speed * self.sound_speed;
         let rho0 = RHO_WATER as f32;
         let spiky = -45.0 / (std::f32::consts::PI * h.powi(6));
         let visc = 45.0 / (std::f32::consts::PI * h.powi(6));
+        let poly6_scale = 315.0 / (64.0 * std::f32::consts::PI * h.powi(9));
+        let (gravity, viscosity) = (scene.gravity, self.viscosity);
         let dt_total = ctx.dt() as f32;
-        let planes = scene.planes.clone();
+        let walls = Walls {
+            planes: &scene.planes,
+            lattice: lat,
+            lo,
+            hi,
+            radius: 0.5 * spacing,
+            restitution: self.restitution,
+        };
         let mut t = 0.0f32;
         let (mut steps, mut fastest) = (0u32, 0.0f32);
-        // `ids[k]`: the frame's water index of the particle now at slot k (slots are re-sorted
-        // by grid cell every substep so that neighbour queries read contiguous memory).
-        let mut ids: Vec<u32> = (0..nw as u32).collect();
-        let (mut mass, mut ext) = (mass, ext);
-        let mut pairs = HalfPairs::default();
+        let (mut pairs, mut spare) = (HalfPairs::default(), Slots::default());
+        let (mut me, mut acc) = (Vec::with_capacity(nw), vec![Vec3::ZERO; nw]);
         let mut grid = Grid::build(&[], lo, hi, h);
+        // The water's bounding box and largest speed; after the first substep, what the
+        // integration found.
+        let mut reach = slots
+            .x
+            .iter()
+            .zip(&slots.v)
+            .map(|(&x, v)| Reach::of(x, v.length()))
+            .fold(Reach::EMPTY, Reach::join);
         while t < dt_total {
             // Cells of h over the water's bounding box (not the domain: a tall domain with a
             // thin pool would otherwise mostly count empty cells). Cells of h/2, or rows
             // split along x and trimmed to the support, read 40-60% fewer candidates but
             // measured no faster: the runs get short.
-            let (blo, bhi) = x.iter().fold((hi, lo), |(a, b), &p| (a.min(p), b.max(p)));
-            grid.rebuild(&x, blo.max(lo), bhi.min(hi).max(blo.max(lo)), h);
-            let grid = &grid;
-            let order = &grid.sorted;
-            let gather =
-                |a: &[Vec3]| -> Vec<Vec3> { order.iter().map(|&k| a[k as usize]).collect() };
-            (x, v, ext) = (gather(&x), gather(&v), gather(&ext));
-            mass = order.iter().map(|&k| mass[k as usize]).collect();
-            ids = order.iter().map(|&k| ids[k as usize]).collect();
+            let blo = reach.lo.max(lo);
+            grid.rebuild(&slots.x, blo, reach.hi.min(hi).max(blo), h);
+            slots.sort(&grid.sorted, &mut spare);
+            let (x, v, mass) = (&slots.x, &slots.v, &slots.mass);
             // Each pair within h is visited once, from its lower slot (see [`HalfPairs`]).
-            let poly6_scale = 315.0 / (64.0 * std::f32::consts::PI * h.powi(9));
-            pairs.densities(grid, &x, &mass, h, &mut rho);
-            for r in &mut rho {
-                *r = (*r * poly6_scale).max(1e-6);
-            }
+            pairs.densities(&grid, (x, &slots.columns), mass, h, &mut rho);
             // Everything a neighbour contributes, in one 32-byte record per particle.
-            let me: Vec<Neighbour> = (0..nw)
-                .into_par_iter()
-                .map(|i| Neighbour {
-                    x: x[i],
-                    p: cs2 * (rho[i] - rho0).max(0.0),
-                    v: v[i],
-                    vol: mass[i] / rho[i],
+            rho.par_iter_mut()
+                .enumerate()
+                .map(|(i, r)| {
+                    *r = (*r * poly6_scale).max(1e-6);
+                    Neighbour::new(x[i], cs2 * (*r - rho0).max(0.0), v[i], mass[i] / *r)
                 })
-                .collect();
+                .collect_into_vec(&mut me);
             let sums = pairs.forces(&me, h);
             // Spiky pressure gradient and viscosity Laplacian, constants applied here.
-            let acc: Vec<Vec3> = (0..nw)
-                .into_par_iter()
-                .map(|i| {
-                    sums[i][0] * (-spiky / (2.0 * rho[i]))
-                        + sums[i][1] * (self.viscosity * visc / rho[i])
-                        + g
-                        + ext[i]
+            let amax = acc
+                .par_iter_mut()
+                .enumerate()
+                .map(|(i, a)| {
+                    *a = sums[i][0] * (-spiky / (2.0 * rho[i]))
+                        + sums[i][1] * (viscosity * visc / rho[i])
+                        + gravity
+                        + slots.ext[i];
+                    a.length()
                 })
-                .collect();
-            let vmax = v.iter().map(|u| u.length()).fold(0.0f32, f32::max);
+                .reduce(|| 0.0, f32::max);
+            let vmax = reach.speed;
             fastest = fastest.max(vmax);
-            let amax = acc.iter().map(|a| a.length()).fold(0.0f32, f32::max);
             let dt = self.substep(h, vmax, amax).min(dt_total - t);
             if dt <= 0.0 || !dt.is_finite() {
                 break;
@@ -440,73 +440,20 @@ impl Stage for SphFluid {
             if steps > self.max_substeps {
                 return Err(self.too_many_substeps(dt_total, vmax));
             }
-            x.par_iter_mut()
-                .zip(v.par_iter_mut())
+            reach = slots
+                .x
+                .par_iter_mut()
+                .zip(slots.v.par_iter_mut())
                 .zip(acc.par_iter())
-                .for_each(|((xr, vr), ai)| {
-                    let x0 = *xr;
-                    let mut vi = *vr + *ai * dt;
-                    let mut xi = x0 + vi * dt;
-                    // Planes.
-                    for p in &planes {
-                        let inside = p.rect.is_none_or(|(a, b)| {
-                            xi.x >= a.x && xi.x <= b.x && xi.z >= a.y && xi.z <= b.y
-                        });
-                        if !inside {
-                            continue;
-                        }
-                        match p.facing {
-                            Facing::Up if x0.y >= p.height - radius && xi.y < p.height + radius => {
-                                xi.y = p.height + radius;
-                                vi.y = -self.restitution * vi.y.min(0.0);
-                            }
-                            Facing::Down
-                                if x0.y <= p.height + radius && xi.y > p.height - radius =>
-                            {
-                                xi.y = p.height - radius;
-                                vi.y = -self.restitution * vi.y.max(0.0);
-                            }
-                            _ => {}
-                        }
-                    }
-                    // Ice voxels: a particle that ends inside one leaves through its nearest open face.
-                    let c = lat.cell_of_point(xi);
-                    if lat.occupied(c) {
-                        let local = (xi - lat.centre(c)) / lat.spacing;
-                        let mut best: Option<(f32, icemelt_framework::glam::IVec3)> = None;
-                        for d in FACES {
-                            if lat.occupied(c + d) {
-                                continue;
-                            }
-                            let depth = 0.5 - local.dot(d.as_vec3());
-                            if best.is_none_or(|(b, _)| depth < b) {
-                                best = Some((depth, d));
-                            }
-                        }
-                        if let Some((depth, d)) = best {
-                            let n = d.as_vec3();
-                            xi += n * (depth * lat.spacing + 1e-4 * lat.spacing);
-                            let vn = vi.dot(n);
-                            if vn < 0.0 {
-                                vi -= (1.0 + self.restitution) * vn * n;
-                            }
-                        }
-                    }
-                    // Domain walls.
-                    for k in 0..3 {
-                        if xi[k] < lo[k] + radius {
-                            xi[k] = lo[k] + radius;
-                            vi[k] = -self.restitution * vi[k].min(0.0);
-                        } else if xi[k] > hi[k] - radius {
-                            xi[k] = hi[k] - radius;
-                            vi[k] = -self.restitution * vi[k].max(0.0);
-                        }
-                    }
-                    *xr = xi;
-                    *vr = vi;
-                });
+                .map(|((x, v), a)| {
+                    let vi = *v + *a * dt;
+                    (*x, *v) = walls.collide(*x, *x + vi * dt, vi);
+                    Reach::of(*x, v.length())
+                })
+                .reduce(|| Reach::EMPTY, Reach::join);
             t += dt;
         }
+        let Slots { x, v, ids, .. } = slots;
         {
             let mut p = ctx.write::<Vec3>(POSITION.name)?;
             let mut u = ctx.write::<Vec3>(VELOCITY.name)?;
@@ -525,17 +472,206 @@ impl Stage for SphFluid {
     }
 }
 
-/// What one particle contributes to its neighbours' SPH forces.
-struct Neighbour {
+/// The water's state per slot; [`Slots::sort`] puts the slots in the grid's order.
+#[derive(Default)]
+struct Slots {
     /// Position, m.
-    x: Vec3,
-    /// Pressure c_s^2 max(rho - rho_0, 0), Pa.
-    p: f32,
+    x: Vec<Vec3>,
     /// Velocity, m/s.
-    v: Vec3,
-    /// Volume m / rho, m^3.
-    vol: f32,
+    v: Vec<Vec3>,
+    /// Acceleration left by interaction stages, m/s^2.
+    ext: Vec<Vec3>,
+    /// Mass, kg.
+    mass: Vec<f32>,
+    /// The frame's water index of the particle in each slot.
+    ids: Vec<u32>,
+    /// `x` by axis.
+    columns: Columns,
 }
+
+impl Slots {
+    /// Slot k takes what slot `order[k]` held (one parallel pass, through `spare`'s buffers).
+    fn sort(&mut self, order: &[u32], spare: &mut Slots) {
+        let n = order.len();
+        spare.x.resize(n, Vec3::ZERO);
+        spare.v.resize(n, Vec3::ZERO);
+        spare.ext.resize(n, Vec3::ZERO);
+        spare.mass.resize(n, 0.0);
+        spare.ids.resize(n, 0);
+        let c = &mut spare.columns;
+        for axis in [&mut c.x, &mut c.y, &mut c.z] {
+            axis.resize(n, 0.0);
+        }
+        let columns =
+            c.x.par_iter_mut()
+                .zip(c.y.par_iter_mut())
+                .zip(c.z.par_iter_mut());
+        spare
+            .x
+            .par_iter_mut()
+            .zip(spare.v.par_iter_mut())
+            .zip(spare.ext.par_iter_mut())
+            .zip(spare.mass.par_iter_mut())
+            .zip(spare.ids.par_iter_mut())
+            .zip(columns)
+            .zip(order.par_iter())
+            .for_each(|((((((x, v), e), m), id), ((cx, cy), cz)), &k)| {
+                let k = k as usize;
+                (*x, *v, *e, *m, *id) =
+                    (self.x[k], self.v[k], self.ext[k], self.mass[k], self.ids[k]);
+                (*cx, *cy, *cz) = (x.x, x.y, x.z);
+            });
+        std::mem::swap(self, spare);
+    }
+}
+
+/// The water's bounding box (m) and largest speed (m/s), joined over particles in any order.
+#[derive(Clone, Copy)]
+struct Reach {
+    lo: Vec3,
+    hi: Vec3,
+    speed: f32,
+}
+
+impl Reach {
+    /// Nothing yet.
+    const EMPTY: Reach = Reach {
+        lo: Vec3::INFINITY,
+        hi: Vec3::NEG_INFINITY,
+        speed: 0.0,
+    };
+
+    /// One particle at `x` moving at `speed`.
+    fn of(x: Vec3, speed: f32) -> Reach {
+        Reach {
+            lo: x,
+            hi: x,
+            speed,
+        }
+    }
+
+    /// Both.
+    fn join(a: Reach, b: Reach) -> Reach {
+        Reach {
+            lo: a.lo.min(b.lo),
+            hi: a.hi.max(b.hi),
+            speed: a.speed.max(b.speed),
+        }
+    }
+}
+
+/// What a water particle collides with: floors, tables and ceilings, the ice voxels and the
+/// domain walls.
+struct Walls<'a> {
+    planes: &'a [icemelt_framework::scene::Plane],
+    lattice: &'a icemelt_framework::lattice::Lattice,
+    /// Domain, m.
+    lo: Vec3,
+    hi: Vec3,
+    /// Particle radius, m.
+    radius: f32,
+    /// Fraction of the normal velocity kept.
+    restitution: f32,
+}
+
+impl Walls<'_> {
+    /// A particle moving from `x0` to `xi` with velocity `vi`, after the collisions: the
+    /// corrected position and velocity.
+    fn collide(&self, x0: Vec3, mut xi: Vec3, mut vi: Vec3) -> (Vec3, Vec3) {
+        let (radius, lat, e) = (self.radius, self.lattice, self.restitution);
+        for p in self.planes {
+            let inside = p
+                .rect
+                .is_none_or(|(a, b)| xi.x >= a.x && xi.x <= b.x && xi.z >= a.y && xi.z <= b.y);
+            if !inside {
+                continue;
+            }
+            match p.facing {
+                Facing::Up if x0.y >= p.height - radius && xi.y < p.height + radius => {
+                    xi.y = p.height + radius;
+                    vi.y = -e * vi.y.min(0.0);
+                }
+                Facing::Down if x0.y <= p.height + radius && xi.y > p.height - radius => {
+                    xi.y = p.height - radius;
+                    vi.y = -e * vi.y.max(0.0);
+                }
+                _ => {}
+            }
+        }
+        // Ice voxels: a particle that ends inside one leaves through its nearest open face.
+        let c = lat.cell_of_point(xi);
+        if lat.occupied(c) {
+            let local = (xi - lat.centre(c)) / lat.spacing;
+            let mut best: Option<(f32, icemelt_framework::glam::IVec3)> = None;
+            for d in FACES {
+                if lat.occupied(c + d) {
+                    continue;
+                }
+                let depth = 0.5 - local.dot(d.as_vec3());
+                if best.is_none_or(|(b, _)| depth < b) {
+                    best = Some((depth, d));
+                }
+            }
+            if let Some((depth, d)) = best {
+                let n = d.as_vec3();
+                xi += n * (depth * lat.spacing + 1e-4 * lat.spacing);
+                let vn = vi.dot(n);
+                if vn < 0.0 {
+                    vi -= (1.0 + e) * vn * n;
+                }
+            }
+        }
+        for k in 0..3 {
+            if xi[k] < self.lo[k] + radius {
+                xi[k] = self.lo[k] + radius;
+                vi[k] = -e * vi[k].min(0.0);
+            } else if xi[k] > self.hi[k] - radius {
+                xi[k] = self.hi[k] - radius;
+                vi[k] = -e * vi[k].max(0.0);
+            }
+        }
+        (xi, vi)
+    }
+}
+
+/// What one particle contributes to its neighbours' SPH forces, as two 4-lane vectors (the
+/// force pass loads four partners' records and transposes them).
+struct Neighbour {
+    /// Position, m (x, y, z), and pressure c_s^2 max(rho - rho_0, 0), Pa (w).
+    xp: Vec4,
+    /// Velocity, m/s (x, y, z), and volume m / rho, m^3 (w).
+    vv: Vec4,
+}
+
+impl Neighbour {
+    /// The record of a particle at `x` (m) with pressure `p` (Pa), velocity `v` (m/s) and
+    /// volume `vol` (m^3).
+    fn new(x: Vec3, p: f32, v: Vec3, vol: f32) -> Neighbour {
+        Neighbour {
+            xp: x.extend(p),
+            vv: v.extend(vol),
+        }
+    }
+}
+
+/// For each 4-bit lane mask, its set lanes in order (then padding): the density pass appends
+/// the candidates within h of a group of four with one 4-wide store.
+const PACKED_LANES: [[u32; 4]; 16] = {
+    let mut table = [[0u32; 4]; 16];
+    let mut mask = 0;
+    while mask < 16 {
+        let (mut lane, mut n) = (0, 0);
+        while lane < 4 {
+            if mask & (1 << lane) != 0 {
+                table[mask][n] = lane as u32;
+                n += 1;
+            }
+            lane += 1;
+        }
+        mask += 1;
+    }
+    table
+};
 
 /// Particles per task of the pair passes.
 const PAIR_CHUNK: usize = 256;
@@ -572,13 +708,20 @@ struct PairTask {
 impl HalfPairs {
     /// Unscaled poly6 sums `sum_j m_j (h^2 - r_ij^2)^3` (self included) into `rho`, and the
     /// partner lists that [`HalfPairs::forces`] then reads. `x` must be in the grid's order.
-    fn densities(&mut self, grid: &Grid, x: &[Vec3], mass: &[f32], h: f32, rho: &mut [f32]) {
+    fn densities(
+        &mut self,
+        grid: &Grid,
+        (x, columns): (&[Vec3], &Columns),
+        mass: &[f32],
+        h: f32,
+        rho: &mut [f32],
+    ) {
         let n = x.len();
         self.tasks
             .resize_with(n.div_ceil(PAIR_CHUNK), PairTask::default);
         self.tasks.par_iter_mut().enumerate().for_each(|(t, task)| {
             let slots = t * PAIR_CHUNK..((t + 1) * PAIR_CHUNK).min(n);
-            task.densities(slots, grid, x, mass, h)
+            task.densities(slots, grid, (x, columns), mass, h)
         });
         rho.fill(0.0);
         gather_partials(rho, &self.tasks, |t| &t.rho, |a, b| *a += b);
@@ -613,7 +756,7 @@ impl PairTask {
         &mut self,
         slots: std::ops::Range<usize>,
         grid: &Grid,
-        x: &[Vec3],
+        (x, columns): (&[Vec3], &Columns),
         mass: &[f32],
         h: f32,
     ) {
@@ -622,38 +765,62 @@ impl PairTask {
         self.first = first;
         self.ends.clear();
         self.rho.clear();
-        self.rho.resize(grid.reach(x[slots.end - 1]) - first, 0.0);
+        // Three slots of slack: a last group of four may reach past the task's reach.
+        self.rho
+            .resize(grid.reach(x[slots.end - 1]) - first + 3, 0.0);
+        let (h2v, zero, n) = (Vec4::splat(h2), Vec4::ZERO, x.len());
+        let lane = Vec4::new(0.0, 1.0, 2.0, 3.0);
         let mut k = 0usize;
         for i in slots {
             let (xi, mi) = (x[i], mass[i]);
             let rows = grid.rows(xi).map(|r| r.start.max(i + 1)..r.end);
             let most = k + rows.iter().map(|r| r.len()).sum::<usize>();
-            if self.flat.len() < most {
+            if self.flat.len() < most + 4 {
                 self.flat.resize(most + 1024, 0);
             }
+            let (centre, miv) = (splat3(xi), Vec4::splat(mi));
+            // Four candidates at a time (a short last group masked): the partner's density
+            // gets its term in place, the particle's own sum is kept in four lanes (added up
+            // in a fixed order below).
+            let mut lanes = Vec4::ZERO;
             let mut s = mi * (h2 * h2 * h2);
             let (rho, flat) = (&mut self.rho[..], &mut self.flat[..]);
             for run in rows.into_iter().filter(|r| !r.is_empty()) {
-                let candidates = x[run.clone()].iter().zip(&mass[run.clone()]);
-                let out = &mut rho[run.start - first..run.end - first];
-                let list = &mut flat[k..k + run.len()];
-                let mut kept = 0usize;
-                for (((xj, mj), o), j) in candidates.zip(out).zip(run.start as u32..) {
-                    let r2 = xi.distance_squared(*xj);
-                    // Poly6 is exactly zero beyond h: every candidate is summed without a
-                    // branch, and kept in the list only when within h.
+                let mut j = run.start;
+                while j < run.end && j + 4 <= n {
+                    let [dx, dy, dz] = columns.offsets4(j, centre);
+                    let r2 = dx * dx + dy * dy + dz * dz;
+                    let inside = lane.cmplt(Vec4::splat((run.end - j) as f32));
+                    // Poly6 is exactly zero beyond h: every candidate is summed, and kept in
+                    // the list only when within h (stored always, counted only when kept).
+                    let q = Vec4::select(inside, (h2v - r2).max(zero), zero);
+                    let w = q * q * q;
+                    lanes += Vec4::from_slice(&mass[j..j + 4]) * w;
+                    let o = &mut rho[j - first..j - first + 4];
+                    (Vec4::from_slice(o) + miv * w).write_to_slice(o);
+                    let within = (r2.cmplt(h2v) & inside).bitmask();
+                    let picked = &PACKED_LANES[within as usize];
+                    for (f, &l) in flat[k..k + 4].iter_mut().zip(picked) {
+                        *f = j as u32 + l;
+                    }
+                    k += within.count_ones() as usize;
+                    j += 4;
+                }
+                // The last slots of all, one at a time.
+                for j in j..run.end {
+                    let r2 = xi.distance_squared(x[j]);
                     let q = (h2 - r2).max(0.0);
                     let w = q * q * q;
-                    s += mj * w;
-                    *o += mi * w;
-                    list[kept] = j;
-                    kept += (r2 < h2) as usize;
+                    s += mass[j] * w;
+                    rho[j - first] += mi * w;
+                    flat[k] = j as u32;
+                    k += (r2 < h2) as usize;
                 }
-                k += kept;
             }
-            self.rho[i - first] += s;
+            self.rho[i - first] += s + lanes.element_sum();
             self.ends.push(k as u32);
         }
+        self.rho.truncate(self.rho.len() - 3);
     }
 
     /// [`HalfPairs::forces`] for this task's particles.
@@ -662,31 +829,80 @@ impl PairTask {
         let first = self.first;
         self.forces.clear();
         self.forces.resize(self.rho.len(), [Vec3::ZERO; 2]);
+        let (hv, tiny) = (Vec4::splat(h), Vec4::splat(1e-9));
         let mut a = 0usize;
         for (i, &end) in (first..).zip(&self.ends) {
             let o = &me[i];
-            let (mut ap, mut av) = (Vec3::ZERO, Vec3::ZERO);
-            for &j in &self.flat[a..end as usize] {
-                let j = j as usize;
-                let n = &me[j];
-                let d = o.x - n.x;
-                let r = d.length();
-                let q = h - r;
-                let dir = if r > 1e-9 { d * (1.0 / r) } else { Vec3::Y };
-                let t = ((o.p + n.p) * q * q) * dir;
-                let u = q * (n.v - o.v);
-                ap += n.vol * t;
-                av += n.vol * u;
-                let other = &mut self.forces[j - first];
-                other[0] -= o.vol * t;
-                other[1] -= o.vol * u;
+            let (ox, oy, oz, op) = splat4(o.xp);
+            let (ovx, ovy, ovz, ovol) = splat4(o.vv);
+            let [mut ax, mut ay, mut az, mut bx, mut by, mut bz] = [Vec4::ZERO; 6];
+            // Four partners at a time; a short last group is filled with the particle itself,
+            // whose lanes are masked to zero.
+            for group in self.flat[a..end as usize].chunks(4) {
+                let js: [usize; 4] =
+                    std::array::from_fn(|l| group.get(l).map_or(i, |&j| j as usize));
+                let [x, y, z, p] = transpose(js.map(|j| me[j].xp));
+                let [vx, vy, vz, vol] = transpose(js.map(|j| me[j].vv));
+                let (dx, dy, dz) = (ox - x, oy - y, oz - z);
+                let r = (dx * dx + dy * dy + dz * dz).map(f32::sqrt);
+                let valid = Vec4::select(
+                    BVec4A::new(true, group.len() > 1, group.len() > 2, group.len() > 3),
+                    Vec4::ONE,
+                    Vec4::ZERO,
+                );
+                let q = (hv - r) * valid;
+                let apart = r.cmpgt(tiny);
+                let inv = Vec4::ONE / r;
+                let (ux, uy, uz) = (
+                    Vec4::select(apart, dx * inv, Vec4::ZERO),
+                    Vec4::select(apart, dy * inv, Vec4::ONE),
+                    Vec4::select(apart, dz * inv, Vec4::ZERO),
+                );
+                let s = (op + p) * q * q;
+                let (tx, ty, tz) = (s * ux, s * uy, s * uz);
+                let (wx, wy, wz) = (q * (vx - ovx), q * (vy - ovy), q * (vz - ovz));
+                ax += vol * tx;
+                ay += vol * ty;
+                az += vol * tz;
+                bx += vol * wx;
+                by += vol * wy;
+                bz += vol * wz;
+                // Back to one vector per partner (lane l of each) for the partners' sums.
+                let t = transpose([ovol * tx, ovol * ty, ovol * tz, Vec4::ZERO]);
+                let w = transpose([ovol * wx, ovol * wy, ovol * wz, Vec4::ZERO]);
+                for (l, &j) in js.iter().enumerate().take(group.len()) {
+                    let other = &mut self.forces[j - first];
+                    other[0] -= t[l].truncate();
+                    other[1] -= w[l].truncate();
+                }
             }
             let own = &mut self.forces[i - first];
-            own[0] += ap;
-            own[1] += av;
+            let sum = |a: Vec4, b: Vec4, c: Vec4| {
+                Vec3::new(a.element_sum(), b.element_sum(), c.element_sum())
+            };
+            own[0] += sum(ax, ay, az);
+            own[1] += sum(bx, by, bz);
             a = end as usize;
         }
     }
+}
+
+/// The four lanes of `v`, each splatted.
+#[inline]
+fn splat4(v: Vec4) -> (Vec4, Vec4, Vec4, Vec4) {
+    (
+        Vec4::splat(v.x),
+        Vec4::splat(v.y),
+        Vec4::splat(v.z),
+        Vec4::splat(v.w),
+    )
+}
+
+/// Four records as four lane vectors: x of each, then y, z and w.
+#[inline]
+fn transpose(rows: [Vec4; 4]) -> [Vec4; 4] {
+    let m = Mat4::from_cols(rows[0], rows[1], rows[2], rows[3]).transpose();
+    [m.x_axis, m.y_axis, m.z_axis, m.w_axis]
 }
 
 /// Adds every task's partial sums into `out`, slot by slot in task order (parallel over runs
@@ -735,11 +951,10 @@ mod tests {
         let mass: Vec<f32> = (0..n).map(|_| rng.random_range(0.5..1.5)).collect();
         let me = x
             .iter()
-            .map(|&x| Neighbour {
-                x,
-                p: rng.random_range(0.0..2.0),
-                v: Vec3::new(rng.random(), rng.random(), rng.random()),
-                vol: rng.random_range(0.5..1.5),
+            .map(|&x| {
+                let p = rng.random_range(0.0..2.0);
+                let v = Vec3::new(rng.random(), rng.random(), rng.random());
+                Neighbour::new(x, p, v, rng.random_range(0.5..1.5))
             })
             .collect();
         (grid, x, mass, me)
@@ -751,7 +966,9 @@ mod tests {
         let (grid, x, mass, me) = cloud(n, h);
         let mut pairs = HalfPairs::default();
         let mut rho = vec![0.0; n];
-        pairs.densities(&grid, &x, &mass, h, &mut rho);
+        let mut columns = Columns::default();
+        columns.fill(&x);
+        pairs.densities(&grid, (&x, &columns), &mass, h, &mut rho);
         let sums = pairs.forces(&me, h);
         let mut counted = 0usize;
         for i in 0..n {
@@ -770,8 +987,8 @@ mod tests {
                 let (a, b) = (&me[i], &me[j]);
                 let q = (h - dist) as f64;
                 for k in 0..3 {
-                    p[k] += (b.vol * (a.p + b.p) * d[k] / dist) as f64 * q * q;
-                    v[k] += (b.vol * (b.v[k] - a.v[k])) as f64 * q;
+                    p[k] += (b.vv.w * (a.xp.w + b.xp.w) * d[k] / dist) as f64 * q * q;
+                    v[k] += (b.vv.w * (b.vv[k] - a.vv[k])) as f64 * q;
                 }
             }
             assert!(
@@ -800,7 +1017,9 @@ mod tests {
             pool.install(|| {
                 let mut pairs = HalfPairs::default();
                 let mut rho = vec![0.0; n];
-                pairs.densities(&grid, &x, &mass, h, &mut rho);
+                let mut columns = Columns::default();
+                columns.fill(&x);
+                pairs.densities(&grid, (&x, &columns), &mass, h, &mut rho);
                 let sums = pairs.forces(&me, h);
                 let bits = |v: Vec3| v.to_array().map(f32::to_bits);
                 let rho: Vec<u32> = rho.iter().map(|r| r.to_bits()).collect();

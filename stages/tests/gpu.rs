@@ -355,12 +355,15 @@ fn attraction_on_the_gpu_matches_the_cpu_and_the_coupled_flow_stays_sane() {
         "{adapter}: attraction differs by {dext} of the largest"
     );
     // Longer, the 1/d pull makes the splash chaotic: on the CPU alone, moving one particle's
-    // start by 0.1 um moves the block's centre of mass by about 1.7 mm after 4 frames. So the
-    // coupled GPU run is held to the invariants (finite, inside the domain, out of the ice
-    // voxels: checked in `splash`) and its centre of mass to within 3x that spread of the
-    // CPU's.
+    // start by 0.1 um moves the block's centre of mass by 0.9-2.3 mm after 4 frames (one
+    // nudge says little: the largest of three is the spread). So the coupled GPU run is held
+    // to the invariants (finite, inside the domain, out of the ice voxels: checked in
+    // `splash`) and its centre of mass to within 3x that spread of the CPU's.
     let (xc, ..) = splash(None, 4, true, 0.0);
-    let (xn, ..) = splash(None, 4, true, 1e-7);
+    let nudged: Vec<Vec<Vec3>> = [1e-7, -1e-7, 3e-7]
+        .into_iter()
+        .map(|dx| splash(None, 4, true, dx).0)
+        .collect();
     let (xg, ..) = splash(Some(g), 4, true, 0.0);
     let centre = |x: &[Vec3]| x.iter().copied().sum::<Vec3>() / x.len() as f32;
     for p in &xg {
@@ -371,7 +374,10 @@ fn attraction_on_the_gpu_matches_the_cpu_and_the_coupled_flow_stays_sane() {
         );
     }
     let d = centre(&xc).distance(centre(&xg));
-    let spread = centre(&xc).distance(centre(&xn));
+    let spread = nudged
+        .iter()
+        .map(|xn| centre(&xc).distance(centre(xn)))
+        .fold(0.0f32, f32::max);
     eprintln!("{adapter}: coupled flow, centres of mass {d} m apart after 4 frames (CPU spread {spread} m)");
     assert!(
         spread > 0.0 && d < 3.0 * spread.max(1e-4),
