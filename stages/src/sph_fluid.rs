@@ -528,8 +528,11 @@ impl Slots {
 /// The water's bounding box (m) and largest speed (m/s), joined over particles in any order.
 #[derive(Clone, Copy)]
 struct Reach {
+    /// Lowest corner of the bounding box, m.
     lo: Vec3,
+    /// Highest corner, m.
     hi: Vec3,
+    /// Largest speed, m/s.
     speed: f32,
 }
 
@@ -565,8 +568,9 @@ impl Reach {
 struct Walls<'a> {
     planes: &'a [icemelt_framework::scene::Plane],
     lattice: &'a icemelt_framework::lattice::Lattice,
-    /// Domain, m.
+    /// Lowest corner of the domain, m.
     lo: Vec3,
+    /// Highest corner of the domain, m.
     hi: Vec3,
     /// Particle radius, m.
     radius: f32,
