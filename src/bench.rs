@@ -265,7 +265,8 @@ pub fn render_one(
         row.scene.trim_end_matches(".ron")
     ));
     let manifest = crate::manifest(&sim, &overrides, rayon::current_num_threads());
-    sim.start(&dir, manifest)?;
+    let run = crate::framework::run_dir::RunDir::claim(&dir)?;
+    sim.start_in(run.clone(), manifest)?;
     let mut samples: Vec<[f64; 5]> = vec![];
     let result = sim.run(None, |p| {
         let r = p.record;
@@ -279,7 +280,9 @@ pub fn render_one(
             samples.push([a, b, c, tris, water]);
         }
     });
-    let _ = std::fs::remove_dir_all(&dir);
+    drop(sim);
+    // Only what this run wrote there (proved by its file list), then the empty directory.
+    run.remove_all()?;
     result?;
     let col = |k: usize| samples.iter().map(|s| s[k]).collect::<Vec<_>>();
     Ok(RenderRow {

@@ -10,6 +10,7 @@ use serde::Serialize;
 
 use crate::framework::error::Error;
 use crate::framework::report::{FrameRecord, RunSummary};
+use crate::framework::run_dir::RunDir;
 use crate::framework::Simulation;
 use crate::stages::births::{WATER_BORN, WATER_BORN_AT_FLOOR};
 use crate::SceneSource;
@@ -262,6 +263,7 @@ pub struct CompareOptions {
 fn run_side(
     mut sim: Simulation,
     overrides: &[String],
+    parent: &RunDir,
     dir: &Path,
     threads: usize,
     progress: &mut dyn FnMut(&str, u32, u32),
@@ -269,7 +271,7 @@ fn run_side(
     let manifest = crate::manifest(&sim, overrides, threads);
     let dt = sim.scene.frame_time;
     let mut series = vec![Sample::from_record(0, 0.0, sim.record())];
-    sim.start(dir, manifest)?;
+    sim.start_in(parent.claim_nested(dir)?, manifest)?;
     let name = sim.scene.name.clone();
     let summary = sim.run(None, |p| {
         series.push(Sample::from_record(p.frame, p.frame as f64 * dt, p.record));
@@ -314,9 +316,11 @@ pub fn compare(
     } else {
         (name_a, name_b)
     };
+    let parent = RunDir::claim(&opts.out_dir)?;
     let side_a = run_side(
         sim_a,
         &overrides,
+        &parent,
         &opts.out_dir.join(dir_a),
         opts.threads,
         progress,
@@ -324,6 +328,7 @@ pub fn compare(
     let side_b = run_side(
         sim_b,
         &overrides,
+        &parent,
         &opts.out_dir.join(dir_b),
         opts.threads,
         progress,
@@ -332,21 +337,35 @@ pub fn compare(
         a: side_a,
         b: side_b,
     };
-    write_report(&cmp, &opts.out_dir)?;
+    write_report(&cmp, &parent)?;
     Ok(cmp)
 }
 
-/// Writes `compare.md`, `compare.json` and `compare.png` into `dir` (each atomically).
-pub fn write_report(cmp: &Comparison, dir: &Path) -> Result<(), Error> {
+/// Writes `compare.md`, `compare.json` and `compare.png` into run directory `run` (each
+/// whole or not at all, recorded in its file list).
+pub fn write_report(cmp: &Comparison, run: &RunDir) -> Result<(), Error> {
+    let dir = run.path();
     let io = |path: PathBuf| move |source| Error::Io { path, source };
     let md = dir.join("compare.md");
     let plot = dir.join("compare.png");
-    let plotted = crate::plot::ice_and_water(cmp, &plot)?;
-    crate::framework::atomic::write_atomic(&md, markdown(cmp, plotted).as_bytes())
+    let plotted = crate::plot::ice_and_water(cmp, &plot, run)?;
+    run.write(&md, markdown(cmp, plotted).as_bytes())
         .map_err(io(md.clone()))?;
     let json = dir.join("compare.json");
-    crate::framework::report::write_json(&json, cmp).map_err(io(json.clone()))?;
+    let text = serde_json::to_string_pretty(cmp).expect("serialisable");
+    run.write(&json, text.as_bytes())
+        .map_err(io(json.clone()))?;
     Ok(())
+}
+
+/// A fraction as a percentage with `digits` decimals; `-` where it is undefined (no water
+/// born, nothing melted), never `NaN%`.
+pub fn percent(x: f64, digits: usize) -> String {
+    if x.is_finite() {
+        format!("{:.digits$}%", 100.0 * x)
+    } else {
+        "-".into()
+    }
 }
 
 fn ratio(b: f64, a: f64) -> String {
@@ -380,13 +399,7 @@ pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
     let row = |s: &mut String, name: &str, x: String, y: String| {
         let _ = writeln!(s, "| {name} | {x} | {y} |");
     };
-    let pct = |x: f64| {
-        if x.is_finite() {
-            format!("{:.1}%", 100.0 * x)
-        } else {
-            "-".into()
-        }
-    };
+    let pct = |x: f64| percent(x, 1);
     row(
         &mut s,
         "water particles born",
@@ -416,14 +429,14 @@ pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
     row(
         &mut s,
         "largest one-frame loss (of initial volume)",
-        format!("{:.3}%", 100.0 * pa.largest_frame_loss),
-        format!("{:.3}%", 100.0 * pb.largest_frame_loss),
+        percent(pa.largest_frame_loss, 3),
+        percent(pb.largest_frame_loss, 3),
     );
     row(
         &mut s,
         "mean loss per melting frame",
-        format!("{:.3}%", 100.0 * pa.mean_frame_loss),
-        format!("{:.3}%", 100.0 * pb.mean_frame_loss),
+        percent(pa.mean_frame_loss, 3),
+        percent(pb.mean_frame_loss, 3),
     );
     row(
         &mut s,
@@ -612,6 +625,14 @@ mod tests {
         assert_eq!(p.water_particles_peak, 10.0);
         assert_eq!(p.mass_drift_max, 0.0);
         assert_eq!(p.energy_balance_max, 0.0);
+    }
+
+    #[test]
+    fn undefined_shares_print_as_a_dash_never_as_nan_percent() {
+        assert_eq!(percent(f64::NAN, 1), "-");
+        assert_eq!(percent(f64::INFINITY, 3), "-");
+        assert_eq!(percent(0.25, 1), "25.0%");
+        assert_eq!(percent(0.001234, 3), "0.123%");
     }
 
     #[test]

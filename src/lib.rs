@@ -66,6 +66,49 @@ pub fn load_plugins(specs: &[String]) -> Result<Vec<String>, Error> {
     Ok(names)
 }
 
+/// The `--max-memory` of this process, handed to every simulation [`prepare`] makes.
+static MAX_MEMORY: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+
+/// Sets the most memory a scene may need (`--max-memory`, bytes); `None` keeps the default,
+/// the memory available on the machine. Once per process.
+pub fn set_max_memory(bytes: Option<u64>) {
+    if let Some(b) = bytes {
+        let _ = MAX_MEMORY.set(b);
+    }
+}
+
+/// Parses a memory size: bytes, or a number with KB, MB, GB (powers of 1000) or KiB, MiB,
+/// GiB (powers of 1024), e.g. `512MiB`, `1.5GB`.
+pub fn parse_size(text: &str) -> Result<u64, String> {
+    let t = text.trim();
+    let split = t
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(t.len());
+    let (num, unit) = t.split_at(split);
+    let scale: f64 = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1.0,
+        "kb" | "k" => 1e3,
+        "mb" | "m" => 1e6,
+        "gb" | "g" => 1e9,
+        "kib" => 1024.0,
+        "mib" => 1024.0 * 1024.0,
+        "gib" => 1024.0 * 1024.0 * 1024.0,
+        _ => {
+            return Err(format!(
+                "'{text}': the unit must be B, KB, MB, GB, KiB, MiB or GiB"
+            ))
+        }
+    };
+    let n: f64 = num
+        .parse()
+        .map_err(|_| format!("'{text}' is not a size such as 512MiB or 2GB"))?;
+    let bytes = n * scale;
+    if !(1.0..1.8e19).contains(&bytes) {
+        return Err(format!("'{text}': must be at least 1 byte"));
+    }
+    Ok(bytes as u64)
+}
+
 /// Directory holding mesh files: `ICEMELT_MODELS`, default `models/`.
 pub fn model_dir() -> PathBuf {
     std::env::var_os("ICEMELT_MODELS")
@@ -109,6 +152,9 @@ pub fn prepare(
     let loaded = load(source, overrides, registry)?;
     let mut sim = Simulation::new(loaded, registry, model_dir())?;
     sim.set_gpu(GPU.get().cloned().flatten());
+    if let Some(&b) = MAX_MEMORY.get() {
+        sim.set_max_memory(Some(b));
+    }
     sim.init()?;
     Ok(sim)
 }
@@ -133,6 +179,7 @@ pub fn manifest(sim: &Simulation, overrides: &[String], threads: usize) -> Manif
         frames: sim.scene.frames,
         overrides: overrides.to_vec(),
         gpu_adapter: sim.gpu_adapter().map(str::to_string),
+        plugins: framework::plugin::loaded(),
     }
 }
 

@@ -4,6 +4,8 @@
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
@@ -31,6 +33,10 @@ struct Cli {
         global = true
     )]
     backend: icemelt::framework::gpu::Backend,
+    /// Most memory a scene may need (estimated before anything is allocated): bytes, or a
+    /// number with KB, MB, GB, KiB, MiB or GiB; default: the memory available on this machine.
+    #[arg(long, value_name = "SIZE", global = true, value_parser = icemelt::parse_size)]
+    max_memory: Option<u64>,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -172,6 +178,7 @@ struct RunArgs {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    icemelt::set_max_memory(cli.max_memory);
     let result = icemelt::load_plugins(&cli.plugins)
         .and_then(|_| icemelt::use_backend(cli.backend))
         .map_err(anyhow::Error::from)
@@ -183,6 +190,7 @@ fn main() -> ExitCode {
         });
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<Interrupted>().is_some() => ExitCode::from(130),
         Err(e) => {
             let bad_input = e
                 .downcast_ref::<SimError>()
@@ -372,21 +380,23 @@ fn compare(args: CompareArgs) -> Result<()> {
         })
     })?;
     if !quiet {
-        let (a, b) = (&cmp.a.physics, &cmp.b.physics);
-        println!(
-            "{}: {:.1}% of new water at the floor, largest frame loss {:.3}%, {:.2} ms/frame",
-            cmp.a.scene,
-            100.0 * a.share_born_at_floor,
-            100.0 * a.largest_frame_loss,
-            cmp.a.timing.simulation_ms_per_frame
-        );
-        println!(
-            "{}: {:.1}% of new water at the floor, largest frame loss {:.3}%, {:.2} ms/frame",
-            cmp.b.scene,
-            100.0 * b.share_born_at_floor,
-            100.0 * b.largest_frame_loss,
-            cmp.b.timing.simulation_ms_per_frame
-        );
+        for side in [&cmp.a, &cmp.b] {
+            let p = &side.physics;
+            let floor = if p.share_born_at_floor.is_finite() {
+                format!(
+                    "{} of new water at the floor",
+                    icemelt::compare::percent(p.share_born_at_floor, 1)
+                )
+            } else {
+                "no water particles born".to_string()
+            };
+            println!(
+                "{}: {floor}, largest frame loss {}, {:.2} ms/frame",
+                side.scene,
+                icemelt::compare::percent(p.largest_frame_loss, 3),
+                side.timing.simulation_ms_per_frame
+            );
+        }
     }
     println!("report written to {}", out.join("compare.md").display());
     Ok(())
@@ -429,6 +439,8 @@ fn study(args: StudyArgs) -> Result<()> {
         });
     }
     let threads = args.threads.unwrap_or_else(default_threads);
+    check_threads(threads, "--threads")?;
+    check_threads(args.jobs, "--jobs")?;
     let per_job = (threads / args.jobs).max(1);
     let out = args.out.unwrap_or_else(|| {
         let base = PathBuf::from("out/study").join(&spec.name);
@@ -470,17 +482,33 @@ fn default_threads() -> usize {
         .unwrap_or(1)
 }
 
+/// Most worker threads accepted: 4 per core. Results are the same on any thread count, so
+/// more only costs: on 2 cores, 8 threads already take 1.5x the time of 2, and 256 threads 75x
+/// (the idle workers spin before they sleep).
+fn max_threads() -> usize {
+    4 * default_threads()
+}
+
 fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
-    if threads == 0 {
-        anyhow::bail!(SimError::Output {
-            path: PathBuf::from("--threads"),
-            message: "must be at least 1".into()
-        });
-    }
+    check_threads(threads, "--threads")?;
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .context("cannot start worker threads")
+}
+
+fn check_threads(threads: usize, flag: &str) -> Result<()> {
+    if threads == 0 || threads > max_threads() {
+        anyhow::bail!(SimError::Output {
+            path: PathBuf::from(flag),
+            message: format!(
+                "must be between 1 and {} (4 per core on this machine's {} cores; results are the same on any thread count); got {threads}",
+                max_threads(),
+                default_threads()
+            )
+        });
+    }
+    Ok(())
 }
 
 fn check(scene: PathBuf, set: Vec<String>) -> Result<()> {
@@ -556,7 +584,8 @@ fn run_in_pool(args: RunArgs, source: SceneSource, threads: usize) -> Result<()>
     };
     let frames = sim.scene.frames;
     let progress = Progress::new(frames as u64, args.quiet);
-    let result = sim.run(None, |p| {
+    let stop = interrupt_flag()?;
+    let result = sim.run_until(None, &|| stop.load(Ordering::SeqCst), |p| {
         let counts = ["ice_particles", "water_particles"]
             .iter()
             .filter_map(|k| {
@@ -569,12 +598,55 @@ fn run_in_pool(args: RunArgs, source: SceneSource, threads: usize) -> Result<()>
         progress.frame(p.frame as u64, &counts);
     });
     progress.done();
-    let summary = result?;
+    let (summary, interrupted) = result?;
+    let shown = std::fs::canonicalize(&out).unwrap_or(out.clone());
+    if interrupted {
+        eprintln!(
+            "icemelt: interrupted after frame {} of {frames}; every file in {} is whole (timings.json covers the frames done){}",
+            sim.frame(),
+            shown.display(),
+            if sim.checkpoint_every() > 0 {
+                format!(
+                    "; continue with: icemelt run --resume {}",
+                    shown.display()
+                )
+            } else {
+                String::new()
+            }
+        );
+        anyhow::bail!(Interrupted);
+    }
     if !args.quiet {
         println!("{}", summary.table());
     }
-    println!("output written to {}", out.display());
+    println!("output written to {}", shown.display());
     Ok(())
+}
+
+/// A run stopped by SIGINT or SIGTERM after finishing its frame (exit code 130).
+#[derive(Debug)]
+struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted")
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
+/// A flag that SIGINT and SIGTERM set; a second signal while it is set ends the process at
+/// once with exit code 130 (every file is still whole: each is written atomically).
+fn interrupt_flag() -> Result<Arc<AtomicBool>> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let flag = Arc::new(AtomicBool::new(false));
+    for sig in [SIGINT, SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone())
+            .context("cannot install the interrupt handler")?;
+        signal_hook::flag::register(sig, flag.clone())
+            .context("cannot install the interrupt handler")?;
+    }
+    Ok(flag)
 }
 
 /// A progress bar on a terminal, plain lines (about every 10%) elsewhere, nothing with -q.
@@ -620,7 +692,9 @@ impl Progress {
         if let Some(b) = &self.bar {
             b.set_position(frame);
             b.set_message(counts.to_string());
-        } else if self.plain && (frame % (self.total / 10).max(1) == 0 || frame == self.total) {
+        } else if self.plain
+            && (frame.is_multiple_of((self.total / 10).max(1)) || frame == self.total)
+        {
             eprintln!("frame {frame}/{}: {counts}", self.total);
         }
     }

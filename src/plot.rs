@@ -11,6 +11,7 @@ use plotters::style::FontStyle;
 
 use crate::compare::{Comparison, Sample};
 use crate::framework::error::Error;
+use crate::framework::run_dir::RunDir;
 
 /// How the plot came out.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -62,9 +63,17 @@ fn draw_error(path: &Path, e: &dyn std::fmt::Display) -> Error {
     }
 }
 
-/// Renames the finished temporary PNG onto `path`; says whether it has text.
-fn publish(tmp: &Path, path: &Path, text: bool) -> Result<Plotted, Error> {
-    std::fs::rename(tmp, path).map_err(|source| Error::Io {
+/// Encodes the drawn RGB buffer as PNG and writes it to `path` through the run directory
+/// (whole or not at all); says whether it has text.
+fn publish(
+    rgb: &[u8],
+    (w, h): (u32, u32),
+    path: &Path,
+    run: &RunDir,
+    text: bool,
+) -> Result<Plotted, Error> {
+    let png = crate::stages::ray_tracer::encode_png(w, h, rgb).map_err(|e| draw_error(path, &e))?;
+    run.write(path, &png).map_err(|source| Error::Io {
         path: path.to_path_buf(),
         source,
     })?;
@@ -77,17 +86,18 @@ fn publish(tmp: &Path, path: &Path, text: bool) -> Result<Plotted, Error> {
 
 type Series<'a> = (&'a str, &'a [Sample], RGBColor);
 
-/// Draws the two panels into `path` (written to a temporary name, then renamed).
-pub fn ice_and_water(cmp: &Comparison, path: &Path) -> Result<Plotted, Error> {
+/// Draws the two panels into `path` (a file of run directory `run`).
+pub fn ice_and_water(cmp: &Comparison, path: &Path, run: &RunDir) -> Result<Plotted, Error> {
     let text = font();
-    let tmp = path.with_extension("tmp.png");
+    const SIZE: (u32, u32) = (900, 700);
+    let mut rgb = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
     let fail = |e: &dyn std::fmt::Display| draw_error(path, e);
     let series: [Series<'_>; 2] = [
         (&cmp.a.scene, &cmp.a.series, RGBColor(31, 119, 180)),
         (&cmp.b.scene, &cmp.b.series, RGBColor(214, 39, 40)),
     ];
     {
-        let root = BitMapBackend::new(&tmp, (900, 700)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
         root.fill(&WHITE).map_err(|e| fail(&e))?;
         let panels = root.split_evenly((2, 1));
         let t_max = series
@@ -98,7 +108,8 @@ pub fn ice_and_water(cmp: &Comparison, path: &Path) -> Result<Plotted, Error> {
         let water_max = series
             .iter()
             .flat_map(|s| s.1.iter().map(|x| x.water_particles))
-            .fold(1.0, f64::max);
+            // At least 10, so that whole-number labels stay distinct with little or no water.
+            .fold(10.0, f64::max);
         panel(
             &panels[0],
             text,
@@ -121,7 +132,7 @@ pub fn ice_and_water(cmp: &Comparison, path: &Path) -> Result<Plotted, Error> {
         .map_err(|e| fail(&e))?;
         root.present().map_err(|e| fail(&e))?;
     }
-    publish(&tmp, path, text)
+    publish(&rgb, SIZE, path, run, text)
 }
 
 /// The y value of a sample, given the whole series.
@@ -178,9 +189,14 @@ fn panel<DB: DrawingBackend>(
 
 /// The study plot: error against ms per frame, log-log, every point a dot with its knob
 /// values, the Pareto front joined by a line.
-pub fn error_vs_time(r: &crate::study::StudyResult, path: &Path) -> Result<Plotted, Error> {
+pub fn error_vs_time(
+    r: &crate::study::StudyResult,
+    path: &Path,
+    run: &RunDir,
+) -> Result<Plotted, Error> {
     let text = font();
-    let tmp = path.with_extension("tmp.png");
+    const SIZE: (u32, u32) = (900, 650);
+    let mut rgb = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
     let fail = |e: &dyn std::fmt::Display| draw_error(path, e);
     let pts: Vec<(f64, f64, String, bool)> = r
         .results
@@ -202,7 +218,7 @@ pub fn error_vs_time(r: &crate::study::StudyResult, path: &Path) -> Result<Plott
     let xr = range(&mut pts.iter().map(|p| p.0));
     let yr = range(&mut pts.iter().map(|p| p.1));
     {
-        let root = BitMapBackend::new(&tmp, (900, 650)).into_drawing_area();
+        let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
         root.fill(&WHITE).map_err(|e| fail(&e))?;
         let mut b = ChartBuilder::on(&root);
         b.margin(16);
@@ -248,5 +264,5 @@ pub fn error_vs_time(r: &crate::study::StudyResult, path: &Path) -> Result<Plott
         }
         root.present().map_err(|e| fail(&e))?;
     }
-    publish(&tmp, path, text)
+    publish(&rgb, SIZE, path, run, text)
 }

@@ -246,10 +246,13 @@ fn every_shipped_scene_checks() {
         if p.extension().is_some_and(|e| e == "ron") {
             let text = std::fs::read_to_string(&p).unwrap();
             if text.contains("Mesh(") && !models.is_dir() {
-                eprintln!(
-                    "SKIPPED {}: it needs the Stanford meshes; set ICEMELT_MODELS (none at {})",
+                let _ = std::io::Write::write_fmt(
+                    &mut std::io::stderr(),
+                    format_args!(
+                    "SKIPPED {}: it needs the Stanford meshes; set ICEMELT_MODELS (none at {})\n",
                     p.display(),
                     models.display()
+                ),
                 );
                 continue;
             }
@@ -376,7 +379,10 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
         );
         assert_eq!(o.status.code(), Some(2), "{err}");
         assert!(err.contains("--backend gpu: no GPU adapter found"), "{err}");
-        eprintln!("SKIPPED the GPU run: no adapter here");
+        let _ = std::io::Write::write_fmt(
+            &mut std::io::stderr(),
+            format_args!("SKIPPED the GPU run: no adapter here\n"),
+        );
     }
     let o = run(&["check", "configs/cube.ron", "--backend", "quantum"]);
     assert_eq!(o.status.code(), Some(2));

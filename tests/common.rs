@@ -99,7 +99,12 @@ fn tool_available(mut probe: Command, what: &str, install: &str, require: &str) 
         std::env::var_os(require).is_none(),
         "{require} is set but {what} is missing ({install})"
     );
-    eprintln!("SKIPPED: {what} is missing ({install}); .ci/run installs it and sets {require}");
+    let _ = std::io::Write::write_fmt(
+        &mut std::io::stderr(),
+        format_args!(
+            "SKIPPED: {what} is missing ({install}); .ci/run installs it and sets {require}\n"
+        ),
+    );
     false
 }
 

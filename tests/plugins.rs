@@ -32,6 +32,8 @@ fn plugin_dir() -> &'static Path {
                 "icemelt-fixture-wrong-interface",
                 "-p",
                 "icemelt-fixture-not-a-plugin",
+                "-p",
+                "icemelt-fixture-plain-integer",
                 "--target-dir",
             ])
             .arg(&target)
@@ -192,6 +194,16 @@ fn every_refusal_says_what_is_wrong() {
             icemelt::framework::plugin::FRAMEWORK_VERSION
         )
     );
+    // Its first four bytes are this icemelt's interface version, the rest zero: a host that
+    // trusted them would follow null string pointers.
+    let plain = lib("icemelt_fixture_plain_integer");
+    assert_eq!(
+        refused(plain.to_str().unwrap()),
+        format!(
+            "error: {}: its ICEMELT_PLUGIN is not an icemelt plugin declaration (no magic number); a plugin exports it with icemelt_framework::export_plugin!\n",
+            plain.display()
+        )
+    );
     let dir = tempfile::tempdir().unwrap();
     let junk = dir.path().join("libjunk.so");
     std::fs::write(&junk, "not a library").unwrap();
@@ -274,4 +286,58 @@ fn a_panicking_plugin_stage_stops_the_run_naming_it_and_keeps_earlier_outputs() 
         );
     }
     assert!(!out.join("particles/particles_00003.vtp").exists());
+}
+
+#[test]
+fn a_plugin_run_resumed_without_its_plugin_is_refused_naming_the_plugin() {
+    let hair_dryer = lib("icemelt_plugin_hair_dryer");
+    let h = hair_dryer.to_str().unwrap();
+    let (dir, scene) = scene_file(&DRYER_SCENE.replace("frames: 2", "frames: 100000"));
+    let out = dir.path().join("run");
+    let mut child = common::icemelt()
+        .args(["run", scene.to_str().unwrap(), "--plugin", h, "-q"])
+        .args(["--checkpoint-every", "1", "--out", out.to_str().unwrap()])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !out.join("checkpoint.bin").is_file() {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended");
+        assert!(t0.elapsed() < std::time::Duration::from_secs(120));
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert_eq!(child.wait().unwrap().code(), Some(130));
+    let manifest = std::fs::read_to_string(out.join("manifest.json")).unwrap();
+    assert!(manifest.contains("\"name\": \"hair-dryer\""), "{manifest}");
+    let o = run(&["run", "--resume", out.to_str().unwrap(), "-q"]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("the run used plugin 'hair-dryer'") && err.contains(&format!("--plugin {h}")),
+        "{err}"
+    );
+    // With it, the resume goes on (stopped again here: the scene is long).
+    let mut child = common::icemelt()
+        .args([
+            "run",
+            "--resume",
+            out.to_str().unwrap(),
+            "--plugin",
+            h,
+            "-q",
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    assert!(child.try_wait().unwrap().is_none(), "the resume stopped");
+    Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert_eq!(child.wait().unwrap().code(), Some(130));
 }

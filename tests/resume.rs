@@ -127,8 +127,9 @@ fn a_run_killed_and_resumed_ends_byte_for_byte_where_an_uninterrupted_one_does()
     assert_eq!(names, files(&killed), "the same files");
     assert!(names.iter().any(|f| f.starts_with("surface/")), "{names:?}");
     for f in &names {
-        // Wall-clock times differ between any two runs.
-        if f == "timings.json" {
+        // Wall-clock times differ between any two runs; the file lists name each process's
+        // temporary files.
+        if f == "timings.json" || f == ".icemelt-files" {
             continue;
         }
         assert!(
@@ -159,7 +160,7 @@ fn resume_refuses_what_it_cannot_continue() {
     // A damaged checkpoint.
     std::fs::write(
         d.path().join("checkpoint.bin"),
-        b"icemelt-ckpt-v1\n\x01\x02",
+        b"icemelt-ckpt-v2\n\x01\x02",
     )
     .unwrap();
     let o = run(&["run", "--resume", d.path().to_str().unwrap()]);

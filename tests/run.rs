@@ -249,7 +249,13 @@ fn default_scene_runs_with_no_arguments_and_says_where_its_output_went() {
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    assert!(String::from_utf8_lossy(&o.stdout).contains("output written to out/default"));
+    // The absolute path, so it can be pasted from any directory.
+    let abs = std::fs::canonicalize(d.path().join("out/default")).unwrap();
+    assert!(
+        stdout(&o).contains(&format!("output written to {}", abs.display())),
+        "{}",
+        stdout(&o)
+    );
     assert!(d.path().join("out/default/diagnostics.csv").is_file());
 }
 

@@ -5,13 +5,23 @@ import sys
 
 import vtk  # the official VTK package from PyPI
 
+errors = []
+
+
+def on_error(obj, event):
+    errors.append(event)
+
+
 out = []
 for path in sys.argv[1:]:
     r = vtk.vtkXMLPolyDataReader()
+    # The reader reports a malformed file (a piece without NumberOfPoints, ...) as an error
+    # event and still returns an empty output: catch both.
+    r.AddObserver("ErrorEvent", on_error)
     r.SetFileName(path)
     r.Update()
-    if r.GetErrorCode() != 0:
-        sys.exit(f"{path}: VTK reader error {r.GetErrorCode()}")
+    if r.GetErrorCode() != 0 or errors:
+        sys.exit(f"{path}: VTK reader error {r.GetErrorCode()} {errors}")
     d = r.GetOutput()
     pd = d.GetPointData()
     arrays = []

@@ -4,8 +4,12 @@
 //! are deterministic for a seed on any thread count, the resumed run ends bit for bit where an
 //! uninterrupted one does.
 //!
-//! Format: a 16-byte magic line, then one [postcard](https://docs.rs/postcard) record (f64
-//! totals and f32 columns as their exact bits).
+//! Format: a 16-byte magic line, the SHA-256 of the rest (32 bytes), then one
+//! [postcard](https://docs.rs/postcard) record (f64 totals and f32 columns as their exact
+//! bits). The checksum is checked before anything is decoded, so a flipped bit anywhere
+//! (header, particles, report rows) refuses the resume instead of continuing from it. The
+//! record holds the SHA-256 of the run's `scene.ron` and the plugins it used; a resume
+//! compares them with the files on disk and the plugins loaded.
 
 use std::path::{Path, PathBuf};
 
@@ -19,7 +23,8 @@ use crate::store::StoreImage;
 /// File name of the checkpoint inside a run directory.
 pub const FILE: &str = "checkpoint.bin";
 
-const MAGIC: &[u8; 16] = b"icemelt-ckpt-v1\n";
+const MAGIC: &[u8; 16] = b"icemelt-ckpt-v2\n";
+const MAGIC_V1: &[u8; 16] = b"icemelt-ckpt-v1\n";
 
 /// Encodes a stage's state for [`Stage::save_state`](crate::Stage::save_state).
 pub fn encode<T: Serialize>(state: &T) -> Result<Vec<u8>, StageError> {
@@ -60,6 +65,10 @@ pub struct Checkpoint {
     pub model_dir: PathBuf,
     /// The resolved scene text (`scene.ron`).
     pub resolved_scene: String,
+    /// SHA-256 of `scene.ron` as the run wrote it.
+    pub scene_sha256: String,
+    /// The plugins the run used.
+    pub plugins: Vec<crate::plugin::PluginRecord>,
     /// Frames simulated.
     pub frame: u32,
     /// Simulated time, s.
@@ -92,12 +101,22 @@ fn refuse(path: &Path, message: impl Into<String>) -> Error {
 }
 
 impl Checkpoint {
-    /// Writes the checkpoint into `dir` atomically.
-    pub fn write(&self, dir: &Path) -> Result<(), Error> {
-        let path = dir.join(FILE);
+    /// The checkpoint file's bytes: magic, checksum, record.
+    pub fn encode(&self) -> Result<Vec<u8>, postcard::Error> {
+        use sha2::Digest;
+        let body = postcard::to_stdvec(self)?;
         let mut bytes = MAGIC.to_vec();
-        bytes.extend(postcard::to_stdvec(self).map_err(|e| refuse(&path, e.to_string()))?);
-        crate::atomic::write_atomic(&path, &bytes).map_err(|source| Error::Io { path, source })
+        bytes.extend(sha2::Sha256::digest(&body));
+        bytes.extend(body);
+        Ok(bytes)
+    }
+
+    /// Writes the checkpoint into run directory `run` atomically.
+    pub fn write(&self, run: &crate::run_dir::RunDir) -> Result<(), Error> {
+        let path = run.path().join(FILE);
+        let bytes = self.encode().map_err(|e| refuse(&path, e.to_string()))?;
+        run.write(&path, &bytes)
+            .map_err(|source| Error::Io { path, source })
     }
 
     /// Reads the checkpoint of run directory `dir`.
@@ -111,9 +130,28 @@ impl Checkpoint {
                 ),
             )
         })?;
-        let body = bytes
-            .strip_prefix(MAGIC.as_slice())
-            .ok_or_else(|| refuse(&path, "not an icemelt checkpoint (version 1)"))?;
-        postcard::from_bytes(body).map_err(|e| refuse(&path, format!("damaged checkpoint: {e}")))
+        Self::decode(&bytes).map_err(|m| refuse(&path, m))
+    }
+
+    /// Checks and decodes a checkpoint file's bytes.
+    pub fn decode(bytes: &[u8]) -> Result<Checkpoint, String> {
+        use sha2::Digest;
+        if bytes.starts_with(MAGIC_V1) {
+            return Err("written by an earlier icemelt (checkpoint version 1, without a checksum); resume it with the build that started it".into());
+        }
+        let rest = bytes.strip_prefix(MAGIC.as_slice()).ok_or(
+            "not an icemelt checkpoint (version 2): its first bytes are not the checkpoint header",
+        )?;
+        if rest.len() < 32 {
+            return Err(format!(
+                "damaged checkpoint: {} bytes, too short to hold its checksum; nothing was restored",
+                bytes.len()
+            ));
+        }
+        let (sum, body) = rest.split_at(32);
+        if sha2::Sha256::digest(body).as_slice() != sum {
+            return Err("damaged checkpoint: its SHA-256 checksum does not match its contents (the file changed after it was written); nothing was restored".into());
+        }
+        postcard::from_bytes(body).map_err(|e| format!("damaged checkpoint: {e}"))
     }
 }

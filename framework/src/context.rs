@@ -70,9 +70,33 @@ pub struct Paths {
     pub model_dir: PathBuf,
     /// The run directory (outputs).
     pub out_dir: PathBuf,
+    /// The run directory's file list and lock, once the run has started
+    /// ([`crate::run_dir`]); every output goes through it.
+    pub run: Option<std::sync::Arc<crate::run_dir::RunDir>>,
 }
 
 impl Paths {
+    /// Writes an output file (a path inside [`out_dir`](Paths::out_dir)) whole or not at all,
+    /// recorded in the run directory's file list so that a later run into the same directory
+    /// can prove it wrote it. Stages write their files through this, never directly.
+    pub fn write_output(&self, path: &Path, bytes: &[u8]) -> Result<(), StageError> {
+        match &self.run {
+            Some(run) => run.write(path, bytes),
+            None => crate::atomic::write_atomic(path, bytes),
+        }
+        .map_err(|e| StageError::io(path, e))
+    }
+
+    /// Creates an output directory (inside [`out_dir`](Paths::out_dir)), recorded in the
+    /// run directory's file list.
+    pub fn create_output_dir(&self, path: &Path) -> Result<(), StageError> {
+        match &self.run {
+            Some(run) => run.create_dir(path),
+            None => std::fs::create_dir_all(path),
+        }
+        .map_err(|e| StageError::io(path, e))
+    }
+
     /// Resolves an input file: absolute as given, else relative to the scene's directory, else
     /// to the model directory. The error names every path tried.
     pub fn resolve_input(&self, p: &str) -> Result<PathBuf, StageError> {
@@ -82,6 +106,24 @@ impl Paths {
         } else {
             vec![self.scene_dir.join(path), self.model_dir.join(path)]
         };
+        if let Some(t) = tried.iter().find(|t| t.is_file()) {
+            return Ok(t.clone());
+        }
+        // Something is there, but not a regular file: say what, not "not found".
+        if let Some((t, meta)) = tried
+            .iter()
+            .find_map(|t| std::fs::metadata(t).ok().map(|m| (t, m)))
+        {
+            let what = if meta.is_dir() {
+                "a directory"
+            } else {
+                "not a regular file (a device, pipe or socket)"
+            };
+            return Err(StageError::input(format!(
+                "'{}' is {what}; a mesh is a Wavefront OBJ file",
+                t.display()
+            )));
+        }
         tried.iter().find(|t| t.is_file()).cloned().ok_or_else(|| {
             StageError::input(format!(
                 "file '{p}' not found; tried {} (set ICEMELT_MODELS to the directory holding the models)",

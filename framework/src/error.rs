@@ -181,6 +181,14 @@ pub enum Error {
         /// What is wrong and what would be accepted.
         message: String,
     },
+    /// The scene would need more memory than the machine has or `--max-memory` allows.
+    #[error("{file}: {message}")]
+    Memory {
+        /// The scene file.
+        file: String,
+        /// What would be needed, what is allowed, and the knobs that change it.
+        message: String,
+    },
     /// An I/O failure while writing results.
     #[error("{path}: {source}")]
     Io {
@@ -200,6 +208,7 @@ impl Error {
             | Error::SceneGraph { .. }
             | Error::Output { .. }
             | Error::Checkpoint { .. }
+            | Error::Memory { .. }
             | Error::Plugin(_)
             | Error::Gpu(_) => true,
             Error::Stage { source, .. } => matches!(source, StageError::Input(_)),

@@ -11,7 +11,7 @@ use vtkio::model::{
 };
 
 use crate::atomic::write_atomic;
-use crate::context::StageCtx;
+use crate::context::{Paths, StageCtx};
 use crate::error::StageError;
 use crate::field::ColumnData;
 use crate::mesh::{TriangleMesh, SURFACE_MESH};
@@ -36,7 +36,13 @@ pub struct Collection {
 
 impl Collection {
     /// Adds a dataset (path relative to the `.pvd`) at a time, s, and rewrites the file.
-    pub fn add(&mut self, pvd: &Path, time: f64, file: String) -> std::io::Result<()> {
+    pub fn add(
+        &mut self,
+        paths: &Paths,
+        pvd: &Path,
+        time: f64,
+        file: String,
+    ) -> Result<(), StageError> {
         self.entries.push((time, file));
         let mut s = String::from(
             "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\" byte_order=\"LittleEndian\">\n  <Collection>\n",
@@ -47,11 +53,11 @@ impl Collection {
             ));
         }
         s.push_str("  </Collection>\n</VTKFile>\n");
-        write_atomic(pvd, s.as_bytes())
+        paths.write_output(pvd, s.as_bytes())
     }
 }
 
-fn write_vtp(path: &Path, piece: PolyDataPiece) -> Result<(), StageError> {
+fn encode_vtp(path: &Path, piece: PolyDataPiece) -> Result<Vec<u8>, StageError> {
     let vtk = Vtk {
         version: Version::new_xml(1, 0),
         title: String::new(),
@@ -62,7 +68,41 @@ fn write_vtp(path: &Path, piece: PolyDataPiece) -> Result<(), StageError> {
     let mut buf = Vec::new();
     vtk.write_xml(&mut buf)
         .map_err(|e| StageError::Other(format!("{}: VTK encoding failed: {e}", path.display())))?;
-    write_atomic(path, &buf).map_err(|e| StageError::io(path, e))
+    Ok(with_piece_counts(buf))
+}
+
+/// vtkio leaves out a piece's `NumberOf...` attributes when they are zero, and VTK's reader
+/// refuses a piece without `NumberOfPoints` ("Piece 0 is missing its NumberOfPoints
+/// attribute"): a fully melted surface or a frame without particles would be unreadable.
+/// Adds each missing count as `"0"` to the `<Piece` tag.
+fn with_piece_counts(xml: Vec<u8>) -> Vec<u8> {
+    let Some(at) = xml
+        .windows(7)
+        .position(|w| w == b"<Piece ".as_slice() || w == b"<Piece>".as_slice())
+    else {
+        return xml;
+    };
+    let end = xml[at..]
+        .iter()
+        .position(|&b| b == b'>')
+        .map_or(xml.len(), |e| at + e);
+    let tag = String::from_utf8_lossy(&xml[at..end]).into_owned();
+    let missing: String = [
+        "NumberOfPoints",
+        "NumberOfVerts",
+        "NumberOfLines",
+        "NumberOfStrips",
+        "NumberOfPolys",
+    ]
+    .iter()
+    .filter(|a| !tag.contains(&format!("{a}=")))
+    .map(|a| format!(" {a}=\"0\""))
+    .collect();
+    let mut out = Vec::with_capacity(xml.len() + missing.len());
+    out.extend_from_slice(&xml[..at + 6]);
+    out.extend_from_slice(missing.as_bytes());
+    out.extend_from_slice(&xml[at + 6..]);
+    out
 }
 
 fn attribute(name: &str, data: &ColumnData) -> Attribute {
@@ -196,9 +236,8 @@ impl Stage for VtkParticles {
                 cell: vec![],
             },
         };
-        let out = &ctx.paths().out_dir;
         write_frame(
-            out,
+            ctx.paths(),
             "particles",
             frame,
             ctx.time().t,
@@ -209,21 +248,21 @@ impl Stage for VtkParticles {
 }
 
 fn write_frame(
-    out: &Path,
+    paths: &Paths,
     stem: &str,
     frame: u32,
     t: f64,
     piece: PolyDataPiece,
     collection: &mut Collection,
 ) -> Result<(), StageError> {
+    let out = &paths.out_dir;
     let dir: PathBuf = out.join(stem);
-    std::fs::create_dir_all(&dir).map_err(|e| StageError::io(&dir, e))?;
+    paths.create_output_dir(&dir)?;
     let rel = frame_file(stem, stem, frame);
-    write_vtp(&out.join(&rel), piece)?;
+    let path = out.join(&rel);
+    paths.write_output(&path, &encode_vtp(&path, piece)?)?;
     let pvd = out.join(format!("{stem}.pvd"));
-    collection
-        .add(&pvd, t, rel)
-        .map_err(|e| StageError::io(&pvd, e))
+    collection.add(paths, &pvd, t, rel)
 }
 
 /// Writes the surface mesh resource (with normals when present), one `.vtp` per output frame
@@ -244,7 +283,8 @@ impl StageType for VtkSurface {
 
 /// Writes a triangle mesh as a `.vtp` file (atomically).
 pub fn write_mesh_vtp(path: &Path, mesh: &TriangleMesh) -> Result<(), StageError> {
-    write_vtp(path, mesh_piece(mesh))
+    let bytes = encode_vtp(path, mesh_piece(mesh))?;
+    write_atomic(path, &bytes).map_err(|e| StageError::io(path, e))
 }
 
 /// Converts a mesh to a VTK piece.
@@ -299,7 +339,7 @@ impl Stage for VtkSurface {
         let piece = mesh_piece(&*ctx.resource::<TriangleMesh>(SURFACE_MESH)?);
         let (frame, t) = (ctx.time().frame, ctx.time().t);
         write_frame(
-            &ctx.paths().out_dir,
+            ctx.paths(),
             "surface",
             frame,
             t,
@@ -327,7 +367,7 @@ pub fn frame_path(
     ext: &str,
 ) -> Result<PathBuf, StageError> {
     let d = ctx.paths().out_dir.join(dir);
-    std::fs::create_dir_all(&d).map_err(|e| StageError::io(&d, e))?;
+    ctx.paths().create_output_dir(&d)?;
     Ok(d.join(format!("{stem}_{:05}.{ext}", ctx.time().frame)))
 }
 
@@ -383,7 +423,7 @@ impl Stage for ObjSurface {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let text = mesh_obj(&*ctx.resource::<TriangleMesh>(SURFACE_MESH)?);
         let path = frame_path(ctx, "surface_obj", "surface", "obj")?;
-        crate::atomic::write_atomic(&path, text.as_bytes()).map_err(|e| StageError::io(&path, e))
+        ctx.paths().write_output(&path, text.as_bytes())
     }
 }
 

@@ -21,6 +21,7 @@ pub mod registry;
 pub mod report;
 pub mod residency;
 pub mod resources;
+pub mod run_dir;
 pub mod scene;
 pub mod scheduler;
 pub mod stage;
@@ -32,7 +33,10 @@ pub use field::{FieldKind, FieldSpec, Value};
 pub use lattice::Lattice;
 pub use registry::{Origin, Registry};
 pub use scheduler::Simulation;
-pub use stage::{Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageInfo, StageType};
+pub use stage::{
+    Activity, Checks, Key, MemoryPlan, ParamDoc, ParamError, Rate, SetupPlan, Stage, StageInfo,
+    StageType,
+};
 pub use store::Store;
 
 /// Re-exported so stage crates use the same versions.

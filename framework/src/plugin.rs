@@ -1,11 +1,16 @@
 //! Dynamic stage plugins. A plugin is a `cdylib` crate that depends on this framework and
-//! calls [`export_plugin!`]: that exports one C-ABI static, `ICEMELT_PLUGIN`, holding the
-//! plugin interface version, the rustc and framework versions it was built with, its name and
-//! its registration function. The host reads the interface version first and the two version
-//! strings next, all plain data, and refuses the library before any of its code runs unless all
-//! three match its own; only then does it call the registration function, which adds the
-//! plugin's stages to the same [`Registry`] the built-ins use. Loaded libraries are never
-//! unloaded (a stage from one may live until the process ends).
+//! calls [`export_plugin!`]: that exports one C-ABI static, `ICEMELT_PLUGIN`, holding a magic
+//! number and the declaration's size, the plugin interface version, the rustc and framework
+//! versions it was built with, its name and its registration function. The host checks those
+//! as plain data, in that order (a symbol of that name that is not a declaration, such as a
+//! plain integer, fails the magic number and is refused), and calls no function of the
+//! library unless all of them match its own; only then does it call the registration
+//! function, which adds the plugin's stages to the same [`Registry`] the built-ins use. Loaded
+//! libraries are never unloaded (a stage from one may live until the process ends).
+//!
+//! What is *not* guaranteed: the dynamic loader runs a library's initialisers (ELF
+//! constructors, `.init_array`) when it maps the file, before icemelt can look at anything in
+//! it. Load only libraries you trust, as with any native code.
 //!
 //! The contract: a plugin is built by the same rustc against the same icemelt-framework version
 //! as the host (in this workspace, or against the same release); Rust trait objects and
@@ -20,7 +25,11 @@ use crate::registry::{Origin, Registry, RegistryError};
 use crate::stage::StageType;
 
 /// Version of the plugin interface ([`PluginDeclaration`] and [`PluginRegistrar`]).
-pub const INTERFACE_VERSION: u32 = 1;
+pub const INTERFACE_VERSION: u32 = 2;
+/// First bytes of every [`PluginDeclaration`].
+pub const MAGIC: [u8; 8] = *b"ICEMELT\x01";
+/// Longest version or name string a declaration may hold.
+const MAX_STR: usize = 4096;
 /// The rustc that built this framework (a plugin must match it exactly).
 pub const RUSTC_VERSION: &str = env!("ICEMELT_RUSTC_VERSION");
 /// This framework's version and git revision, when built from a checkout (a plugin must match
@@ -64,6 +73,10 @@ impl StrRef {
 /// be read whatever the rest looks like.
 #[repr(C)]
 pub struct PluginDeclaration {
+    /// [`MAGIC`]: tells a declaration from any other data exported under the same name.
+    pub magic: [u8; 8],
+    /// `size_of::<PluginDeclaration>()` in the plugin's build.
+    pub size: u32,
     /// [`INTERFACE_VERSION`] of the framework the plugin was built against.
     pub interface_version: u32,
     /// [`RUSTC_VERSION`] of that build.
@@ -103,6 +116,8 @@ macro_rules! export_plugin {
         #[no_mangle]
         pub static ICEMELT_PLUGIN: $crate::plugin::PluginDeclaration =
             $crate::plugin::PluginDeclaration {
+                magic: $crate::plugin::MAGIC,
+                size: ::core::mem::size_of::<$crate::plugin::PluginDeclaration>() as u32,
                 interface_version: $crate::plugin::INTERFACE_VERSION,
                 rustc_version: $crate::plugin::StrRef::new($crate::plugin::RUSTC_VERSION),
                 framework_version: $crate::plugin::StrRef::new($crate::plugin::FRAMEWORK_VERSION),
@@ -145,6 +160,16 @@ pub enum PluginError {
         /// The symbol looked for.
         symbol: &'static str,
     },
+    /// The symbol is not a plugin declaration (no magic number, or the wrong size).
+    #[error("{path}: its {symbol} is not an icemelt plugin declaration ({what}); a plugin exports it with icemelt_framework::export_plugin!")]
+    BadDeclaration {
+        /// The path.
+        path: PathBuf,
+        /// The symbol.
+        symbol: &'static str,
+        /// What did not match.
+        what: String,
+    },
     /// Built for another plugin interface.
     #[error("plugin {path} was built for plugin interface {found}, this icemelt has interface {expected}; rebuild it against icemelt-framework {framework}")]
     Interface {
@@ -183,6 +208,28 @@ pub enum PluginError {
 struct Loaded {
     origin: Origin,
     declaration: &'static PluginDeclaration,
+    record: PluginRecord,
+}
+
+/// A loaded plugin as a run's manifest and checkpoint record it.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PluginRecord {
+    /// The plugin's name.
+    pub name: String,
+    /// The library's path as given.
+    pub path: PathBuf,
+    /// SHA-256 of the library file when it was loaded.
+    pub sha256: String,
+}
+
+/// The plugins loaded in this process, in load order.
+pub fn loaded() -> Vec<PluginRecord> {
+    LOADED
+        .lock()
+        .expect("plugin list")
+        .iter()
+        .map(|l| l.record.clone())
+        .collect()
 }
 
 /// Every plugin loaded in this process, in load order; the libraries are kept forever.
@@ -273,8 +320,26 @@ pub fn load(path: &Path, registry: &mut Registry) -> Result<String, PluginError>
             }
         }
     };
-    // Read the interface version alone first: the rest of the layout depends on it.
-    let found = unsafe { std::ptr::read(decl as *const u32) };
+    // Safety: `decl` is the address of a data symbol of a library that stays loaded; its
+    // first 16 bytes (magic, size, interface version) are read as plain bytes, unaligned, and
+    // nothing is followed through a pointer before all three match.
+    let head: [u8; 16] = unsafe { std::ptr::read_unaligned(decl as *const [u8; 16]) };
+    let bad = |what: String| PluginError::BadDeclaration {
+        path: path.to_path_buf(),
+        symbol: SYMBOL,
+        what,
+    };
+    if head[..8] != MAGIC {
+        return Err(bad("no magic number".into()));
+    }
+    let size = u32::from_ne_bytes(head[8..12].try_into().expect("4 bytes"));
+    let found = u32::from_ne_bytes(head[12..16].try_into().expect("4 bytes"));
+    if found == INTERFACE_VERSION && size as usize != std::mem::size_of::<PluginDeclaration>() {
+        return Err(bad(format!(
+            "{size} bytes, this icemelt's are {}",
+            std::mem::size_of::<PluginDeclaration>()
+        )));
+    }
     if found != INTERFACE_VERSION {
         return Err(PluginError::Interface {
             path: path.to_path_buf(),
@@ -283,7 +348,18 @@ pub fn load(path: &Path, registry: &mut Registry) -> Result<String, PluginError>
             framework: FRAMEWORK_VERSION,
         });
     }
+    // Safety: magic, size and interface version match, so the symbol is a declaration of
+    // this layout in static data of a library that is never unloaded.
     let decl: &'static PluginDeclaration = unsafe { &*decl };
+    for (what, s) in [
+        ("rustc version", &decl.rustc_version),
+        ("framework version", &decl.framework_version),
+        ("name", &decl.name),
+    ] {
+        if s.ptr.is_null() || s.len > MAX_STR {
+            return Err(bad(format!("its {what} is not a string")));
+        }
+    }
     check_versions(decl, path)?;
     let name = unsafe { decl.name.get() };
     let origin = Origin::Plugin(format!("{name} ({})", path.display()));
@@ -303,9 +379,17 @@ pub fn load(path: &Path, registry: &mut Registry) -> Result<String, PluginError>
     }
     *registry = trial;
     LIBRARIES.lock().expect("plugin list").push(lib);
+    let sha256 = std::fs::read(path)
+        .map(|b| crate::run_dir::sha256_bytes(&b))
+        .unwrap_or_default();
     LOADED.lock().expect("plugin list").push(Loaded {
         origin,
         declaration: decl,
+        record: PluginRecord {
+            name: name.clone(),
+            path: path.to_path_buf(),
+            sha256,
+        },
     });
     Ok(name)
 }
@@ -334,6 +418,8 @@ mod tests {
 
     fn declaration(rustc: &'static str, framework: &'static str) -> PluginDeclaration {
         PluginDeclaration {
+            magic: MAGIC,
+            size: std::mem::size_of::<PluginDeclaration>() as u32,
             interface_version: INTERFACE_VERSION,
             rustc_version: StrRef::new(rustc),
             framework_version: StrRef::new(framework),

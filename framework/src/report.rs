@@ -7,9 +7,17 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
+use std::sync::Arc;
+
 use serde::Serialize;
+use sha2::Digest;
 
 use crate::atomic::write_atomic;
+use crate::run_dir::RunDir;
+
+fn hex(d: &[u8]) -> String {
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}
 use crate::stage::Rate;
 
 /// One frame's row of diagnostics, in the order values were recorded.
@@ -54,6 +62,11 @@ pub struct DiagnosticsCsv {
     columns: Vec<String>,
     rows: Vec<Vec<Option<f64>>>,
     out: Option<BufWriter<File>>,
+    run: Option<Arc<RunDir>>,
+    /// Length and running SHA-256 of the file as written so far (each append's version is
+    /// recorded in the run directory's file list before it is made).
+    len: u64,
+    hash: sha2::Sha256,
 }
 
 fn fmt_value(v: Option<f64>) -> String {
@@ -64,13 +77,17 @@ fn fmt_value(v: Option<f64>) -> String {
 }
 
 impl DiagnosticsCsv {
-    /// A writer for `path` (created on the first row).
-    pub fn new(path: PathBuf) -> Self {
+    /// A writer for `path` (created on the first row), recording its versions in `run`'s
+    /// file list.
+    pub fn new(path: PathBuf, run: Option<Arc<RunDir>>) -> Self {
         DiagnosticsCsv {
             path,
             columns: vec![],
             rows: vec![],
             out: None,
+            run,
+            len: 0,
+            hash: sha2::Sha256::new(),
         }
     }
 
@@ -88,8 +105,16 @@ impl DiagnosticsCsv {
         if let (false, Some(out)) = (grew, self.out.as_mut()) {
             let last = self.rows.last().expect("pushed");
             let cells: Vec<String> = last.iter().map(|v| fmt_value(*v)).collect();
-            writeln!(out, "{}", cells.join(","))?;
+            let line = format!("{}\n", cells.join(","));
+            let mut hash = self.hash.clone();
+            hash.update(line.as_bytes());
+            let len = self.len + line.len() as u64;
+            if let Some(run) = &self.run {
+                run.record_version(&self.path, len, &hex(&hash.clone().finalize()))?;
+            }
+            out.write_all(line.as_bytes())?;
             out.flush()?;
+            (self.len, self.hash) = (len, hash);
         } else {
             self.rewrite()?;
         }
@@ -108,7 +133,13 @@ impl DiagnosticsCsv {
             text.push('\n');
         }
         self.out = None;
-        write_atomic(&self.path, text.as_bytes())?;
+        match &self.run {
+            Some(run) => run.write(&self.path, text.as_bytes())?,
+            None => write_atomic(&self.path, text.as_bytes())?,
+        }
+        self.len = text.len() as u64;
+        self.hash = sha2::Sha256::new();
+        self.hash.update(text.as_bytes());
         self.out = Some(BufWriter::new(
             std::fs::OpenOptions::new().append(true).open(&self.path)?,
         ));
@@ -124,6 +155,7 @@ impl DiagnosticsCsv {
     /// with exactly those rows (dropping any a killed run wrote after its checkpoint).
     pub fn restore(
         path: PathBuf,
+        run: Option<Arc<RunDir>>,
         columns: Vec<String>,
         rows: Vec<Vec<Option<f64>>>,
     ) -> std::io::Result<Self> {
@@ -132,6 +164,9 @@ impl DiagnosticsCsv {
             columns,
             rows,
             out: None,
+            run,
+            len: 0,
+            hash: sha2::Sha256::new(),
         };
         if !csv.columns.is_empty() {
             csv.rewrite()?;
@@ -399,7 +434,7 @@ impl RunSummary {
 }
 
 /// What produced a run directory.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct Manifest {
     /// icemelt version.
     pub icemelt_version: String,
@@ -421,13 +456,21 @@ pub struct Manifest {
     pub overrides: Vec<String>,
     /// GPU adapter used (`--backend auto|gpu`), if any.
     pub gpu_adapter: Option<String>,
+    /// Plugins loaded for the run (`--plugin`): name, path and SHA-256 of each library.
+    #[serde(default)]
+    pub plugins: Vec<crate::plugin::PluginRecord>,
+}
+
+impl Manifest {
+    /// The manifest as pretty JSON.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("serialisable")
+    }
 }
 
 /// SHA-256 of text, as hex.
 pub fn sha256_hex(text: &str) -> String {
-    use sha2::Digest;
-    let d = sha2::Sha256::digest(text.as_bytes());
-    d.iter().map(|b| format!("{b:02x}")).collect()
+    hex(&sha2::Sha256::digest(text.as_bytes()))
 }
 
 /// Writes `path` atomically as pretty JSON.

@@ -13,9 +13,11 @@ use crate::registry::Registry;
 use crate::report::{mean, DiagnosticsCsv, FrameRecord, Manifest, RunSummary, StageStats};
 use crate::residency::{placement, plan_copies, DeviceStore, PlannedCopy, Side, Transfers};
 use crate::resources::{Ledger, Resources};
+use crate::run_dir::RunDir;
 use crate::scene::{resolved_ron, LoadedScene, Scene};
-use crate::stage::{Activity, Key, Rate};
+use crate::stage::{Activity, Key, MemoryPlan, Rate};
 use crate::store::Store;
+use std::sync::Arc;
 
 /// A scene ready to run: planned, with its store, resources and statistics.
 pub struct Simulation {
@@ -47,6 +49,8 @@ pub struct Simulation {
     device: Option<DeviceStore>,
     checkpoint_every: u32,
     wall_before: f64,
+    max_memory: Option<u64>,
+    max_memory_source: &'static str,
 }
 
 /// What the progress callback sees after each frame.
@@ -130,6 +134,7 @@ impl Simulation {
                 scene_dir: dir,
                 model_dir,
                 out_dir: PathBuf::new(),
+                run: None,
             },
             stats,
             record: FrameRecord::default(),
@@ -145,6 +150,8 @@ impl Simulation {
             device: None,
             checkpoint_every: 0,
             wall_before: 0.0,
+            max_memory: available_memory(),
+            max_memory_source: "the memory available on this machine",
         })
     }
 
@@ -202,8 +209,93 @@ impl Simulation {
         self.gpu.as_ref().map(|g| g.adapter.as_str())
     }
 
-    /// Runs every stage's `init` in plan order (voxelisation, ...). Writes nothing.
+    /// The most memory the run may need (bytes), checked before `init` allocates anything;
+    /// `None`: no check. Default: the memory the machine has available (`MemAvailable`).
+    pub fn set_max_memory(&mut self, bytes: Option<u64>) {
+        self.max_memory = bytes;
+        self.max_memory_source = "--max-memory";
+    }
+
+    /// The memory the scene will need, estimated from the setup stage's lattice and particle
+    /// bound ([`Stage::setup_plan`](crate::Stage::setup_plan)), the fields' bytes per particle
+    /// and the stages' bytes per cell, before anything is allocated.
+    pub fn memory_plan(&self) -> MemoryPlan {
+        let mut cells = 0u64;
+        let mut particles = 0u64;
+        let mut scratch = 0u64;
+        let mut setup_stage = None;
+        for p in &self.plan.stages {
+            if let Some(sp) = p.stage.setup_plan(&self.scene) {
+                cells = sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d));
+                particles = particles.saturating_add(sp.particles_max);
+                scratch = scratch.max(sp.scratch_bytes);
+                setup_stage.get_or_insert_with(|| p.label());
+            }
+        }
+        let per_particle: u64 = self
+            .store
+            .specs()
+            .iter()
+            .map(|s| s.kind.bytes() as u64)
+            .sum::<u64>()
+            // ids, lattice cell, a copy made when the particle set changes
+            + 8;
+        // The lattice map (u32 per cell) and the copy the store takes of it.
+        let per_cell = 8 + self
+            .plan
+            .stages
+            .iter()
+            .map(|p| p.stage.bytes_per_cell())
+            .sum::<u64>();
+        let bytes = cells
+            .saturating_mul(per_cell)
+            .saturating_add(particles.saturating_mul(per_particle).saturating_mul(2))
+            .saturating_add(scratch);
+        MemoryPlan {
+            bytes,
+            cells,
+            particles,
+            setup_stage,
+        }
+    }
+
+    fn check_memory(&self) -> Result<(), Error> {
+        let Some(limit) = self.max_memory else {
+            return Ok(());
+        };
+        let m = self.memory_plan();
+        if m.bytes <= limit {
+            return Ok(());
+        }
+        let size = |b: u64| {
+            if b >= 1 << 30 {
+                format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
+            } else {
+                format!("{:.1} MiB", b as f64 / (1u64 << 20) as f64)
+            }
+        };
+        let knob = match &m.setup_stage {
+            Some(s) => format!("use larger cells ({s}.cell) or a smaller domain, or "),
+            None => String::new(),
+        };
+        Err(Error::Memory {
+            file: self.scene_file.clone(),
+            message: format!(
+                "the scene needs about {} ({} lattice cells, up to {} particles) but {} may be used ({}); {knob}raise --max-memory",
+                size(m.bytes),
+                m.cells,
+                m.particles,
+                size(limit),
+                self.max_memory_source,
+            ),
+        })
+    }
+
+    /// Runs every stage's `init` in plan order (voxelisation, ...), after checking that the
+    /// scene's memory estimate fits ([`set_max_memory`](Simulation::set_max_memory)). Writes
+    /// nothing.
     pub fn init(&mut self) -> Result<(), Error> {
+        self.check_memory()?;
         let Simulation {
             plan,
             store,
@@ -248,17 +340,32 @@ impl Simulation {
         self.run_outputs(true, true, false)
     }
 
-    /// Prepares the run directory (refusing a non-empty directory that is not an icemelt run),
+    /// Claims the run directory ([`RunDir::claim`]: refuses a directory holding anything an
+    /// earlier icemelt run cannot be proved to have written, or one another run is using),
     /// writes the resolved scene and the manifest, and the frame-0 outputs.
     pub fn start(&mut self, out_dir: &Path, manifest: Manifest) -> Result<(), Error> {
-        prepare_out_dir(out_dir)?;
+        let run = RunDir::claim(out_dir)?;
+        self.start_in(run, manifest)
+    }
+
+    /// [`start`](Simulation::start) in a run directory already claimed (a nested one of
+    /// `compare`, [`RunDir::claim_nested`]).
+    pub fn start_in(&mut self, run: Arc<RunDir>, manifest: Manifest) -> Result<(), Error> {
+        let out_dir = run.path().to_path_buf();
+        let out_dir = out_dir.as_path();
         self.paths.out_dir = out_dir.to_path_buf();
+        self.paths.run = Some(run.clone());
         let io = |path: PathBuf| move |source| Error::Io { path, source };
-        crate::atomic::write_atomic(&out_dir.join("scene.ron"), self.resolved.as_bytes())
-            .map_err(io(out_dir.join("scene.ron")))?;
-        crate::report::write_json(&out_dir.join("manifest.json"), &manifest)
-            .map_err(io(out_dir.join("manifest.json")))?;
-        self.csv = Some(DiagnosticsCsv::new(out_dir.join("diagnostics.csv")));
+        let scene_path = out_dir.join("scene.ron");
+        run.write(&scene_path, self.resolved.as_bytes())
+            .map_err(io(scene_path.clone()))?;
+        let manifest_path = out_dir.join("manifest.json");
+        run.write(&manifest_path, manifest.to_json().as_bytes())
+            .map_err(io(manifest_path.clone()))?;
+        self.csv = Some(DiagnosticsCsv::new(
+            out_dir.join("diagnostics.csv"),
+            Some(run.clone()),
+        ));
         self.started = Some(Instant::now());
         // Producers of the initial state's files (a surface mesh, ...).
         for i in 0..self.plan.stages.len() {
@@ -461,7 +568,7 @@ impl Simulation {
             }
             let n = match info.rate {
                 Rate::Frame => 1,
-                Rate::EveryFrames(n) if self.frame % n.max(1) == 0 => n.max(1),
+                Rate::EveryFrames(n) if self.frame.is_multiple_of(n.max(1)) => n.max(1),
                 Rate::OutputFrames if self.is_output_frame() => 1,
                 _ => continue,
             };
@@ -475,7 +582,7 @@ impl Simulation {
         self.check_finite()?;
         self.outputs(false)?;
         let every = self.checkpoint_every;
-        if every > 0 && self.frame % every == 0 && self.frame < self.scene.frames {
+        if every > 0 && self.frame.is_multiple_of(every) && self.frame < self.scene.frames {
             self.write_checkpoint()?;
         }
         Ok(&self.record)
@@ -507,7 +614,7 @@ impl Simulation {
 
     /// Whether the frame just simulated writes its files (every `output_every`, and the last).
     fn is_output_frame(&self) -> bool {
-        self.frame % self.scene.output_every.max(1) == 0 || self.frame == self.scene.frames
+        self.frame.is_multiple_of(self.scene.output_every.max(1)) || self.frame == self.scene.frames
     }
 
     /// Frames simulated so far.
@@ -519,11 +626,31 @@ impl Simulation {
     pub fn run(
         &mut self,
         frames: Option<u32>,
-        mut progress: impl FnMut(Progress<'_>),
+        progress: impl FnMut(Progress<'_>),
     ) -> Result<RunSummary, Error> {
+        self.run_until(frames, &|| false, progress)
+            .map(|(summary, _)| summary)
+    }
+
+    /// [`run`](Simulation::run), stopping early after the first frame at whose end `stop()`
+    /// holds (an interrupt): the frame is finished and its files written, `timings.json` is
+    /// written for the frames done, and a run with checkpoints writes one for that frame, so
+    /// `--resume` continues exactly there. Returns the summary and whether it stopped early.
+    pub fn run_until(
+        &mut self,
+        frames: Option<u32>,
+        stop: &dyn Fn() -> bool,
+        mut progress: impl FnMut(Progress<'_>),
+    ) -> Result<(RunSummary, bool), Error> {
         let frames = frames.unwrap_or(self.scene.frames);
         self.scene.frames = frames;
         while self.frame < frames {
+            if stop() {
+                if self.checkpoint_every > 0 && self.frame > 0 {
+                    self.write_checkpoint()?;
+                }
+                return Ok((self.finish_with(false)?, true));
+            }
             self.step()?;
             progress(Progress {
                 frame: self.frame,
@@ -532,11 +659,16 @@ impl Simulation {
                 record: &self.record,
             });
         }
-        self.finish()
+        Ok((self.finish()?, false))
     }
 
-    /// Runs every stage's `finish` and writes `timings.json`.
+    /// Runs every stage's `finish` and writes `timings.json`; the run is complete, so its
+    /// checkpoint is removed.
     pub fn finish(&mut self) -> Result<RunSummary, Error> {
+        self.finish_with(true)
+    }
+
+    fn finish_with(&mut self, complete: bool) -> Result<RunSummary, Error> {
         self.sync_host()?;
         let time = self.time(0, 0.0);
         for i in 0..self.plan.stages.len() {
@@ -545,12 +677,14 @@ impl Simulation {
         let summary = self.summary();
         if self.csv.is_some() {
             let path = self.paths.out_dir.join("timings.json");
-            crate::atomic::write_atomic(&path, summary.to_json().as_bytes())
-                .map_err(|source| Error::Io { path, source })?;
-            // The run is complete: nothing is left to resume.
+            self.paths
+                .write_output(&path, summary.to_json().as_bytes())
+                .map_err(|e| stage_error("report", e))?;
+            // A complete run leaves nothing to resume.
             let ckpt = self.paths.out_dir.join(checkpoint::FILE);
-            if ckpt.exists() {
-                std::fs::remove_file(&ckpt).map_err(|source| Error::Io { path: ckpt, source })?;
+            if let (true, Some(run)) = (complete, &self.paths.run) {
+                run.remove(&ckpt)
+                    .map_err(|source| Error::Io { path: ckpt, source })?;
             }
         }
         Ok(summary)
@@ -590,6 +724,8 @@ impl Simulation {
             scene_dir: self.paths.scene_dir.clone(),
             model_dir: self.paths.model_dir.clone(),
             resolved_scene: self.resolved.clone(),
+            scene_sha256: crate::report::sha256_hex(&self.resolved),
+            plugins: crate::plugin::loaded(),
             frame: self.frame,
             t: self.t,
             every: self.checkpoint_every,
@@ -612,7 +748,11 @@ impl Simulation {
             stages,
             wall_s: self.summary().wall_s,
         };
-        ckpt.write(&self.paths.out_dir)
+        let run = self.paths.run.as_ref().ok_or_else(|| Error::Output {
+            path: self.paths.out_dir.clone(),
+            message: "a checkpoint needs a started run".into(),
+        })?;
+        ckpt.write(run)
     }
 
     /// Continues the run in `dir` from its checkpoint: the scene comes from the checkpoint
@@ -630,7 +770,10 @@ impl Simulation {
             path: path.clone(),
             message,
         };
+        // The checkpoint is checked whole (checksum) before anything else; then the lock, so
+        // a second resume of the same run is refused before it restores or writes anything.
         let ckpt = Checkpoint::read(dir)?;
+        let run = RunDir::reopen(dir)?;
         let version = env!("CARGO_PKG_VERSION");
         if ckpt.icemelt_version != version {
             return Err(bad(format!(
@@ -638,6 +781,7 @@ impl Simulation {
                 ckpt.icemelt_version
             )));
         }
+        check_run_files(dir, &ckpt)?;
         let loaded = crate::scene::load_text(
             &ckpt.resolved_scene,
             &ckpt.scene_file,
@@ -686,14 +830,14 @@ impl Simulation {
         sim.checkpoint_every = ckpt.every;
         sim.wall_before = ckpt.wall_s;
         sim.paths.out_dir = dir.to_path_buf();
+        sim.paths.run = Some(run.clone());
         let csv_path = dir.join("diagnostics.csv");
         sim.csv = Some(
-            DiagnosticsCsv::restore(csv_path.clone(), ckpt.csv_columns, ckpt.csv_rows).map_err(
-                |source| Error::Io {
-                    path: csv_path,
-                    source,
-                },
-            )?,
+            DiagnosticsCsv::restore(csv_path.clone(), Some(run), ckpt.csv_columns, ckpt.csv_rows)
+                .map_err(|source| Error::Io {
+                path: csv_path,
+                source,
+            })?,
         );
         sim.started = Some(Instant::now());
         Ok(sim)
@@ -724,37 +868,93 @@ impl Simulation {
     }
 }
 
-/// Makes `dir` an empty run directory. An existing directory is reused only if it is empty or
-/// an earlier icemelt run (it holds `manifest.json`); anything else is refused.
-pub fn prepare_out_dir(dir: &Path) -> Result<(), Error> {
-    let refuse = |message: String| Error::Output {
-        path: dir.to_path_buf(),
+/// Before a resume trusts its checkpoint: the run's `scene.ron` and `manifest.json` must be
+/// the ones it wrote (same SHA-256), and every plugin it used must be loaded again, from a
+/// library with the same SHA-256.
+fn check_run_files(dir: &Path, ckpt: &Checkpoint) -> Result<(), Error> {
+    let out = |file: &str, message: String| Error::Output {
+        path: dir.join(file),
         message,
     };
-    if dir.exists() {
-        if !dir.is_dir() {
-            return Err(refuse(
-                "exists and is not a directory; choose another --out".into(),
-            ));
-        }
-        let mut entries =
-            std::fs::read_dir(dir).map_err(|e| refuse(format!("cannot read: {e}")))?;
-        if entries.next().is_some() {
-            if !dir.join("manifest.json").is_file() {
-                return Err(refuse(
-                    "is not empty and holds no icemelt run (no manifest.json); refusing to overwrite it, choose another --out"
-                        .into(),
-                ));
+    let scene_path = dir.join("scene.ron");
+    let scene = std::fs::read(&scene_path)
+        .map_err(|e| out("scene.ron", format!("cannot read the run's scene: {e}")))?;
+    let ours = crate::run_dir::sha256_bytes(&scene);
+    if ours != ckpt.scene_sha256 || crate::report::sha256_hex(&ckpt.resolved_scene) != ours {
+        return Err(out(
+            "scene.ron",
+            format!(
+                "changed after the checkpoint was written (SHA-256 {ours}, the checkpoint's {}); a resume continues the run's own scene: restore the file, or start a new run with the edited scene",
+                ckpt.scene_sha256
+            ),
+        ));
+    }
+    let manifest_text = std::fs::read_to_string(dir.join("manifest.json")).map_err(|e| {
+        out(
+            "manifest.json",
+            format!("cannot read the run's manifest: {e}"),
+        )
+    })?;
+    let manifest: crate::report::Manifest = serde_json::from_str(&manifest_text).map_err(|e| {
+        out(
+            "manifest.json",
+            format!("changed or damaged after the run wrote it: {e}"),
+        )
+    })?;
+    if manifest.scene_sha256 != ckpt.scene_sha256 {
+        return Err(out(
+            "manifest.json",
+            format!(
+                "records scene SHA-256 {}, the checkpoint {}: the file changed after the run wrote it",
+                manifest.scene_sha256, ckpt.scene_sha256
+            ),
+        ));
+    }
+    if manifest.plugins != ckpt.plugins {
+        return Err(out(
+            "manifest.json",
+            "records other plugins than the checkpoint: the file changed after the run wrote it"
+                .into(),
+        ));
+    }
+    let loaded = crate::plugin::loaded();
+    for p in &ckpt.plugins {
+        match loaded.iter().find(|l| l.name == p.name) {
+            None => {
+                return Err(out(
+                    "manifest.json",
+                    format!(
+                        "the run used plugin '{}' ({}); load it again: icemelt run --resume {} --plugin {}",
+                        p.name,
+                        p.path.display(),
+                        dir.display(),
+                        p.path.display()
+                    ),
+                ))
             }
-            std::fs::remove_dir_all(dir)
-                .map_err(|e| refuse(format!("cannot clear the earlier run: {e}")))?;
+            Some(l) if l.sha256 != p.sha256 => {
+                return Err(out(
+                    "manifest.json",
+                    format!(
+                        "the run used plugin '{}' from a library with SHA-256 {}, the one loaded now ({}) has {}; resume with the library the run started with",
+                        p.name,
+                        p.sha256,
+                        l.path.display(),
+                        l.sha256
+                    ),
+                ))
+            }
+            Some(_) => {}
         }
     }
-    std::fs::create_dir_all(dir)
-        .map_err(|e| refuse(format!("cannot create the run directory: {e}")))?;
-    let probe = dir.join(".write-test");
-    std::fs::write(&probe, b"")
-        .map_err(|e| refuse(format!("cannot write in the run directory: {e}")))?;
-    let _ = std::fs::remove_file(probe);
     Ok(())
+}
+
+/// The memory available to a new process (`MemAvailable` of `/proc/meminfo`), bytes; `None`
+/// where that cannot be read.
+pub fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }

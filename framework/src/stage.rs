@@ -211,6 +211,30 @@ pub enum Activity {
     Skip(&'static str),
 }
 
+/// What a setup stage will lay down ([`Stage::setup_plan`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SetupPlan {
+    /// Lattice cells along x, y, z.
+    pub lattice: [u64; 3],
+    /// At most this many particles.
+    pub particles_max: u64,
+    /// Bytes of scratch memory the stage needs in `init` beyond the lattice.
+    pub scratch_bytes: u64,
+}
+
+/// The memory a scene will need, estimated before anything is allocated.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MemoryPlan {
+    /// Total, bytes.
+    pub bytes: u64,
+    /// The lattice's cells.
+    pub cells: u64,
+    /// The bound on particles.
+    pub particles: u64,
+    /// The stage that lays the lattice down (named in the refusal), if any.
+    pub setup_stage: Option<String>,
+}
+
 /// One stage of the simulation.
 ///
 /// Parameters are the implementing type's serde fields: a scene names the stage and gives
@@ -230,6 +254,19 @@ pub trait Stage: Send {
     /// Runs once before the first frame, with full access to the store (voxelisation, ...).
     fn init(&mut self, _setup: &mut SetupCtx<'_>) -> Result<(), StageError> {
         Ok(())
+    }
+
+    /// For a setup stage that lays down the lattice: its size and a bound on the particles
+    /// it will create, computed from the scene without allocating (the scheduler estimates
+    /// the run's memory from it before any `init`, see [`MemoryPlan`]).
+    fn setup_plan(&self, _scene: &crate::scene::Scene) -> Option<SetupPlan> {
+        None
+    }
+
+    /// Bytes this stage keeps per lattice cell (dense per-cell arrays), for the memory
+    /// estimate made before `init`.
+    fn bytes_per_cell(&self) -> u64 {
+        0
     }
 
     /// Whether there is work this step. A skipped stage is counted, not run.

@@ -429,7 +429,7 @@ pub fn markdown(r: &StudyResult) -> String {
 /// Writes `study.json`, `study.csv`, `study.md` (and `study.png` for a whole study) into
 /// `dir`, each atomically.
 pub fn write(r: &StudyResult, dir: &Path) -> Result<(), Error> {
-    std::fs::create_dir_all(dir).map_err(|e| bad(dir, format!("cannot create: {e}")))?;
+    let run = crate::framework::run_dir::RunDir::keep(dir)?;
     let io = |p: PathBuf| move |source| Error::Io { path: p, source };
     let json = serde_json::to_string_pretty(r).expect("serialisable");
     for (name, text) in [
@@ -438,10 +438,10 @@ pub fn write(r: &StudyResult, dir: &Path) -> Result<(), Error> {
         ("study.md", markdown(r)),
     ] {
         let p = dir.join(name);
-        crate::framework::atomic::write_atomic(&p, text.as_bytes()).map_err(io(p.clone()))?;
+        run.write(&p, text.as_bytes()).map_err(io(p.clone()))?;
     }
     if r.shard.is_none() {
-        crate::plot::error_vs_time(r, &dir.join("study.png"))?;
+        crate::plot::error_vs_time(r, &dir.join("study.png"), &run)?;
     }
     Ok(())
 }

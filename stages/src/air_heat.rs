@@ -173,8 +173,14 @@ impl AirHeat {
 
 #[typetag::serde]
 impl Stage for AirHeat {
+    fn bytes_per_cell(&self) -> u64 {
+        // The staircase normals' copy of the lattice map and one gradient per cell.
+        16
+    }
+
     fn info(&self) -> StageInfo {
         StageInfo::new("heat transfer")
+            .requires(crate::voxelize::LATTICE, crate::voxelize::LATTICE_HINT)
             .gpu()
             .effect("air")
             .rate(Rate::Substep)

@@ -394,6 +394,7 @@ struct Links {
 impl Stage for Conduction {
     fn info(&self) -> StageInfo {
         let info = StageInfo::new("heat transfer")
+            .requires(crate::voxelize::LATTICE, crate::voxelize::LATTICE_HINT)
             .effect("conduction")
             .rate(Rate::Substep)
             .read_key(Key::Particles)

@@ -30,6 +30,7 @@ impl StageType for ContactHeat {
 impl Stage for ContactHeat {
     fn info(&self) -> StageInfo {
         StageInfo::new("heat transfer")
+            .requires(crate::voxelize::LATTICE, crate::voxelize::LATTICE_HINT)
             .effect("contact")
             .rate(Rate::Substep)
             .read_key(Key::Particles)

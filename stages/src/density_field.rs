@@ -548,6 +548,7 @@ const DENSITY_WGSL: &str = concat!(
 impl Stage for DensityField {
     fn info(&self) -> StageInfo {
         StageInfo::new("MC construction")
+            .requires(crate::voxelize::LATTICE, crate::voxelize::LATTICE_HINT)
             .gpu()
             .effect("surface")
             .rate(Rate::OutputFrames)

@@ -79,6 +79,7 @@ struct Conversion {
 impl Stage for DirectConversion {
     fn info(&self) -> StageInfo {
         StageInfo::new("phase transition")
+            .requires(crate::voxelize::LATTICE, crate::voxelize::LATTICE_HINT)
             .effect("melting")
             .rate(Rate::Substep)
             .read_key(Key::Particles)

@@ -196,6 +196,7 @@ pub fn drop_distance(
 impl Stage for IceSettling {
     fn info(&self) -> StageInfo {
         StageInfo::new("phase transition")
+            .requires(crate::voxelize::LATTICE, crate::voxelize::LATTICE_HINT)
             .effect("settling")
             .rate(Rate::Substep)
             .read_key(Key::Particles)

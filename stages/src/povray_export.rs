@@ -5,7 +5,6 @@
 //! `povray +W720 +H720 +A povray/frame_00100.pov`. POV-Ray is left-handed, so z is mirrored:
 //! the picture matches the scene's right-handed camera.
 
-use icemelt_framework::atomic::write_atomic;
 use icemelt_framework::exporters::frame_path;
 use icemelt_framework::glam::Vec3;
 use icemelt_framework::mesh::{TriangleMesh, SURFACE_MESH};
@@ -171,6 +170,6 @@ impl Stage for PovrayExport {
             scene_text(ctx, None, &drops, self.threshold)
         };
         let path = frame_path(ctx, "povray", "frame", "pov")?;
-        write_atomic(&path, text.as_bytes()).map_err(|e| StageError::io(&path, e))
+        ctx.paths().write_output(&path, text.as_bytes())
     }
 }

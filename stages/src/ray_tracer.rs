@@ -566,23 +566,20 @@ impl Stage for RayTracer {
         ctx.record("render_metaball_bvh_ms", ball_ms);
         ctx.record("render_trace_ms", trace_ms);
         let path = frame_path(ctx, "images", "frame", "png")?;
-        write_png(&path, w, h, &px)
+        let png = encode_png(w, h, &px)
+            .map_err(|e| StageError::Other(format!("{}: {e}", path.display())))?;
+        ctx.paths().write_output(&path, &png)
     }
 }
 
-/// Writes RGB bytes as a PNG, atomically (temporary file, then rename).
-pub fn write_png(path: &std::path::Path, w: u32, h: u32, rgb: &[u8]) -> Result<(), StageError> {
-    let tmp = path.with_extension("tmp.png");
-    image::save_buffer_with_format(
-        &tmp,
-        rgb,
-        w,
-        h,
-        image::ColorType::Rgb8,
-        image::ImageFormat::Png,
-    )
-    .map_err(|e| StageError::Other(format!("{}: cannot write PNG: {e}", tmp.display())))?;
-    std::fs::rename(&tmp, path).map_err(|e| StageError::io(path, e))
+/// Encodes RGB bytes as a PNG file's bytes.
+pub fn encode_png(w: u32, h: u32, rgb: &[u8]) -> Result<Vec<u8>, String> {
+    use image::ImageEncoder;
+    let mut buf = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut buf)
+        .write_image(rgb, w, h, image::ColorType::Rgb8)
+        .map_err(|e| format!("cannot encode PNG: {e}"))?;
+    Ok(buf)
 }
 
 #[cfg(test)]

@@ -4,6 +4,7 @@
 use icemelt_framework::glam::{IVec3, Vec3};
 use icemelt_framework::lattice::Lattice;
 use icemelt_framework::scene::Shape;
+use icemelt_framework::SetupPlan;
 use icemelt_framework::{
     Checks, Key, ParamDoc, ParamError, Rate, SetupCtx, Stage, StageCtx, StageError, StageInfo,
     StageType, Value,
@@ -50,6 +51,14 @@ impl StageType for Voxelize {
     }];
 }
 
+/// The capability Voxelize offers: the ice lattice. Stages that need the lattice require it,
+/// so a scene without Voxelize is refused when it is planned (`icemelt check` too), not when
+/// it runs.
+pub const LATTICE: &str = "lattice";
+/// What to do when no stage offers [`LATTICE`].
+pub const LATTICE_HINT: &str =
+    "add (type: \"Voxelize\") as the first stage: it lays down the ice lattice";
+
 /// Largest lattice accepted (cells along one axis).
 const MAX_CELLS: f64 = 1024.0;
 
@@ -66,6 +75,7 @@ impl Voxelize {
 impl Stage for Voxelize {
     fn info(&self) -> StageInfo {
         StageInfo::new("setup")
+            .provides(LATTICE)
             .rate(Rate::Setup)
             .fields(&[
                 POSITION,
@@ -103,6 +113,54 @@ impl Stage for Voxelize {
             CellSize::Cells(n) => c.range("cell.Cells", n as f64, 2.0, MAX_CELLS, "cells"),
         };
         c.finish()
+    }
+
+    fn setup_plan(&self, scene: &icemelt_framework::scene::Scene) -> Option<SetupPlan> {
+        use icemelt_framework::scene::Fit;
+        let extent = scene.domain.max - scene.domain.min;
+        let h = self.spacing(extent);
+        if !(h > 0.0 && h.is_finite()) {
+            return None;
+        }
+        let dims = (extent / h).ceil().max(Vec3::ONE);
+        let dims =
+            [dims.x as f64, dims.y as f64, dims.z as f64].map(|d| d.min(u32::MAX as f64) as u64);
+        let cells: u64 = dims.iter().product();
+        // Each object's bounding box in cells (the whole lattice where the file's size is not
+        // known before it is read).
+        let boxed = |size: Vec3| -> u64 {
+            let n = (size / h).ceil() + Vec3::ONE;
+            [n.x as f64, n.y as f64, n.z as f64]
+                .iter()
+                .zip(dims)
+                .map(|(&a, d)| (a as u64).min(d))
+                .product()
+        };
+        let particles: u64 = scene
+            .objects
+            .iter()
+            .map(|o| match &o.shape {
+                Shape::Box { size } => boxed(*size),
+                Shape::Sphere { radius } => boxed(Vec3::splat(2.0 * radius)),
+                Shape::Cylinder { radius, height } => {
+                    boxed(Vec3::new(2.0 * radius, *height, 2.0 * radius))
+                }
+                Shape::Icicle { radius, length } => {
+                    boxed(Vec3::new(2.0 * radius, *length, 2.0 * radius))
+                }
+                Shape::Mesh {
+                    fit: Fit::Longest(l),
+                    ..
+                } => boxed(Vec3::splat(*l)),
+                Shape::Mesh { .. } => cells,
+            })
+            .fold(0u64, u64::saturating_add)
+            .min(cells);
+        Some(SetupPlan {
+            lattice: dims,
+            particles_max: particles,
+            scratch_bytes: 0,
+        })
     }
 
     fn init(&mut self, setup: &mut SetupCtx<'_>) -> Result<(), StageError> {

@@ -22,7 +22,12 @@ fn gpu() -> Option<Arc<Gpu>> {
                 std::env::var_os("ICEMELT_REQUIRE_GPU").is_none(),
                 "ICEMELT_REQUIRE_GPU is set but no GPU adapter opened: {why}"
             );
-            eprintln!("SKIPPED: no GPU adapter ({why}); install mesa-vulkan-drivers for lavapipe");
+            let _ = std::io::Write::write_fmt(
+                &mut std::io::stderr(),
+                format_args!(
+                    "SKIPPED: no GPU adapter ({why}); install mesa-vulkan-drivers for lavapipe\n"
+                ),
+            );
             None
         }
     }

@@ -41,9 +41,12 @@ fn the_open_bunny_voxelises_like_the_closed_one() {
             std::env::var_os("ICEMELT_MODELS").is_none(),
             "ICEMELT_MODELS is set but has no bunny.obj"
         );
-        eprintln!(
-            "SKIPPED: no Stanford bunny at {} (set ICEMELT_MODELS)",
-            models().display()
+        let _ = std::io::Write::write_fmt(
+            &mut std::io::stderr(),
+            format_args!(
+                "SKIPPED: no Stanford bunny at {} (set ICEMELT_MODELS)\n",
+                models().display()
+            ),
         );
         return;
     }

@@ -41,6 +41,8 @@ fn ron_options() -> ron::Options {
 
 /// Parses scene text; `file` is used in messages. Does not validate values.
 pub fn parse_scene(text: &str, file: &str, registry: &Registry) -> Result<Scene, SceneError> {
+    // A UTF-8 byte order mark (as some Windows editors write) is not part of the text.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     if text.trim().is_empty() {
         return Err(SceneError::Parse {
             file: file.into(),
@@ -134,6 +136,20 @@ fn validate(scene: &Scene, file: &str) -> Result<(), SceneError> {
         })
         .collect();
     for (i, st) in scene.stages.0.iter().enumerate() {
+        let name = st.typetag_name();
+        if let Some(first) = scene.stages.0[..i]
+            .iter()
+            .position(|o| o.typetag_name() == name)
+        {
+            errors.push(SceneError::Value {
+                file: file.into(),
+                field: format!("stages[{i}] ({name})"),
+                message: format!(
+                    "'{name}' is already stages[{first}]; a stage type may be listed once (a second copy would apply its effect again, e.g. heat the ice twice): merge their parameters into one entry"
+                ),
+            });
+            continue;
+        }
         if let Err(es) = st.validate() {
             for e in es {
                 errors.push(SceneError::Value {
@@ -158,15 +174,19 @@ pub fn apply_override(root: &mut Json, spec: &str) -> Result<(), String> {
     let (path, raw) = spec
         .split_once('=')
         .ok_or_else(|| format!("expected key.path=value, got '{spec}'"))?;
-    if let Ok(x) = raw.trim().parse::<f64>() {
-        if !x.is_finite() {
-            return Err(format!(
-                "the value must be a finite number; got {}",
-                raw.trim()
-            ));
-        }
+    let not_finite = raw
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '.' || c == '_'))
+        .find(|t| {
+            t.parse::<f64>().is_ok_and(|x| !x.is_finite())
+                || ["nan", "inf", "infinity"].contains(&t.to_ascii_lowercase().as_str())
+        });
+    if let Some(t) = not_finite {
+        return Err(format!(
+            "every value must be a finite number; got {t} in '{}'",
+            raw.trim()
+        ));
     }
-    let value = override_value(raw.trim());
+    let value = override_value(raw.trim())?;
     let segs: Vec<&str> = path.trim().split('.').collect();
     if segs.iter().any(|s| s.is_empty()) {
         return Err(format!("empty segment in key path '{path}'"));
@@ -250,7 +270,7 @@ pub fn apply_override(root: &mut Json, spec: &str) -> Result<(), String> {
 /// The JSON form of an override value written in RON. An enum variant with data,
 /// `Name(...)`, becomes `{"Name": ...}` (a one-element tuple is a newtype variant); a bare
 /// word is a unit variant or a string.
-fn override_value(raw: &str) -> Json {
+fn override_value(raw: &str) -> Result<Json, String> {
     let ident_len = raw
         .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
         .unwrap_or(raw.len());
@@ -259,7 +279,7 @@ fn override_value(raw: &str) -> Json {
         && name.starts_with(|c: char| c.is_ascii_uppercase())
         && name != "None"
     {
-        return Json::String(name.to_string()); // a unit variant
+        return Ok(Json::String(name.to_string())); // a unit variant
     }
     if ident_len > 0
         && name.starts_with(|c: char| c.is_ascii_uppercase())
@@ -272,11 +292,16 @@ fn override_value(raw: &str) -> Json {
             };
             let mut m = serde_json::Map::new();
             m.insert(name.to_string(), inner);
-            return Json::Object(m);
+            return Ok(Json::Object(m));
         }
     }
     match ron_options().from_str::<Json>(raw) {
-        Ok(v) => v,
-        Err(_) => Json::String(raw.to_string()),
+        Ok(v) => Ok(v),
+        // A bare word is a string; anything with RON's punctuation must parse.
+        Err(e) if raw.contains(['(', ')', '[', ']', '{', '}', '"', ',', ':']) => Err(format!(
+            "the value '{raw}' is not valid RON: {} at column {}",
+            e.code, e.span.start.col
+        )),
+        Err(_) => Ok(Json::String(raw.to_string())),
     }
 }
