@@ -14,24 +14,6 @@ use std::time::{Duration, Instant};
 
 use common::*;
 
-/// Every file under `dir`, relative, sorted.
-fn files(dir: &Path) -> Vec<String> {
-    fn walk(base: &Path, dir: &Path, out: &mut Vec<String>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(base, &p, out);
-            } else {
-                out.push(p.strip_prefix(base).unwrap().to_string_lossy().into_owned());
-            }
-        }
-    }
-    let mut v = vec![];
-    walk(dir, dir, &mut v);
-    v.sort();
-    v
-}
-
 fn run_small(scene: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "run",

@@ -30,24 +30,6 @@ const SCENE: &str = r#"(
     ],
 )"#;
 
-/// Files of a run directory, relative, sorted.
-fn files(dir: &Path) -> Vec<String> {
-    fn walk(base: &Path, dir: &Path, out: &mut Vec<String>) {
-        for e in std::fs::read_dir(dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                walk(base, &p, out);
-            } else {
-                out.push(p.strip_prefix(base).unwrap().to_string_lossy().into_owned());
-            }
-        }
-    }
-    let mut v = vec![];
-    walk(dir, dir, &mut v);
-    v.sort();
-    v
-}
-
 fn rows(dir: &Path) -> usize {
     std::fs::read_to_string(dir.join("diagnostics.csv"))
         .map(|t| t.lines().count().saturating_sub(1))

@@ -433,21 +433,7 @@ impl RunDir {
                 })?;
             }
         }
-        let list = dir.join(FILE_LIST);
-        crate::atomic::write_atomic(&list, format!("{HEADER}\n").as_bytes())
-            .map_err(|e| refuse(format!("cannot write in the run directory: {e}")))?;
-        let log = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&list)
-            .map_err(|e| refuse(format!("cannot write in the run directory: {e}")))?;
-        Ok(Arc::new(RunDir {
-            root: dir.to_path_buf(),
-            state: Mutex::new(State {
-                log,
-                known: BTreeMap::new(),
-            }),
-            lock: Some(lock),
-        }))
+        Self::with_list(dir, lock, true)
     }
 
     /// Reopens the run directory of an unfinished run (`--resume`): takes its lock and
@@ -477,21 +463,26 @@ impl RunDir {
     }
 
     fn open(dir: &Path) -> Result<Arc<RunDir>, Error> {
-        let refuse = |message: String| Error::Output {
-            path: dir.to_path_buf(),
-            message,
-        };
         let lock = Lock::take(dir)?;
+        // What an earlier process wrote is proved against the list on overwrite.
+        Self::with_list(dir, lock, !dir.join(FILE_LIST).is_file())
+    }
+
+    /// The run directory `dir`, locked by `lock`, with its file list started afresh (`fresh`)
+    /// or continued.
+    fn with_list(dir: &Path, lock: Lock, fresh: bool) -> Result<Arc<RunDir>, Error> {
+        let refuse = |e: std::io::Error| Error::Output {
+            path: dir.to_path_buf(),
+            message: format!("cannot write in the run directory: {e}"),
+        };
         let list = dir.join(FILE_LIST);
-        if !list.is_file() {
-            crate::atomic::write_atomic(&list, format!("{HEADER}\n").as_bytes())
-                .map_err(|e| refuse(format!("cannot write in the directory: {e}")))?;
+        if fresh {
+            crate::atomic::write_atomic(&list, format!("{HEADER}\n").as_bytes()).map_err(refuse)?;
         }
         let log = std::fs::OpenOptions::new()
             .append(true)
             .open(&list)
-            .map_err(|e| refuse(format!("cannot write in the run directory: {e}")))?;
-        // What an earlier process wrote is proved against the list on overwrite.
+            .map_err(refuse)?;
         Ok(Arc::new(RunDir {
             root: dir.to_path_buf(),
             state: Mutex::new(State {
