@@ -368,6 +368,24 @@ pub fn percent(x: f64, digits: usize) -> String {
     }
 }
 
+/// A number with `digits` decimals; `-` where it is undefined (a ratio of nothing).
+pub fn number(x: f64, digits: usize) -> String {
+    if x.is_finite() {
+        format!("{x:.digits$}")
+    } else {
+        "-".into()
+    }
+}
+
+/// A number as `1.2e-5`; `-` where it is undefined.
+fn scientific(x: f64) -> String {
+    if x.is_finite() {
+        format!("{x:.1e}")
+    } else {
+        "-".into()
+    }
+}
+
 fn ratio(b: f64, a: f64) -> String {
     if a != 0.0 && a.is_finite() && b.is_finite() {
         format!("{:.2}x", b / a)
@@ -441,8 +459,8 @@ pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
     row(
         &mut s,
         "largest / mean (1 = even)",
-        format!("{:.1}", pa.loss_burstiness),
-        format!("{:.1}", pb.loss_burstiness),
+        number(pa.loss_burstiness, 1),
+        number(pb.loss_burstiness, 1),
     );
     row(
         &mut s,
@@ -530,8 +548,8 @@ pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
     row(
         &mut s,
         "largest relative mass drift",
-        format!("{:.1e}", pa.mass_drift_max),
-        format!("{:.1e}", pb.mass_drift_max),
+        scientific(pa.mass_drift_max),
+        scientific(pb.mass_drift_max),
     );
     row(
         &mut s,
@@ -542,8 +560,8 @@ pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
     row(
         &mut s,
         "largest |stored - absorbed| / absorbed",
-        format!("{:.1e}", pa.energy_balance_max),
-        format!("{:.1e}", pb.energy_balance_max),
+        scientific(pa.energy_balance_max),
+        scientific(pb.energy_balance_max),
     );
     let _ = writeln!(s, "\n## Per stage (ms per frame, mean / median)\n");
     let _ = writeln!(s, "| stage | group | A | B |\n|---|---|---:|---:|");
@@ -633,6 +651,9 @@ mod tests {
         assert_eq!(percent(f64::INFINITY, 3), "-");
         assert_eq!(percent(0.25, 1), "25.0%");
         assert_eq!(percent(0.001234, 3), "0.123%");
+        assert_eq!(number(f64::NAN, 1), "-");
+        assert_eq!(number(1.84, 1), "1.8");
+        assert_eq!(scientific(f64::NAN), "-");
     }
 
     #[test]

@@ -174,6 +174,7 @@ fn on_the_floor_virtual_water_appears_at_the_ring_and_the_baseline_on_the_faces(
     }
     let md = std::fs::read_to_string(dir.path().join("compare.md")).unwrap();
     assert!(md.contains("born within one voxel of the floor"), "{md}");
+    assert!(!md.contains("NaN"), "{md}");
     assert!(
         md.contains("| DirectConversion | phase transition | - |"),
         "{md}"
