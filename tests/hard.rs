@@ -219,6 +219,7 @@ cases!(
     hot_panel,
     hot_point,
     huge_vwp,
+    incompressible_puddle,
     long_frame,
     melt_layer,
     no_heat,

@@ -14,6 +14,7 @@ pub mod constants;
 pub mod contact_heat;
 pub mod density_field;
 pub mod device_tables;
+pub mod dfsph;
 pub mod diagnostics;
 pub mod direct_conversion;
 pub mod exposure;

@@ -38,6 +38,44 @@ pub struct SphFluid {
     pub max_substeps: u32,
     /// Fraction of the normal velocity kept after hitting a wall or plane.
     pub restitution: f32,
+    /// The pressure model: `WeaklyCompressible` (the state law above, the default) or
+    /// `DivergenceFree(...)` (incompressible, [`crate::dfsph`]).
+    pub pressure: Pressure,
+}
+
+/// How [`SphFluid`] computes pressure.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Pressure {
+    /// `p = c_s^2 (rho - rho_0)` with `sound_speed`, spiky gradient, `viscosity` Laplacian.
+    WeaklyCompressible,
+    /// Divergence-free SPH (Bender & Koschier 2017): constant-density and divergence solves
+    /// with flat walls (floors, tables, ceilings, domain sides) as exact volume maps.
+    DivergenceFree(DivergenceFree),
+}
+
+/// Parameters of the divergence-free solver.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DivergenceFree {
+    /// Mean relative density error the constant-density solve stops at (0.001 = 0.1%).
+    pub density_tolerance: f32,
+    /// Mean relative density change per substep the divergence solve stops at.
+    pub divergence_tolerance: f32,
+    /// Most iterations of either solve per substep; beyond, the step fails naming this.
+    pub max_iterations: u32,
+    /// Kinematic viscosity of the Monaghan term, m^2/s.
+    pub kinematic_viscosity: f32,
+}
+
+impl Default for DivergenceFree {
+    fn default() -> Self {
+        DivergenceFree {
+            density_tolerance: 1e-3,
+            divergence_tolerance: 1e-2,
+            max_iterations: 100,
+            kinematic_viscosity: 1e-3,
+        }
+    }
 }
 
 impl Default for SphFluid {
@@ -49,6 +87,7 @@ impl Default for SphFluid {
             cfl: 0.4,
             max_substeps: 2000,
             restitution: 0.1,
+            pressure: Pressure::WeaklyCompressible,
         }
     }
 }
@@ -87,6 +126,11 @@ impl StageType for SphFluid {
             name: "restitution",
             unit: "-",
             doc: "normal velocity kept at a collision, [0, 1]",
+        },
+        ParamDoc {
+            name: "pressure",
+            unit: "-",
+            doc: "WeaklyCompressible, or DivergenceFree((density_tolerance: 1e-3, divergence_tolerance: 1e-2, max_iterations: 100, kinematic_viscosity: 1e-3 m^2/s)) (incompressible; CPU only)",
         },
     ];
 }
@@ -295,9 +339,13 @@ impl SphFluid {
 #[typetag::serde]
 impl Stage for SphFluid {
     fn info(&self) -> StageInfo {
-        StageInfo::new("motion of particles")
-            .gpu()
-            .effect("drops")
+        let info = StageInfo::new("motion of particles");
+        // The divergence-free solver has no device path yet.
+        let info = match self.pressure {
+            Pressure::WeaklyCompressible => info.gpu(),
+            Pressure::DivergenceFree(_) => info,
+        };
+        info.effect("drops")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .reads(&[PHASE.name, MASS.name, EXTERNAL_ACCEL.name])
@@ -321,6 +369,36 @@ impl Stage for SphFluid {
         c.range("cfl", self.cfl as f64, 1e-6, 1.0, "-");
         c.range("max_substeps", self.max_substeps as f64, 1.0, 1e6, "-");
         c.range("restitution", self.restitution as f64, 0.0, 1.0, "-");
+        if let Pressure::DivergenceFree(d) = &self.pressure {
+            c.range(
+                "pressure.DivergenceFree.density_tolerance",
+                d.density_tolerance as f64,
+                1e-6,
+                0.1,
+                "-",
+            );
+            c.range(
+                "pressure.DivergenceFree.divergence_tolerance",
+                d.divergence_tolerance as f64,
+                1e-6,
+                1.0,
+                "-",
+            );
+            c.range(
+                "pressure.DivergenceFree.max_iterations",
+                d.max_iterations as f64,
+                2.0,
+                1e5,
+                "-",
+            );
+            c.range(
+                "pressure.DivergenceFree.kinematic_viscosity",
+                d.kinematic_viscosity as f64,
+                0.0,
+                1.0,
+                "m^2/s",
+            );
+        }
         c.finish()
     }
 
@@ -332,6 +410,9 @@ impl Stage for SphFluid {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        if let Pressure::DivergenceFree(d) = &self.pressure {
+            return crate::dfsph::run(self, d, ctx);
+        }
         if let Some(gpu) = ctx.gpu() {
             let (steps, fastest) = self.run_device(ctx, gpu)?;
             record_substeps(ctx, steps, fastest);
@@ -565,23 +646,23 @@ impl Reach {
 
 /// What a water particle collides with: floors, tables and ceilings, the ice voxels and the
 /// domain walls.
-struct Walls<'a> {
-    planes: &'a [icemelt_framework::scene::Plane],
-    lattice: &'a icemelt_framework::lattice::Lattice,
+pub(crate) struct Walls<'a> {
+    pub(crate) planes: &'a [icemelt_framework::scene::Plane],
+    pub(crate) lattice: &'a icemelt_framework::lattice::Lattice,
     /// Lowest corner of the domain, m.
-    lo: Vec3,
+    pub(crate) lo: Vec3,
     /// Highest corner of the domain, m.
-    hi: Vec3,
+    pub(crate) hi: Vec3,
     /// Particle radius, m.
-    radius: f32,
+    pub(crate) radius: f32,
     /// Fraction of the normal velocity kept.
-    restitution: f32,
+    pub(crate) restitution: f32,
 }
 
 impl Walls<'_> {
     /// A particle moving from `x0` to `xi` with velocity `vi`, after the collisions: the
     /// corrected position and velocity.
-    fn collide(&self, x0: Vec3, mut xi: Vec3, mut vi: Vec3) -> (Vec3, Vec3) {
+    pub(crate) fn collide(&self, x0: Vec3, mut xi: Vec3, mut vi: Vec3) -> (Vec3, Vec3) {
         let (radius, lat, e) = (self.radius, self.lattice, self.restitution);
         for p in self.planes {
             let inside = p
@@ -933,7 +1014,7 @@ fn gather_partials<T: Copy + Send + Sync>(
 
 /// Report keys: SPH substeps summed over the frame (the summary averages them per frame), and
 /// the largest water speed at the start of any substep, m/s.
-fn record_substeps(ctx: &mut StageCtx<'_>, steps: u32, fastest: f32) {
+pub(crate) fn record_substeps(ctx: &mut StageCtx<'_>, steps: u32, fastest: f32) {
     ctx.record_sum("sph_substeps", steps as f64);
     ctx.record_max("water_speed_max_m_s", fastest as f64);
 }
