@@ -323,6 +323,9 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
         "thermal_speedup=6000.0",
         "--set",
         "outputs=[]",
+        // The weakly compressible water has a device path (the divergence-free solver not yet).
+        "--set",
+        "stages.SphFluid.pressure=WeaklyCompressible",
         "--out",
         out.to_str().unwrap(),
         "-q",
@@ -345,7 +348,6 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
         assert_eq!(side("AirHeat").as_deref(), Some("device"));
         assert_eq!(side("Conduction").as_deref(), Some("device"));
         assert_eq!(side("SphFluid").as_deref(), Some("device"));
-        assert_eq!(side("IceWaterAttraction").as_deref(), Some("device"));
         assert_eq!(side("PhaseTransition").as_deref(), Some("host"));
         assert!(timings["gpu_transfers"]["upload_bytes"].as_u64().unwrap() > 0);
         let csv = std::fs::read_to_string(out.join("diagnostics.csv")).unwrap();

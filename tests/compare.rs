@@ -16,8 +16,8 @@ const VIRTUAL_WATER_STAGES: [&str; 4] = [
     "WaterEmission",
     "WaterAbsorption",
 ];
-/// The baseline's own phase stage.
-const BASELINE_STAGES: [&str; 1] = ["DirectConversion"];
+/// The baseline's own phase stage and IUDN10's ice-water springs.
+const BASELINE_STAGES: [&str; 2] = ["DirectConversion", "IceWaterAttraction"];
 
 /// A scene as JSON with every default filled in (the loader's resolved form).
 fn resolved(file: &str) -> Json {
@@ -46,7 +46,7 @@ fn take_stages(scene: &mut Json, drop: &[&str]) -> Vec<String> {
 }
 
 #[test]
-fn each_baseline_twin_differs_only_in_the_phase_and_transfer_stages() {
+fn each_baseline_twin_differs_only_in_the_phase_transfer_and_water_stages() {
     for name in ["cube", "sphere", "bunny", "five_cubes"] {
         let mut ours = resolved(&format!("{name}.ron"));
         let mut base = resolved(&format!("{name}_iudn10.ron"));
@@ -61,8 +61,27 @@ fn each_baseline_twin_differs_only_in_the_phase_and_transfer_stages() {
         );
         assert_eq!(
             take_stages(&mut base, &BASELINE_STAGES),
-            ["DirectConversion"],
+            ["DirectConversion", "IceWaterAttraction"],
             "{name}_iudn10.ron"
+        );
+        // The water: the baseline's weakly compressible SPH, ours the incompressible default.
+        let pressure = |s: &mut Json| -> Json {
+            let sph = s["stages"]
+                .as_array_mut()
+                .unwrap()
+                .iter_mut()
+                .find(|t| t["type"] == "SphFluid")
+                .expect("SphFluid");
+            std::mem::take(&mut sph["params"]["pressure"])
+        };
+        assert_eq!(
+            pressure(&mut base),
+            "WeaklyCompressible",
+            "{name}_iudn10.ron"
+        );
+        assert!(
+            pressure(&mut ours).get("DivergenceFree").is_some(),
+            "{name}.ron"
         );
         let leftover = take_stages(&mut base.clone(), &VIRTUAL_WATER_STAGES);
         assert!(

@@ -25,7 +25,7 @@ const SCENE: &str = r#"(
         (type: "AirHeat"), (type: "Conduction"), (type: "IceWaterConduction"),
         (type: "PhaseTransition"), (type: "IceSettling"), (type: "VirtualWaterTransfer"),
         (type: "WaterEmission", params: (volume_fraction: 1.0)),
-        (type: "IceWaterAttraction"), (type: "SphFluid"), (type: "WaterAbsorption"),
+        (type: "SphFluid"), (type: "WaterAbsorption"),
         (type: "DensityField"), (type: "MarchingCubes"), (type: "Diagnostics"),
     ],
 )"#;

@@ -18,7 +18,7 @@
 //! 4. the constant-density solve: the same iterations on `k_i = (max(rho*_i, 1) - 1) a_i /
 //!    dt^2` with the predicted density `rho*_i = rho_i / rho_0 + dt D rho_i / rho_0`, until the
 //!    mean relative density error is below the density tolerance (two iterations at least;
-//!    at most 1% of compression per particle is removed per substep, see `MAX_CORRECTION`);
+//!    a particle's compression is removed at most at `CORRECTION_SPEED`, see there);
 //! 5. positions `x += dt v`, then the collision guard of the weakly compressible model (no
 //!    particle may end inside a wall, a plane or an ice voxel).
 //!
@@ -114,6 +114,12 @@ impl Wall {
 struct HalfSpace {
     phi: Vec<f32>,
     a: Vec<f32>,
+    /// `adh(q)`: the normal component of the adhesion kernel (Akinci et al. 2013, unit
+    /// support, without its 0.007) integrated over the half space.
+    adh: Vec<f32>,
+    /// `(t, n)`: the Monaghan viscosity's kernel factor `u_t^2 W'(u) / (u (u^2 + 0.01))` (and
+    /// with `u_n^2`) integrated over the half space (unit support; negative: a drag).
+    drag: Vec<(f32, f32)>,
 }
 
 impl HalfSpace {
@@ -134,10 +140,86 @@ impl HalfSpace {
         for k in (0..fine).rev() {
             phi[k] = phi[k + 1] + 0.5 * (a[k] + a[k + 1]) * dq;
         }
+        // adh(q) = int_q^1 2 pi z G(z) dz with G(z) = int_z^1 g(r) dr (a plane at depth z
+        // contributes 2 pi z G(z): rho d rho = r dr and the normal component is z / r).
+        let mut big_g = vec![0.0f64; fine + 1];
+        for k in (0..fine).rev() {
+            let r = (k as f64 + 0.5) * dq;
+            big_g[k] = big_g[k + 1] + adhesion_shape(r) * dq;
+        }
+        let mut adh = vec![0.0f64; fine + 1];
+        for k in (0..fine).rev() {
+            let z = (k as f64 + 0.5) * dq;
+            adh[k] =
+                adh[k + 1] + 2.0 * std::f64::consts::PI * z * 0.5 * (big_g[k] + big_g[k + 1]) * dq;
+        }
+        // drag(q) = int_q^1 dz int_0^sqrt(1 - z^2) 2 pi rho (rho^2 / 2, z^2) W'(u) / (u (u^2 +
+        // 0.01)) d rho, coarser (a smooth integrand).
+        let unit64 = |u: f64| -> f64 {
+            // W'(u) of the unit cubic kernel.
+            let k = 8.0 / std::f64::consts::PI;
+            if u <= 0.5 {
+                k * (18.0 * u * u - 12.0 * u)
+            } else if u <= 1.0 {
+                -6.0 * k * (1.0 - u) * (1.0 - u)
+            } else {
+                0.0
+            }
+        };
+        let m = 512usize;
+        let dz = 1.0 / m as f64;
+        let mut slab = vec![(0.0f64, 0.0f64); m + 1];
+        for (k, sl) in slab.iter_mut().enumerate().take(m) {
+            let z = (k as f64 + 0.5) * dz;
+            let top = (1.0 - z * z).max(0.0).sqrt();
+            let dr = top / 256.0;
+            let (mut t, mut n) = (0.0, 0.0);
+            for l in 0..256 {
+                let r = (l as f64 + 0.5) * dr;
+                let u = (z * z + r * r).sqrt();
+                let f = 2.0 * std::f64::consts::PI * r * unit64(u) / (u * (u * u + 0.01)) * dr;
+                t += f * r * r / 2.0;
+                n += f * z * z;
+            }
+            *sl = (t, n);
+        }
+        let mut drag = vec![(0.0f32, 0.0f32); Self::N + 1];
+        let (mut at, mut an) = (0.0f64, 0.0f64);
+        let mut k = m;
+        for i in (0..=Self::N).rev() {
+            let q = i as f64 / Self::N as f64;
+            while k > 0 && (k as f64 - 0.5) * dz >= q {
+                k -= 1;
+                at += slab[k].0 * dz;
+                an += slab[k].1 * dz;
+            }
+            drag[i] = (at as f32, an as f32);
+        }
         HalfSpace {
+            drag,
             phi: (0..=Self::N).map(|i| phi[i * 64] as f32).collect(),
             a: (0..=Self::N).map(|i| a[i * 64] as f32).collect(),
+            adh: (0..=Self::N).map(|i| adh[i * 64] as f32).collect(),
         }
+    }
+
+    /// drag at q (nearest entry).
+    fn drag_at(&self, q: f32) -> (f32, f32) {
+        if q >= 1.0 {
+            return (0.0, 0.0);
+        }
+        self.drag[((q.max(0.0) * Self::N as f32) as usize).min(Self::N)]
+    }
+
+    /// adh at q, linearly interpolated (as [`HalfSpace::at`]).
+    fn adhesion_at(&self, q: f32) -> f32 {
+        if q >= 1.0 {
+            return 0.0;
+        }
+        let t = q.max(0.0) * Self::N as f32;
+        let i = (t as usize).min(Self::N - 1);
+        let f = t - i as f32;
+        self.adh[i] + f * (self.adh[i + 1] - self.adh[i])
     }
 
     /// (phi, a) at q, linearly interpolated; q below 0 reads as 0 (a particle that reached
@@ -172,12 +254,12 @@ pub struct Boundary {
 impl Boundary {
     /// Boundary samples at `x` inside `lo .. hi`, their volumes computed for kernel `kernel`.
     pub fn new(x: Vec<Vec3>, lo: Vec3, hi: Vec3, kernel: Cubic) -> Self {
-        let grid = Grid::build(&x, lo, hi, kernel.h);
+        let grid = Grid::build(&x, lo, hi, 0.5 * kernel.h);
         let volume = (0..x.len())
             .into_par_iter()
             .map(|b| {
                 let mut sum = 0.0f32;
-                for run in grid.rows(x[b]) {
+                for run in grid.rows2(x[b]) {
                     for &k in &grid.sorted[run] {
                         sum += kernel.w((x[b] - x[k as usize]).length());
                     }
@@ -189,6 +271,26 @@ impl Boundary {
             walls: vec![],
             x,
             volume,
+            grid,
+            half: HalfSpace::new(),
+        }
+    }
+
+    /// Boundary samples at `x` inside `lo .. hi`, each of volume `volume` (m^3), with the flat
+    /// walls `walls`; the grid's cells are `h` (the kernel support).
+    pub fn uniform(
+        x: Vec<Vec3>,
+        volume: f32,
+        walls: Vec<Wall>,
+        lo: Vec3,
+        hi: Vec3,
+        h: f32,
+    ) -> Self {
+        let grid = Grid::build(&x, lo, hi, 0.5 * h);
+        Boundary {
+            walls,
+            volume: vec![volume; x.len()],
+            x,
             grid,
             half: HalfSpace::new(),
         }
@@ -238,6 +340,196 @@ impl Boundary {
         }
         (1.0 - keep, grad)
     }
+
+    /// The flat walls' share of the Monaghan viscosity on a particle at `x` moving at `v` (the
+    /// walls at rest), per unit of `10 nu` (m/s^2 per m^2/s): the viscosity's sum over the
+    /// wall's half space as a continuum, `(T_t v_t + T_n v_n) / h^2`.
+    fn wall_drag(&self, x: Vec3, v: Vec3, h: f32) -> Vec3 {
+        let mut a = Vec3::ZERO;
+        for w in &self.walls {
+            if let Some((lo, hi)) = w.rect {
+                if x.x < lo.x || x.x > hi.x || x.z < lo.z || x.z > hi.z {
+                    continue;
+                }
+            }
+            let (t, n) = self.half.drag_at((w.n.dot(x) - w.offset) / h);
+            let vn = w.n * w.n.dot(v);
+            a += ((v - vn) * t + vn * n) / (h * h);
+        }
+        a
+    }
+
+    /// The flat walls' adhesion pull at `x` per unit of `beta rho_0` (m/s^2 per m^4/(kg s^2)
+    /// kg/m^3): the Akinci et al. (2013) adhesion kernel integrated over each wall's half
+    /// space, towards the wall.
+    fn wall_adhesion(&self, x: Vec3, h: f32) -> Vec3 {
+        let mut a = Vec3::ZERO;
+        for w in &self.walls {
+            if let Some((lo, hi)) = w.rect {
+                if x.x < lo.x || x.x > hi.x || x.z < lo.z || x.z > hi.z {
+                    continue;
+                }
+            }
+            a -= w.n * (ADHESION_SCALE * self.half.adhesion_at((w.n.dot(x) - w.offset) / h));
+        }
+        a
+    }
+}
+
+/// The constant of the Akinci et al. (2013) adhesion kernel, `A(r) = 0.007 / h^3.25
+/// (-4 r^2 / h + 6 r - 2 h)^(1/4)` for `h / 2 < r <= h`.
+const ADHESION_SCALE: f32 = 0.007;
+
+/// The shape of the adhesion kernel at unit support, `(-4 q^2 + 6 q - 2)^(1/4)` on
+/// `0.5 < q <= 1`, zero elsewhere (so `A(r) = 0.007 / h^3 adhesion_shape(r / h)`).
+fn adhesion_shape(q: f64) -> f64 {
+    if q > 0.5 && q <= 1.0 {
+        (-4.0 * q * q + 6.0 * q - 2.0).max(0.0).sqrt().sqrt()
+    } else {
+        0.0
+    }
+}
+
+/// [`adhesion_shape`] in f32, for the per-pair sums.
+#[inline]
+fn adhesion_shape32(q: f32) -> f32 {
+    if q > 0.5 && q <= 1.0 {
+        (-4.0 * q * q + 6.0 * q - 2.0).max(0.0).sqrt().sqrt()
+    } else {
+        0.0
+    }
+}
+
+/// The Akinci et al. (2013) cohesion kernel of support `h`, 1/m^3:
+/// `32 / (pi h^9) (h - r)^3 r^3` for `h / 2 < r <= h`, `32 / (pi h^9) (2 (h - r)^3 r^3 -
+/// h^6 / 64)` for `0 < r <= h / 2`, zero beyond (negative near 0: close pairs repel).
+#[inline]
+fn cohesion(r: f32, h: f32) -> f32 {
+    // In units of h: 32 / (pi h^3) c(q), c(q) = (1 - q)^3 q^3 (or 2 (1 - q)^3 q^3 - 1 / 64).
+    let q = r / h;
+    if q <= 0.0 || q > 1.0 {
+        return 0.0;
+    }
+    let k = 32.0 / (std::f32::consts::PI * h * h * h);
+    let a = (1.0 - q) * q;
+    let c = a * a * a;
+    if 2.0 * q > 1.0 {
+        k * c
+    } else {
+        k * (2.0 * c - 1.0 / 64.0)
+    }
+}
+
+/// The lattice's volume per sample for kernel `kernel`: `1 / sum_k W(a k)` over the whole
+/// infinite lattice of spacing `a` (m^3; the voxel volume `a^3` corrected so that a full
+/// kernel inside the ice sums to exactly one).
+pub fn lattice_volume(a: f32, kernel: Cubic) -> f32 {
+    let reach = (kernel.h / a).ceil() as i32;
+    let mut sum = 0.0f64;
+    for i in -reach..=reach {
+        for j in -reach..=reach {
+            for k in -reach..=reach {
+                sum += kernel.w(Vec3::new(i as f32, j as f32, k as f32).length() * a) as f64;
+            }
+        }
+    }
+    (1.0 / sum) as f32
+}
+
+/// The ice as boundary samples for the pressure solve: one at the centre of every ice voxel,
+/// each of [`lattice_volume`] (a uniform sampling of the solid, so its share of a kernel is a
+/// midpoint-rule integral up to the voxel faces; the water sees only the samples within its
+/// support, which are those of the surface layers), together with the scene's flat walls.
+/// Kept between steps and updated only where cells melted or settled: each call compares the
+/// lattice's occupancy (one bit per cell) with the last call's and inserts or removes just
+/// the cells that changed; the sample order is always ascending cell index, so a resumed run
+/// (which rebuilds it whole) sums in the same order as an uninterrupted one.
+#[derive(Default)]
+pub struct IceBoundary {
+    /// Occupancy bits of the lattice it was built from.
+    bits: Vec<u64>,
+    /// Occupied cells (linear index).
+    cells: std::collections::BTreeSet<u32>,
+    /// What it was built for: lattice dims, origin, spacing; support; walls.
+    key: Option<BoundaryKey>,
+    boundary: Option<Boundary>,
+}
+
+/// What an [`IceBoundary`] was built for: lattice dims, origin and spacing; support; walls.
+type BoundaryKey = ([u32; 3], Vec3, f32, f32, Vec<Wall>);
+
+impl Clone for IceBoundary {
+    /// A clone starts empty (it is a cache, rebuilt on first use).
+    fn clone(&self) -> Self {
+        IceBoundary::default()
+    }
+}
+
+impl std::fmt::Debug for IceBoundary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "IceBoundary({} cells)", self.cells.len())
+    }
+}
+
+impl PartialEq for IceBoundary {
+    /// Caches compare equal: they hold nothing a stage's parameters say.
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+impl IceBoundary {
+    /// The boundary for `lat`'s ice and `walls`, brought up to date; also the number of cells
+    /// that changed since the last call (every occupied cell on the first).
+    pub fn update(
+        &mut self,
+        lat: &icemelt_framework::lattice::Lattice,
+        walls: Vec<Wall>,
+        lo: Vec3,
+        hi: Vec3,
+        kernel: Cubic,
+    ) -> (&Boundary, usize) {
+        let key = (lat.dims, lat.origin, lat.spacing, kernel.h, walls.clone());
+        let map = lat.map();
+        let words = map.len().div_ceil(64);
+        let fresh = self.key.as_ref() != Some(&key) || self.boundary.is_none();
+        if fresh {
+            self.bits = vec![0; words];
+            self.cells.clear();
+            self.key = Some(key);
+        }
+        let mut changed = 0usize;
+        for w in 0..words {
+            let chunk = &map[w * 64..((w + 1) * 64).min(map.len())];
+            let mut now = 0u64;
+            for (b, &p) in chunk.iter().enumerate() {
+                now |= ((p != icemelt_framework::lattice::NONE) as u64) << b;
+            }
+            let mut diff = now ^ self.bits[w];
+            while diff != 0 {
+                let b = diff.trailing_zeros() as usize;
+                diff &= diff - 1;
+                let l = (w * 64 + b) as u32;
+                if now >> b & 1 == 1 {
+                    self.cells.insert(l);
+                } else {
+                    self.cells.remove(&l);
+                }
+                changed += 1;
+            }
+            self.bits[w] = now;
+        }
+        if changed > 0 || self.boundary.is_none() {
+            let x: Vec<Vec3> = self
+                .cells
+                .iter()
+                .map(|&l| lat.centre(lat.coords(l)))
+                .collect();
+            let volume = lattice_volume(lat.spacing, kernel);
+            self.boundary = Some(Boundary::uniform(x, volume, walls, lo, hi, kernel.h));
+        }
+        (self.boundary.as_ref().expect("built above"), changed)
+    }
 }
 
 /// The solver's tolerances and limits.
@@ -264,24 +556,35 @@ pub struct SolveStats {
     pub capped: bool,
 }
 
-/// Partners of one particle and the kernel gradient at each.
-type Partners = Vec<(u32, Vec3)>;
+/// A neighbour within the support: its index, the kernel and its gradient at it.
+#[derive(Clone, Copy)]
+struct Pair {
+    j: u32,
+    w: f32,
+    g: Vec3,
+}
 
-/// A particle's neighbours within h, with the kernel gradients at them.
+/// One chunk's lists: fluid partners and their ends, boundary partners and their ends.
+type ChunkLists = (Vec<Pair>, Vec<u32>, Vec<Pair>, Vec<u32>);
+
+/// Each particle's neighbours within h, one particle's after another.
 #[derive(Default)]
 struct Lists {
-    /// Fluid partners and grad W_ij, one particle's after another.
-    fluid: Vec<(u32, Vec3)>,
+    /// Fluid partners.
+    fluid: Vec<Pair>,
     /// End of each particle's fluid list.
     fluid_end: Vec<u32>,
-    /// Boundary partners and grad W_ib.
-    wall: Vec<(u32, Vec3)>,
+    /// Boundary-sample partners.
+    wall: Vec<Pair>,
     /// End of each particle's boundary list.
     wall_end: Vec<u32>,
 }
 
 impl Lists {
-    fn fluid_of(&self, i: usize) -> &[(u32, Vec3)] {
+    /// Particles per parallel chunk of the list build.
+    const CHUNK: usize = 256;
+
+    fn fluid_of(&self, i: usize) -> &[Pair] {
         let a = if i == 0 {
             0
         } else {
@@ -289,13 +592,79 @@ impl Lists {
         };
         &self.fluid[a..self.fluid_end[i] as usize]
     }
-    fn wall_of(&self, i: usize) -> &[(u32, Vec3)] {
+    fn wall_of(&self, i: usize) -> &[Pair] {
         let a = if i == 0 {
             0
         } else {
             self.wall_end[i - 1] as usize
         };
         &self.wall[a..self.wall_end[i] as usize]
+    }
+
+    /// The lists of the particles at `x` against themselves (grid `grid`) and the boundary
+    /// samples, built in parallel chunks and joined in particle order (the same on any
+    /// thread count).
+    fn build(x: &[Vec3], grid: &Grid, b: &Boundary, kernel: Cubic) -> Lists {
+        let n = x.len();
+        let h2 = kernel.h * kernel.h;
+        let near = |p: Pair, d: Vec3, out: &mut Vec<Pair>| {
+            let r2 = d.length_squared();
+            if r2 < h2 {
+                let r = r2.sqrt();
+                out.push(Pair {
+                    w: kernel.w(r),
+                    g: kernel.grad(d),
+                    ..p
+                });
+            }
+        };
+        let parts: Vec<ChunkLists> = (0..n.div_ceil(Self::CHUNK))
+            .into_par_iter()
+            .map(|c| {
+                let range = c * Self::CHUNK..((c + 1) * Self::CHUNK).min(n);
+                let (mut fl, mut fe) = (Vec::with_capacity(range.len() * 40), vec![]);
+                let (mut wl, mut we) = (vec![], vec![]);
+                for i in range {
+                    let xi = x[i];
+                    for run in grid.rows2(xi) {
+                        for &j in &grid.sorted[run] {
+                            if j as usize != i {
+                                let p = Pair {
+                                    j,
+                                    w: 0.0,
+                                    g: Vec3::ZERO,
+                                };
+                                near(p, xi - x[j as usize], &mut fl);
+                            }
+                        }
+                    }
+                    fe.push(fl.len() as u32);
+                    if !b.x.is_empty() {
+                        for run in b.grid.rows2(xi) {
+                            for &k in &b.grid.sorted[run] {
+                                let p = Pair {
+                                    j: k,
+                                    w: 0.0,
+                                    g: Vec3::ZERO,
+                                };
+                                near(p, xi - b.x[k as usize], &mut wl);
+                            }
+                        }
+                    }
+                    we.push(wl.len() as u32);
+                }
+                (fl, fe, wl, we)
+            })
+            .collect();
+        let mut lists = Lists::default();
+        for (fl, fe, wl, we) in parts {
+            let (f0, w0) = (lists.fluid.len() as u32, lists.wall.len() as u32);
+            lists.fluid.extend(fl);
+            lists.fluid_end.extend(fe.iter().map(|e| e + f0));
+            lists.wall.extend(wl);
+            lists.wall_end.extend(we.iter().map(|e| e + w0));
+        }
+        lists
     }
 }
 
@@ -322,10 +691,22 @@ pub struct Fluid<'a> {
 pub struct Step<'a> {
     /// The kernel.
     pub kernel: Cubic,
+    /// Particle spacing `(m / rho_0)^(1/3)`, m.
+    pub spacing: f32,
     /// Rest density, kg/m^3.
     pub rho0: f32,
     /// Kinematic viscosity of the Monaghan term, m^2/s.
     pub nu: f32,
+    /// Surface tension coefficient gamma of Akinci et al. (2013) (cohesion and curvature),
+    /// m^4/(kg s^2); 0 for none.
+    pub gamma: f32,
+    /// Adhesion coefficient beta of Akinci et al. (2013) to the boundary (ice samples and
+    /// walls), m^4/(kg s^2); 0 for none.
+    pub beta: f32,
+    /// XSPH velocity smoothing `c`: `v_i += c sum_j (m_j / rho_j) (v_j - v_i) W_ij` each
+    /// substep (an average of the neighbours' velocities, stable at any step for `c <= 1`);
+    /// 0 for none.
+    pub xsph: f32,
     /// Tolerances.
     pub tol: Tolerances,
     /// Boundary samples.
@@ -336,17 +717,26 @@ pub struct Step<'a> {
     pub hi: Vec3,
 }
 
-/// The longest substep for particles of spacing `spacing` (m) moving at most at `vmax` (m/s):
-/// `cfl spacing / vmax` (the velocity CFL of SPlisHSPlasH), and `h^2 / (80 nu)` for the
-/// explicit viscosity (larger steps made a resting column jitter at 1 m/s in a test).
-pub fn max_step(cfl: f32, spacing: f32, vmax: f32, h: f32, nu: f32) -> f32 {
-    let cfl = cfl * spacing / vmax.max(1e-9);
-    if nu > 0.0 {
-        cfl.min(h * h / (80.0 * nu))
-    } else {
-        cfl
+/// The longest substep for particles of spacing `spacing` (m) moving at most at `vmax` (m/s)
+/// under gravity `g` (m/s^2): `cfl spacing / vmax` (the velocity CFL of SPlisHSPlasH);
+/// `GRAVITY_CFL sqrt(spacing / g)`, so that water starting the step at rest falls at most
+/// 0.8% of a spacing in it (the density prediction of the solves is first order in the
+/// displacement: a 16-layer resting column of 1 cm particles held its density at 4 ms steps
+/// and collapsed at 8 ms); and `h^2 / (80 nu)` for the explicit viscosity (larger steps made a
+/// resting column jitter at 1 m/s in a test).
+pub fn max_step(cfl: f32, spacing: f32, vmax: f32, h: f32, nu: f32, g: f32) -> f32 {
+    let mut dt = cfl * spacing / vmax.max(1e-9);
+    if g > 0.0 {
+        dt = dt.min(GRAVITY_CFL * (spacing / g).sqrt());
     }
+    if nu > 0.0 {
+        dt = dt.min(h * h / (80.0 * nu));
+    }
+    dt
 }
+
+/// See [`max_step`].
+const GRAVITY_CFL: f32 = 0.125;
 
 /// One substep of length `dt`; `collide(x0, x1, v)` corrects a particle's move (walls as a
 /// guard). Returns what the solves did.
@@ -358,87 +748,52 @@ pub fn substep(
 ) -> SolveStats {
     let n = f.x.len();
     let (kernel, rho0) = (s.kernel, s.rho0);
-    let grid = Grid::build(f.x, s.lo, s.hi, kernel.h);
+    let grid = Grid::build(f.x, s.lo, s.hi, 0.5 * kernel.h);
     let b = s.boundary;
-    // Neighbour lists with gradients (a gather per particle, in the grid's fixed order).
-    let per: Vec<(Partners, Partners)> = (0..n)
-        .into_par_iter()
-        .map(|i| {
-            let xi = f.x[i];
-            let h2 = kernel.h * kernel.h;
-            let mut fl = vec![];
-            for run in grid.rows(xi) {
-                for &j in &grid.sorted[run] {
-                    let d = xi - f.x[j as usize];
-                    if j as usize != i && d.length_squared() < h2 {
-                        fl.push((j, kernel.grad(d)));
-                    }
-                }
-            }
-            let mut wl = vec![];
-            if !b.x.is_empty() {
-                for run in b.grid.rows(xi) {
-                    for &k in &b.grid.sorted[run] {
-                        let d = xi - b.x[k as usize];
-                        if d.length_squared() < h2 {
-                            wl.push((k, kernel.grad(d)));
-                        }
-                    }
-                }
-            }
-            (fl, wl)
-        })
-        .collect();
-    let mut lists = Lists::default();
-    for (fl, wl) in per {
-        lists.fluid.extend(fl);
-        lists.fluid_end.push(lists.fluid.len() as u32);
-        lists.wall.extend(wl);
-        lists.wall_end.push(lists.wall.len() as u32);
-    }
+    let lists = Lists::build(f.x, &grid, b, kernel);
     let vol: Vec<f32> = f.mass.iter().map(|m| m / rho0).collect();
-    // Densities and factors.
+    // Densities and factors; the flat walls' share and its gradient at each particle (fixed
+    // during the substep).
     let (x, mass) = (&*f.x, f.mass);
-    let dens_factor: Vec<(f32, f32)> = (0..n)
+    let dens_factor: Vec<(f32, f32, Vec3)> = (0..n)
         .into_par_iter()
         .map(|i| {
             let mut rho = mass[i] * kernel.w(0.0);
             let mut g = Vec3::ZERO;
             let mut sq = 0.0f32;
-            for &(j, gw) in lists.fluid_of(i) {
-                let j = j as usize;
-                rho += mass[j] * kernel.w((x[i] - x[j]).length());
-                let t = gw * vol[j];
+            for p in lists.fluid_of(i) {
+                let j = p.j as usize;
+                rho += mass[j] * p.w;
+                let t = p.g * vol[j];
                 g += t;
                 sq += t.length_squared();
             }
-            for &(k, gw) in lists.wall_of(i) {
-                let k = k as usize;
-                rho += rho0 * b.volume[k] * kernel.w((x[i] - b.x[k]).length());
-                g += gw * b.volume[k];
+            for p in lists.wall_of(i) {
+                let k = p.j as usize;
+                rho += rho0 * b.volume[k] * p.w;
+                g += p.g * b.volume[k];
             }
             let (phi, gphi) = b.wall_terms(x[i], kernel.h);
             rho += rho0 * phi;
             g += gphi;
             let denom = g.length_squared() + sq;
-            (rho, if denom > 1e-6 { 1.0 / denom } else { 0.0 })
+            (rho, if denom > 1e-6 { 1.0 / denom } else { 0.0 }, gphi)
         })
         .collect();
-    for (r, (rho, _)) in f.rho.iter_mut().zip(&dens_factor) {
-        *r = *rho;
+    for (r, d) in f.rho.iter_mut().zip(&dens_factor) {
+        *r = d.0;
     }
     let factor: Vec<f32> = dens_factor.iter().map(|d| d.1).collect();
-    // The flat walls' kernel gradient at each particle (fixed during the substep).
-    let wall_grad: Vec<Vec3> = x.par_iter().map(|&p| b.wall_terms(p, kernel.h).1).collect();
+    let wall_grad: Vec<Vec3> = dens_factor.iter().map(|d| d.2).collect();
     let mut stats = SolveStats::default();
     // Relative density change rate of each particle at the current velocities.
     let rate = |v: &[Vec3], i: usize| -> f32 {
         let mut d = 0.0f32;
-        for &(j, gw) in lists.fluid_of(i) {
-            d += vol[j as usize] * (v[i] - v[j as usize]).dot(gw);
+        for p in lists.fluid_of(i) {
+            d += vol[p.j as usize] * (v[i] - v[p.j as usize]).dot(p.g);
         }
-        for &(k, gw) in lists.wall_of(i) {
-            d += b.volume[k as usize] * v[i].dot(gw);
+        for p in lists.wall_of(i) {
+            d += b.volume[p.j as usize] * v[i].dot(p.g);
         }
         d + v[i].dot(wall_grad[i])
     };
@@ -448,11 +803,11 @@ pub fn substep(
             .into_par_iter()
             .map(|i| {
                 let mut a = Vec3::ZERO;
-                for &(j, gw) in lists.fluid_of(i) {
-                    a += gw * (vol[j as usize] * (k[i] + k[j as usize]));
+                for p in lists.fluid_of(i) {
+                    a += p.g * (vol[p.j as usize] * (k[i] + k[p.j as usize]));
                 }
-                for &(kb, gw) in lists.wall_of(i) {
-                    a += gw * (b.volume[kb as usize] * k[i]);
+                for p in lists.wall_of(i) {
+                    a += p.g * (b.volume[p.j as usize] * k[i]);
                 }
                 a += wall_grad[i] * k[i];
                 -dt * a
@@ -515,19 +870,75 @@ pub fn substep(
     // 3. Other accelerations, predicted velocities.
     let rho = &*f.rho;
     let h2 = kernel.h * kernel.h;
+    // Surface normals of Akinci et al. (2013), n_i = h sum_j (m_j / rho_j) grad W_ij (zero
+    // inside the water, of length about 1 at its surface).
+    let normals: Vec<Vec3> = if s.gamma > 0.0 {
+        (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let mut g = Vec3::ZERO;
+                for p in lists.fluid_of(i) {
+                    g += p.g * (mass[p.j as usize] / rho[p.j as usize]);
+                }
+                g * kernel.h
+            })
+            .collect()
+    } else {
+        vec![]
+    };
     let other: Vec<Vec3> = (0..n)
         .into_par_iter()
         .map(|i| {
             let mut a = f.accel[i];
+            if s.gamma > 0.0 {
+                // Cohesion and curvature, each pair weighted by K_ij = 2 rho_0 / (rho_i + rho_j).
+                let mut sum = Vec3::ZERO;
+                for p in lists.fluid_of(i) {
+                    let j = p.j as usize;
+                    let xij = x[i] - x[j];
+                    let r = xij.length();
+                    let k = 2.0 * rho0 / (rho[i] + rho[j]);
+                    let mut t = normals[i] - normals[j];
+                    if r > 1e-9 * kernel.h {
+                        t += xij * (mass[j] * cohesion(r, kernel.h) / r);
+                    }
+                    sum += t * k;
+                }
+                a -= sum * s.gamma;
+            }
+            if s.beta > 0.0 {
+                // Adhesion to the boundary samples and the walls.
+                let mut sum = Vec3::ZERO;
+                let scale = ADHESION_SCALE / kernel.h.powi(3);
+                for p in lists.wall_of(i) {
+                    let kb = p.j as usize;
+                    let xib = x[i] - b.x[kb];
+                    let r = xib.length();
+                    if r > 1e-9 * kernel.h {
+                        let w = scale * adhesion_shape32(r / kernel.h);
+                        sum += xib * (b.volume[kb] * w / r);
+                    }
+                }
+                a -= sum * (s.beta * rho0);
+                a += b.wall_adhesion(x[i], kernel.h) * (s.beta * rho0);
+            }
             if s.nu > 0.0 {
                 let mut sum = Vec3::ZERO;
-                for &(j, gw) in lists.fluid_of(i) {
-                    let j = j as usize;
+                for p in lists.fluid_of(i) {
+                    let j = p.j as usize;
                     let xij = x[i] - x[j];
                     let vij = f.v[i] - f.v[j];
-                    sum +=
-                        gw * (mass[j] / rho[j] * vij.dot(xij) / (xij.length_squared() + 0.01 * h2));
+                    sum += p.g
+                        * (mass[j] / rho[j] * vij.dot(xij) / (xij.length_squared() + 0.01 * h2));
                 }
+                // The boundary at rest: its samples and walls.
+                for p in lists.wall_of(i) {
+                    let xib = x[i] - b.x[p.j as usize];
+                    sum += p.g
+                        * (b.volume[p.j as usize] * f.v[i].dot(xib)
+                            / (xib.length_squared() + 0.01 * h2));
+                }
+                sum += b.wall_drag(x[i], f.v[i], kernel.h);
                 a += sum * (10.0 * s.nu);
             }
             a
@@ -536,14 +947,50 @@ pub fn substep(
     for (v, a) in f.v.iter_mut().zip(&other) {
         *v += *a * dt;
     }
-    // 4. Constant-density solve, warm-started the same way.
+    if s.xsph > 0.0 {
+        let v = &*f.v;
+        let dv: Vec<Vec3> = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let mut a = Vec3::ZERO;
+                for p in lists.fluid_of(i) {
+                    let j = p.j as usize;
+                    a += (v[j] - v[i]) * (mass[j] / rho[j] * p.w);
+                }
+                a * s.xsph
+            })
+            .collect();
+        for (v, d) in f.v.iter_mut().zip(dv) {
+            *v += d;
+        }
+    }
+    // 4. Constant-density solve, warm-started the same way. A particle that starts the substep
+    // compressed by more than it can shed at CORRECTION_SPEED (one born overlapping others)
+    // is relaxed by that much per substep: the solve's target for it is its present
+    // compression less `CORRECTION_SPEED dt / spacing`, and the residual each iteration is
+    // what lies above. Compression the velocities would add in the substep is removed whole.
+    let most = CORRECTION_SPEED * dt / s.spacing;
+    let predicted = |v: &[Vec3], i: usize| (rho[i] / rho0 + dt * rate(v, i)).max(1.0) - 1.0;
+    let target: Vec<f32> = (0..n)
+        .into_par_iter()
+        .map(|i| (rho[i] / rho0 - 1.0 - most).max(0.0))
+        .collect();
     let density_error = |v: &[Vec3]| -> Vec<f32> {
         (0..n)
             .into_par_iter()
-            .map(|i| ((rho[i] / rho0 + dt * rate(v, i)).max(1.0) - 1.0).min(MAX_CORRECTION))
+            // A particle the solve cannot move (no kernel gradient: one that coincides with
+            // its neighbours) is left out.
+            .map(|i| {
+                if factor[i] > 0.0 {
+                    (predicted(v, i) - target[i]).max(0.0)
+                } else {
+                    0.0
+                }
+            })
             .collect()
     };
     let mut err_i = density_error(f.v);
+    let before: Vec<Vec3> = f.v.to_vec();
     let mut k_sum: Vec<f32> = err_i
         .iter()
         .zip(f.kappa.iter())
@@ -561,13 +1008,18 @@ pub fn substep(
     }
     for it in 0..=s.tol.max_iterations {
         let err = mean(&err_i);
-        stats.density_error = err;
+        // The mean compression left (at most residual + target per particle).
+        stats.density_error = err + mean(&target);
         stats.density_iterations = it;
-        if err <= s.tol.density && it >= 2 {
+        // Converged: the mean at the tolerance and no particle above PEAK times it.
+        let peak = err_i.iter().fold(0.0f32, |a, &e| a.max(e));
+        if err <= s.tol.density && peak <= PEAK * s.tol.density && it >= 2 {
             break;
         }
         if it == s.tol.max_iterations {
-            stats.capped = true;
+            // Only a mean above the tolerance is a failure; a few particles above the peak
+            // bound at the cap are not.
+            stats.capped = err > s.tol.density;
             break;
         }
         let k: Vec<f32> = err_i
@@ -580,6 +1032,20 @@ pub fn substep(
             *s += k;
         }
         err_i = density_error(f.v);
+    }
+    // A relaxing particle (one with a target) leaves the solve at most RELAXING_KICK faster
+    // than it entered: a cluster of births, whose kernel gradients nearly cancel,
+    // would otherwise be shot apart (9 m/s was seen in `configs/hard/tiny_vwp.ron`).
+    // The same for their neighbours, which the relaxing particles' stiffness pushes too.
+    let relaxing: Vec<bool> = (0..n)
+        .into_par_iter()
+        .map(|i| target[i] > 0.0 || lists.fluid_of(i).iter().any(|p| target[p.j as usize] > 0.0))
+        .collect();
+    for ((v, v0), r) in f.v.iter_mut().zip(&before).zip(&relaxing) {
+        let dv = *v - *v0;
+        if *r && dv.length() > RELAXING_KICK {
+            *v = *v0 + dv * (RELAXING_KICK / dv.length());
+        }
     }
     for (kp, s) in f.kappa.iter_mut().zip(&k_sum) {
         *kp = s * dt * dt;
@@ -621,9 +1087,16 @@ pub fn scene_walls(scene: &icemelt_framework::scene::Scene) -> Vec<Wall> {
 
 /// [`SphFluid`]'s step with the divergence-free solver: the water particles advance over the
 /// step in equal substeps no longer than [`max_step`] (CFL 0.4 of the spacing), each a
-/// [`substep`]; ice voxels are collisions (their boundary samples are to come). Records the
-/// substeps, the fastest water, the solves' iterations and the largest mean density error.
-pub fn run(sph: &SphFluid, d: &DivergenceFree, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+/// [`substep`] against the ice's boundary samples ([`IceBoundary`], brought up to date first)
+/// and the scene's flat walls; the ice voxels and walls also stay collisions (a guard).
+/// Records the substeps, the fastest water, the solves' iterations, the largest mean density
+/// error, and the ice cells whose samples changed.
+pub fn run(
+    sph: &SphFluid,
+    d: &DivergenceFree,
+    ice: &mut IceBoundary,
+    ctx: &mut StageCtx<'_>,
+) -> Result<(), StageError> {
     let scene = ctx.scene();
     let lat = ctx
         .lattice()?
@@ -632,6 +1105,19 @@ pub fn run(sph: &SphFluid, d: &DivergenceFree, ctx: &mut StageCtx<'_>) -> Result
         .into_iter()
         .map(|i| i as usize)
         .collect();
+    // The water in the order of a grid of cells of a few spacings (neighbours close in
+    // memory); the order follows from the positions alone, so a resumed run takes the same.
+    let water: Vec<usize> = {
+        let (p, m) = (
+            ctx.read::<Vec3>(POSITION.name)?,
+            ctx.read::<f32>(MASS.name)?,
+        );
+        let pts: Vec<Vec3> = water.iter().map(|&i| p[i]).collect();
+        let big = water.iter().fold(0.0f32, |a, &i| a.max(m[i]));
+        let cell = 2.0 * (big / RHO_WATER as f32).cbrt();
+        let grid = Grid::build(&pts, scene.domain.min, scene.domain.max, cell.max(1e-6));
+        grid.sorted.iter().map(|&k| water[k as usize]).collect()
+    };
     let (mut x, mut v, mass, accel) = {
         let (p, u, m, e) = (
             ctx.read::<Vec3>(POSITION.name)?,
@@ -655,17 +1141,24 @@ pub fn run(sph: &SphFluid, d: &DivergenceFree, ctx: &mut StageCtx<'_>) -> Result
     let h = sph.support * spacing;
     let kernel = Cubic::new(h);
     let (lo, hi) = (scene.domain.min, scene.domain.max);
-    let boundary = Boundary::walls(scene_walls(scene));
+    // (The cells changed are a property of the cache, not of the run: a resumed run rebuilds
+    // it whole, so they stay out of the diagnostics.)
+    let (boundary, _changed) = ice.update(lat, scene_walls(scene), lo, hi, kernel);
+    let samples = boundary.x.len();
     let step = Step {
         kernel,
+        spacing,
         rho0,
         nu: d.kinematic_viscosity,
+        gamma: d.surface_tension,
+        beta: d.adhesion,
+        xsph: d.xsph,
         tol: Tolerances {
             density: d.density_tolerance,
             divergence: d.divergence_tolerance,
             max_iterations: d.max_iterations,
         },
-        boundary: &boundary,
+        boundary,
         lo,
         hi,
     };
@@ -686,7 +1179,7 @@ pub fn run(sph: &SphFluid, d: &DivergenceFree, ctx: &mut StageCtx<'_>) -> Result
     while t < dt_total {
         let vmax = v.iter().fold(0.0f32, |a, u| a.max(u.length()));
         fastest = fastest.max(vmax);
-        let longest = max_step(sph.cfl, spacing, vmax, h, step.nu);
+        let longest = max_step(sph.cfl, spacing, vmax, h, step.nu, scene.gravity.length());
         let left = dt_total - t;
         let dt = left / (left / longest).ceil().max(1.0);
         if !(dt > 0.0 && dt.is_finite()) {
@@ -734,13 +1227,24 @@ pub fn run(sph: &SphFluid, d: &DivergenceFree, ctx: &mut StageCtx<'_>) -> Result
     record_substeps(ctx, steps, fastest);
     ctx.record_sum("sph_solver_iterations", iterations as f64);
     ctx.record_max("sph_density_error", worst as f64);
+    ctx.record_max("sph_boundary_samples", samples as f64);
     Ok(())
 }
 
-/// The most compression a particle's constant-density solve removes in one substep (1%): a
-/// water particle born overlapping others (emission at the ice) is pushed out over several
-/// substeps at a few cm/s instead of at `error x spacing / dt` in one (6 m/s was seen).
-const MAX_CORRECTION: f32 = 0.01;
+/// How fast a particle's constant-density solve may remove its compression: at most
+/// `CORRECTION_SPEED dt / spacing` of relative compression per substep (m/s). A water particle
+/// born overlapping others (emission at the ice) is pushed out over several substeps at about
+/// this speed instead of at `error x spacing / dt` in one (6 m/s was seen); compression that
+/// builds up within one substep (falling water, about `g dt^2 / spacing`) is far below it.
+const CORRECTION_SPEED: f32 = 0.1;
+
+/// The largest velocity change the constant-density solve may give a relaxing particle or a
+/// neighbour of one in a substep, m/s (see [`substep`], step 4).
+const RELAXING_KICK: f32 = 1.0;
+
+/// The constant-density solve also iterates until no particle's error is above `PEAK` times
+/// the tolerance (the mean alone let the bottom of a puddle stay 2% compressed at 0.1% mean).
+const PEAK: f32 = 10.0;
 
 /// Relaxation of the Jacobi updates: each particle's and its neighbours' stiffnesses both act
 /// on a pair, so the full step overshoots where neighbours are compressed alike.
@@ -788,81 +1292,159 @@ mod tests {
         );
     }
 
-    /// A column of water `nx x ny x nz` particles of spacing `s` resting in an open box whose
-    /// floor and walls are boundary samples at spacing `s`; returns (positions, velocities,
-    /// densities) after `seconds` and the last substep's stats.
+    /// Water particles in an open box `[0, w] x [0, inf) x [0, d]` (flat walls as volume
+    /// maps, a clamp 0.25 spacings inside them as the collision guard).
+    pub(crate) struct Tank {
+        pub x: Vec<Vec3>,
+        pub v: Vec<Vec3>,
+        pub rho: Vec<f32>,
+        pub kappa: Vec<f32>,
+        pub kappa_v: Vec<f32>,
+        pub s: f32,
+        pub w: f32,
+        pub d: f32,
+        pub nu: f32,
+        pub gamma: f32,
+        pub beta: f32,
+        pub tol: Tolerances,
+        pub t: f32,
+        /// The last substep's length, s, and stats.
+        pub dt: f32,
+        pub stats: SolveStats,
+    }
+
+    impl Tank {
+        /// A block of `nx x ny x nz` particles of spacing `s` in the tank's corner, 0.585
+        /// spacings from the walls (where the walls' share balances the lattice's).
+        pub fn block((nx, ny, nz): (usize, usize, usize), s: f32, w: f32, d: f32) -> Tank {
+            let mut x = vec![];
+            for j in 0..ny {
+                for k in 0..nz {
+                    for i in 0..nx {
+                        x.push(Vec3::new(i as f32 + 0.585, j as f32 + 0.585, k as f32 + 0.585) * s);
+                    }
+                }
+            }
+            Tank::new(x, s, w, d)
+        }
+
+        pub fn new(x: Vec<Vec3>, s: f32, w: f32, d: f32) -> Tank {
+            let n = x.len();
+            Tank {
+                x,
+                v: vec![Vec3::ZERO; n],
+                rho: vec![1000.0; n],
+                kappa: vec![0.0; n],
+                kappa_v: vec![0.0; n],
+                s,
+                w,
+                d,
+                nu: 0.01,
+                gamma: 0.0,
+                beta: 0.0,
+                tol: Tolerances {
+                    density: 1e-3,
+                    divergence: 1e-3,
+                    max_iterations: 200,
+                },
+                t: 0.0,
+                dt: 0.0,
+                stats: SolveStats::default(),
+            }
+        }
+
+        /// Runs to time `until`, s.
+        pub fn run(&mut self, until: f32) {
+            let (s, w, d) = (self.s, self.w, self.d);
+            let rho0 = 1000.0f32;
+            let kernel = Cubic::new(2.0 * s);
+            let top = self.x.iter().fold(0.0f32, |a, p| a.max(p.y)) * 2.0 + 10.0 * s;
+            let walls = vec![
+                Wall::new(Vec3::Y, 0.0),
+                Wall::new(Vec3::X, 0.0),
+                Wall::new(-Vec3::X, -w),
+                Wall::new(Vec3::Z, 0.0),
+                Wall::new(-Vec3::Z, -d),
+            ];
+            let (lo, hi) = (Vec3::splat(-0.1), Vec3::new(w + 0.1, top + 0.1, d + 0.1));
+            let boundary = Boundary::walls(walls);
+            let n = self.x.len();
+            let mass = vec![rho0 * s * s * s; n];
+            let accel = vec![Vec3::new(0.0, -9.81, 0.0); n];
+            let step = Step {
+                kernel,
+                spacing: s,
+                rho0,
+                nu: self.nu,
+                gamma: self.gamma,
+                beta: self.beta,
+                xsph: 0.0,
+                tol: self.tol,
+                boundary: &boundary,
+                lo,
+                hi,
+            };
+            // The guard stops the velocity into a wall it clamps, and keeps the rest.
+            let clamp = |_x0: Vec3, x1: Vec3, v: Vec3| {
+                let c = x1.clamp(
+                    Vec3::splat(0.25 * s),
+                    Vec3::new(w - 0.25 * s, top, d - 0.25 * s),
+                );
+                let keep = Vec3::select(c.cmpeq(x1), Vec3::ONE, Vec3::ZERO);
+                (c, v * keep)
+            };
+            while self.t < until - 1e-7 {
+                let vmax = self.v.iter().fold(0.0f32, |a, u| a.max(u.length()));
+                // Equal substeps to the end (no sliver of a step at the end).
+                let cfl = max_step(0.4, s, vmax, 2.0 * s, step.nu, 9.81);
+                let left = until - self.t;
+                let dt = left / (left / cfl).ceil();
+                let mut f = Fluid {
+                    x: &mut self.x,
+                    v: &mut self.v,
+                    mass: &mass,
+                    accel: &accel,
+                    rho: &mut self.rho,
+                    kappa: &mut self.kappa,
+                    kappa_v: &mut self.kappa_v,
+                };
+                self.stats = substep(&step, &mut f, dt, &clamp);
+                self.dt = dt;
+                self.t += dt;
+            }
+        }
+
+        /// Each particle's pressure of the last constant-density solve, `rho_0 kappa / dt^2`,
+        /// Pa.
+        pub fn pressure(&self) -> Vec<f32> {
+            self.kappa
+                .iter()
+                .map(|k| 1000.0 * k / (self.dt * self.dt))
+                .collect()
+        }
+
+        pub fn kinetic_energy_per_kg(&self) -> f32 {
+            self.v.iter().map(|u| 0.5 * u.length_squared()).sum::<f32>() / self.v.len() as f32
+        }
+    }
+
+    /// A column of water `nx x ny x nz` particles of spacing `s` resting in an open box just
+    /// wider than it, after `seconds`.
     pub(crate) fn column(
         (nx, ny, nz): (usize, usize, usize),
         s: f32,
         seconds: f32,
         tol: Tolerances,
-    ) -> (Vec<Vec3>, Vec<Vec3>, Vec<f32>, SolveStats) {
-        let rho0 = 1000.0f32;
-        let kernel = Cubic::new(2.0 * s);
-        let (w, d, top) = (
+    ) -> Tank {
+        let mut t = Tank::block(
+            (nx, ny, nz),
+            s,
             (nx as f32 + 0.17) * s,
             (nz as f32 + 0.17) * s,
-            2.0 * ny as f32 * s,
         );
-        let walls = vec![
-            Wall::new(Vec3::Y, 0.0),
-            Wall::new(Vec3::X, 0.0),
-            Wall::new(-Vec3::X, -w),
-            Wall::new(Vec3::Z, 0.0),
-            Wall::new(-Vec3::Z, -d),
-        ];
-        let (lo, hi) = (Vec3::splat(-0.1), Vec3::new(w + 0.1, top + 0.1, d + 0.1));
-        let boundary = Boundary::walls(walls);
-        let mut x = vec![];
-        for j in 0..ny {
-            for k in 0..nz {
-                for i in 0..nx {
-                    // 0.585 spacings from each wall: where the walls' share balances the lattice's.
-                    x.push(Vec3::new(i as f32 + 0.585, j as f32 + 0.585, k as f32 + 0.585) * s);
-                }
-            }
-        }
-        let n = x.len();
-        let mut v = vec![Vec3::ZERO; n];
-        let mass = vec![rho0 * s * s * s; n];
-        let accel = vec![Vec3::new(0.0, -9.81, 0.0); n];
-        let mut rho = vec![rho0; n];
-        let (mut kappa, mut kappa_v) = (vec![0.0; n], vec![0.0; n]);
-        let step = Step {
-            kernel,
-            rho0,
-            nu: 0.01,
-            tol,
-            boundary: &boundary,
-            lo,
-            hi,
-        };
-        let (mut t, mut stats) = (0.0f32, SolveStats::default());
-        let clamp = |_x0: Vec3, x1: Vec3, v: Vec3| {
-            let c = x1.clamp(
-                Vec3::splat(0.25 * s),
-                Vec3::new(w - 0.25 * s, top, d - 0.25 * s),
-            );
-            (c, if c == x1 { v } else { Vec3::ZERO })
-        };
-        while t < seconds {
-            let vmax = v.iter().fold(0.0f32, |a, u| a.max(u.length()));
-            // Equal substeps to the end (no sliver of a step at the end).
-            let cfl = max_step(0.2, s, vmax, 2.0 * s, step.nu).min(0.004);
-            let dt = (seconds - t) / ((seconds - t) / cfl).ceil();
-            let mut f = Fluid {
-                x: &mut x,
-                v: &mut v,
-                mass: &mass,
-                accel: &accel,
-                rho: &mut rho,
-                kappa: &mut kappa,
-                kappa_v: &mut kappa_v,
-            };
-            stats = substep(&step, &mut f, dt, &clamp);
-            t += dt;
-        }
-        (x, v, rho, stats)
+        t.tol = tol;
+        t.run(seconds);
+        t
     }
 
     #[test]
@@ -872,7 +1454,8 @@ mod tests {
             divergence: 1e-3,
             max_iterations: 200,
         };
-        let (x, v, rho, stats) = column((6, 16, 6), 0.01, 1.5, tol);
+        let tank = column((6, 16, 6), 0.01, 1.5, tol);
+        let (x, v, rho, stats) = (&tank.x, &tank.v, &tank.rho, tank.stats);
         assert!(!stats.capped, "{stats:?}");
         let mut r: Vec<f32> = rho.iter().map(|r| r / 1000.0).collect();
         r.sort_by(f32::total_cmp);
@@ -907,10 +1490,10 @@ mod tests {
         };
         let (a, b) = (on(1), on(2));
         assert!(
-            a.0 == b.0 && a.1 == b.1 && a.2 == b.2,
-            "positions, velocities or densities differ"
+            a.x == b.x && a.v == b.v && a.rho == b.rho && a.kappa == b.kappa,
+            "positions, velocities, densities or pressures differ"
         );
-        assert_eq!(a.3, b.3);
+        assert_eq!(a.stats, b.stats);
     }
 
     #[test]
@@ -928,5 +1511,196 @@ mod tests {
             half.at(q).1
         );
         assert!(a0 > half.at(0.5).1);
+    }
+
+    #[test]
+    fn a_resting_column_has_hydrostatic_pressure() {
+        // 10 x 16 x 10 particles of 1 cm at a 0.01% density tolerance: p = rho_0 g (H - y)
+        // below the free surface, with H the column's volume over the tank's floor area.
+        let tol = Tolerances {
+            density: 1e-4,
+            divergence: 1e-3,
+            max_iterations: 200,
+        };
+        let (nx, ny, nz, s) = (10, 16, 10, 0.01f32);
+        let mut tank = Tank::block(
+            (nx, ny, nz),
+            s,
+            (nx as f32 + 0.17) * s,
+            (nz as f32 + 0.17) * s,
+        );
+        // A viscosity of 1e-3 m^2/s damps the settling (the rest state does not depend on it).
+        (tank.tol, tank.nu) = (tol, 1e-3);
+        tank.run(1.5);
+        let p = tank.pressure();
+        let area = tank.w * tank.d;
+        let height = (nx * ny * nz) as f32 * s * s * s / area;
+        let (rho0, g) = (1000.0f32, 9.81f32);
+        // Away from the walls (2.5 spacings) and the free surface (two layers), the layer
+        // means of the pressure against the hydrostatic law: a least-squares line p = p0 + b y.
+        let (mut ys, mut ps) = (vec![], vec![]);
+        for layer in 2..ny - 2 {
+            let y0 = (layer as f32 + 0.085) * s;
+            let sel: Vec<f32> = tank
+                .x
+                .iter()
+                .zip(&p)
+                .filter(|(x, _)| {
+                    x.y >= y0
+                        && x.y < y0 + s
+                        && x.x.min(tank.w - x.x) > 2.5 * s
+                        && x.z.min(tank.d - x.z) > 2.5 * s
+                })
+                .map(|(_, p)| *p)
+                .collect();
+            let mean = sel.iter().sum::<f32>() / sel.len().max(1) as f32;
+            ys.push((y0 + 0.5 * s) as f64);
+            ps.push(mean as f64);
+        }
+        let k = ys.len() as f64;
+        let (my, mp) = (ys.iter().sum::<f64>() / k, ps.iter().sum::<f64>() / k);
+        let slope = ys
+            .iter()
+            .zip(&ps)
+            .map(|(y, p)| (y - my) * (p - mp))
+            .sum::<f64>()
+            / ys.iter().map(|y| (y - my).powi(2)).sum::<f64>();
+        // Where the line reaches zero: the free surface it implies.
+        let surface = my - mp / slope;
+        let mut r: Vec<f32> = tank.rho.iter().map(|r| r / rho0).collect();
+        let mean_density = r.iter().map(|&r| r as f64).sum::<f64>() / r.len() as f64;
+        r.sort_by(f32::total_cmp);
+        eprintln!(
+            "dp/dy {slope:.1} Pa/m against {:.1}; surface {surface:.4} m against {height:.4} m; density mean {mean_density:.5} median {} p95 {}; {:?}",
+            -(rho0 * g), r[r.len() / 2], r[r.len() * 95 / 100], tank.stats
+        );
+        let median = r[r.len() / 2] as f64;
+
+        assert!((median - 1.0).abs() < 1e-3, "median density {median} rho_0");
+        assert!(
+            (mean_density - 1.0).abs() < 3e-3,
+            "mean density {mean_density} rho_0"
+        );
+        assert!(
+            (slope / -(rho0 as f64 * g as f64) - 1.0).abs() < 0.02,
+            "dp/dy {slope} Pa/m"
+        );
+        assert!(
+            (surface - height as f64).abs() < 0.5 * s as f64,
+            "surface {surface} m"
+        );
+    }
+
+    #[test]
+    fn a_drop_on_a_floor_spreads_and_comes_to_rest() {
+        let s = 0.005f32;
+        let (w, r) = (40.0 * s, 3.5f32);
+        let mut x = vec![];
+        let c = Vec3::new(0.5 * w, (r + 1.0) * s, 0.5 * w);
+        let k = r.ceil() as i32;
+        for i in -k..=k {
+            for j in -k..=k {
+                for l in -k..=k {
+                    let o = Vec3::new(i as f32, j as f32, l as f32);
+                    if o.length() <= r {
+                        x.push(c + o * s);
+                    }
+                }
+            }
+        }
+        let n = x.len();
+        let mut tank = Tank::new(x, s, w, w);
+        (tank.nu, tank.gamma, tank.beta) = (1e-4, 0.05, 0.01);
+        tank.tol.divergence = 1e-2;
+        let radius = |t: &Tank| {
+            t.x.iter()
+                .map(|p| ((p.x - c.x).powi(2) + (p.z - c.z).powi(2)).sqrt())
+                .fold(0.0f32, f32::max)
+        };
+        let r0 = radius(&tank);
+        let mut trace = vec![];
+        for k in 1..=30 {
+            tank.run(0.1 * k as f32);
+            trace.push(tank.kinetic_energy_per_kg());
+        }
+        let peak = trace.iter().cloned().fold(0.0f32, f32::max);
+        let tail = trace[25..].iter().cloned().fold(0.0f32, f32::max);
+        let top = tank.x.iter().fold(0.0f32, |a, p| a.max(p.y));
+        eprintln!(
+            "n {n} r0 {r0} r {} top {top} ke trace {trace:?}",
+            radius(&tank)
+        );
+        assert_eq!(tank.x.len(), n);
+        assert!(
+            radius(&tank) > 1.3 * r0,
+            "the drop did not spread: {r0} -> {}",
+            radius(&tank)
+        );
+        assert!(
+            tail < 1e-3 * peak,
+            "kinetic energy in the last 0.5 s {tail} J/kg, peak {peak}"
+        );
+        assert!(top < 2.0 * r * s, "the drop is {top} m high");
+    }
+
+    /// Martin & Moyce (1952), Fig. 3, n^2 = 2 (a column twice as high as wide): front Z = z / a
+    /// against T = t sqrt(2 g / a), for a = 2.25 in and a = 1.125 in (as tabulated by PySPH's
+    /// `db_exp_data.py`), up to the fourth width.
+    const MARTIN_MOYCE_225: [(f32, f32); 5] = [
+        (0.832, 1.217),
+        (1.219, 1.474),
+        (1.997, 2.292),
+        (2.547, 2.995),
+        (3.345, 4.134),
+    ];
+    const MARTIN_MOYCE_1125: [(f32, f32); 5] = [
+        (0.849, 1.245),
+        (1.212, 1.443),
+        (1.602, 1.884),
+        (2.283, 2.689),
+        (2.950, 3.728),
+    ];
+
+    fn interpolate(data: &[(f32, f32)], t: f32) -> Option<f32> {
+        data.windows(2)
+            .find(|w| w[0].0 <= t && t <= w[1].0)
+            .map(|w| {
+                let f = (t - w[0].0) / (w[1].0 - w[0].0);
+                w[0].1 + f * (w[1].1 - w[0].1)
+            })
+    }
+
+    #[test]
+    fn a_dam_break_front_follows_martin_and_moyce() {
+        let a = 0.05715f32;
+        let s = a / 10.0;
+        let mut tank = Tank::block((10, 20, 4), s, 5.0 * a, 4.17 * s);
+        // The solver's defaults (kinematic viscosity 1e-4 m^2/s, divergence tolerance 1%).
+        (tank.nu, tank.tol.divergence) = (1e-4, 1e-2);
+        let scale = (2.0 * 9.81 / a).sqrt();
+        let mut worst = 0.0f32;
+        for &tt in &[0.85f32, 1.2, 1.6, 2.0, 2.3, 2.55, 2.95, 3.3] {
+            tank.run(tt / scale);
+            // The front: the farthest particle's far side.
+            let z = (tank.x.iter().fold(0.0f32, |m, p| m.max(p.x)) + 0.5 * s) / a;
+            let lo = [
+                interpolate(&MARTIN_MOYCE_225, tt),
+                interpolate(&MARTIN_MOYCE_1125, tt),
+            ];
+            let known: Vec<f32> = lo.iter().flatten().cloned().collect();
+            let (min, max) = known
+                .iter()
+                .fold((f32::MAX, f32::MIN), |(a, b), &z| (a.min(z), b.max(z)));
+            let off = if z < min {
+                z / min - 1.0
+            } else if z > max {
+                z / max - 1.0
+            } else {
+                0.0
+            };
+            worst = worst.max(off.abs());
+            eprintln!("T {tt}: Z {z:.3}, experiment {known:?}, outside by {off:+.3}");
+        }
+        assert!(worst < 0.1, "front off the experiments by {worst}");
     }
 }

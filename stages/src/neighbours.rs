@@ -75,6 +75,29 @@ impl Grid {
         self.start[(top + 1).min(self.start.len() - 1)] as usize
     }
 
+    /// The 25 runs of the sorted order that make up the 5 x 5 x 5 cells around `p` (for a
+    /// grid of cells of half the query radius: 15.6 instead of 27 radius^3 of candidates), in
+    /// a fixed order; rows outside the grid are empty runs.
+    pub fn rows2(&self, p: Vec3) -> [std::ops::Range<usize>; 25] {
+        let c = self.coords(p);
+        let (x0, x1) = ((c.x - 2).max(0), (c.x + 2).min(self.dims.x - 1));
+        let mid = self.key(IVec3::new(x0, c.y, c.z)) as isize;
+        let (len, dy, dz) = (
+            (x1 - x0 + 1) as isize,
+            self.dims.x as isize,
+            (self.dims.x * self.dims.y) as isize,
+        );
+        std::array::from_fn(|k| {
+            let (oy, oz) = (k as i32 % 5 - 2, k as i32 / 5 - 2);
+            let (y, z) = (c.y + oy, c.z + oz);
+            if y < 0 || z < 0 || y >= self.dims.y || z >= self.dims.z {
+                return 0..0;
+            }
+            let first = (mid + oy as isize * dy + oz as isize * dz) as usize;
+            self.start[first] as usize..self.start[first + len as usize] as usize
+        })
+    }
+
     /// The 9 runs of the sorted order that make up the 27 cells around `p` (the three cells
     /// along x of each (y, z) row are consecutive in [`Grid::sorted`]; rows outside the grid
     /// are empty runs), in a fixed order. After the points are permuted into sorted order the

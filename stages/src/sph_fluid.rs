@@ -38,9 +38,12 @@ pub struct SphFluid {
     pub max_substeps: u32,
     /// Fraction of the normal velocity kept after hitting a wall or plane.
     pub restitution: f32,
-    /// The pressure model: `WeaklyCompressible` (the state law above, the default) or
-    /// `DivergenceFree(...)` (incompressible, [`crate::dfsph`]).
+    /// The pressure model: `DivergenceFree(...)` (incompressible, [`crate::dfsph`], the
+    /// default) or `WeaklyCompressible` (the state law above; IUDN10's baseline).
     pub pressure: Pressure,
+    /// The divergence-free solver's ice boundary samples, kept between steps (a cache).
+    #[serde(skip)]
+    pub(crate) ice: crate::dfsph::IceBoundary,
 }
 
 /// How [`SphFluid`] computes pressure.
@@ -65,6 +68,16 @@ pub struct DivergenceFree {
     pub max_iterations: u32,
     /// Kinematic viscosity of the Monaghan term, m^2/s.
     pub kinematic_viscosity: f32,
+    /// Surface tension coefficient gamma of Akinci et al. (2013): cohesion and curvature
+    /// forces between water particles, m^4/(kg s^2); 0 turns them off.
+    pub surface_tension: f32,
+    /// Adhesion coefficient beta of Akinci et al. (2013): water pulled towards the ice and
+    /// the walls (floors, tables, domain sides), m^4/(kg s^2); 0 turns it off.
+    pub adhesion: f32,
+    /// XSPH velocity smoothing c (0..1): each substep every water particle's velocity moves
+    /// the fraction c towards its neighbours' kernel average; stable at any step, so the
+    /// step is limited by the velocity CFL only. 0 turns it off.
+    pub xsph: f32,
 }
 
 impl Default for DivergenceFree {
@@ -73,7 +86,10 @@ impl Default for DivergenceFree {
             density_tolerance: 1e-3,
             divergence_tolerance: 1e-2,
             max_iterations: 100,
-            kinematic_viscosity: 1e-3,
+            kinematic_viscosity: 1e-4,
+            surface_tension: 0.05,
+            adhesion: 0.01,
+            xsph: 0.0,
         }
     }
 }
@@ -87,7 +103,8 @@ impl Default for SphFluid {
             cfl: 0.4,
             max_substeps: 2000,
             restitution: 0.1,
-            pressure: Pressure::WeaklyCompressible,
+            pressure: Pressure::DivergenceFree(DivergenceFree::default()),
+            ice: Default::default(),
         }
     }
 }
@@ -130,7 +147,7 @@ impl StageType for SphFluid {
         ParamDoc {
             name: "pressure",
             unit: "-",
-            doc: "WeaklyCompressible, or DivergenceFree((density_tolerance: 1e-3, divergence_tolerance: 1e-2, max_iterations: 100, kinematic_viscosity: 1e-3 m^2/s)) (incompressible; CPU only)",
+            doc: "WeaklyCompressible, or DivergenceFree((density_tolerance: 1e-3, divergence_tolerance: 1e-2, max_iterations: 100, kinematic_viscosity: 1e-4 m^2/s, surface_tension: 0.05, adhesion: 0.01, xsph: 0)) (incompressible; CPU only)",
         },
     ];
 }
@@ -398,6 +415,21 @@ impl Stage for SphFluid {
                 1.0,
                 "m^2/s",
             );
+            c.range(
+                "pressure.DivergenceFree.surface_tension",
+                d.surface_tension as f64,
+                0.0,
+                10.0,
+                "m^4/(kg s^2)",
+            );
+            c.range("pressure.DivergenceFree.xsph", d.xsph as f64, 0.0, 1.0, "-");
+            c.range(
+                "pressure.DivergenceFree.adhesion",
+                d.adhesion as f64,
+                0.0,
+                10.0,
+                "m^4/(kg s^2)",
+            );
         }
         c.finish()
     }
@@ -411,7 +443,11 @@ impl Stage for SphFluid {
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         if let Pressure::DivergenceFree(d) = &self.pressure {
-            return crate::dfsph::run(self, d, ctx);
+            let mut ice = std::mem::take(&mut self.ice);
+            let d = d.clone();
+            let result = crate::dfsph::run(self, &d, &mut ice, ctx);
+            self.ice = ice;
+            return result;
         }
         if let Some(gpu) = ctx.gpu() {
             let (steps, fastest) = self.run_device(ctx, gpu)?;
