@@ -99,6 +99,14 @@ pub struct Wall {
 }
 
 impl Wall {
+    /// Whether a particle at `x` sees the wall (inside a table's rectangle, or any wall
+    /// without one).
+    #[inline]
+    pub fn covers(&self, x: Vec3) -> bool {
+        self.rect
+            .is_none_or(|(lo, hi)| x.x >= lo.x && x.x <= hi.x && x.z >= lo.z && x.z <= hi.z)
+    }
+
     /// An infinite wall.
     pub fn new(n: Vec3, offset: f32) -> Self {
         Wall {
@@ -315,10 +323,8 @@ impl Boundary {
         let mut parts = [(0.0f32, Vec3::ZERO); 8];
         let mut n = 0;
         for w in &self.walls {
-            if let Some((lo, hi)) = w.rect {
-                if x.x < lo.x || x.x > hi.x || x.z < lo.z || x.z > hi.z {
-                    continue;
-                }
+            if !w.covers(x) {
+                continue;
             }
             let (p, a) = self.half.at((w.n.dot(x) - w.offset) / h);
             if p > 0.0 && n < parts.len() {
@@ -347,10 +353,8 @@ impl Boundary {
     fn wall_drag(&self, x: Vec3, v: Vec3, h: f32) -> Vec3 {
         let mut a = Vec3::ZERO;
         for w in &self.walls {
-            if let Some((lo, hi)) = w.rect {
-                if x.x < lo.x || x.x > hi.x || x.z < lo.z || x.z > hi.z {
-                    continue;
-                }
+            if !w.covers(x) {
+                continue;
             }
             let (t, n) = self.half.drag_at((w.n.dot(x) - w.offset) / h);
             let vn = w.n * w.n.dot(v);
@@ -365,10 +369,8 @@ impl Boundary {
     fn wall_adhesion(&self, x: Vec3, h: f32) -> Vec3 {
         let mut a = Vec3::ZERO;
         for w in &self.walls {
-            if let Some((lo, hi)) = w.rect {
-                if x.x < lo.x || x.x > hi.x || x.z < lo.z || x.z > hi.z {
-                    continue;
-                }
+            if !w.covers(x) {
+                continue;
             }
             a -= w.n * (ADHESION_SCALE * self.half.adhesion_at((w.n.dot(x) - w.offset) / h));
         }
@@ -393,11 +395,7 @@ fn adhesion_shape(q: f64) -> f64 {
 /// [`adhesion_shape`] in f32, for the per-pair sums.
 #[inline]
 fn adhesion_shape32(q: f32) -> f32 {
-    if q > 0.5 && q <= 1.0 {
-        (-4.0 * q * q + 6.0 * q - 2.0).max(0.0).sqrt().sqrt()
-    } else {
-        0.0
-    }
+    adhesion_shape(q as f64) as f32
 }
 
 /// The Akinci et al. (2013) cohesion kernel of support `h`, 1/m^3:
@@ -738,6 +736,12 @@ pub fn max_step(cfl: f32, spacing: f32, vmax: f32, h: f32, nu: f32, g: f32) -> f
 /// See [`max_step`].
 const GRAVITY_CFL: f32 = 0.125;
 
+/// The collision guard's radius, in spacings: how close to a wall, plane or ice voxel face a
+/// particle may end a substep. The pressure solve keeps the water about half a spacing away
+/// by itself; a guard of half a spacing moved 22% of the cube's water every substep and left
+/// the layers behind them 1% compressed, so it only catches what the solve lets through.
+const GUARD: f32 = 0.25;
+
 /// One substep of length `dt`; `collide(x0, x1, v)` corrects a particle's move (walls as a
 /// guard). Returns what the solves did.
 pub fn substep(
@@ -1059,6 +1063,34 @@ pub fn substep(
     stats
 }
 
+/// The densities of the particles at `x` (masses `mass`, kg) with the boundary `b`, kg/m^3:
+/// what a substep computes first, at the positions it ends with.
+pub fn densities(
+    x: &[Vec3],
+    mass: &[f32],
+    b: &Boundary,
+    kernel: Cubic,
+    lo: Vec3,
+    hi: Vec3,
+) -> Vec<f32> {
+    let grid = Grid::build(x, lo, hi, 0.5 * kernel.h);
+    let lists = Lists::build(x, &grid, b, kernel);
+    let rho0 = RHO_WATER as f32;
+    (0..x.len())
+        .into_par_iter()
+        .map(|i| {
+            let mut rho = mass[i] * kernel.w(0.0);
+            for p in lists.fluid_of(i) {
+                rho += mass[p.j as usize] * p.w;
+            }
+            for p in lists.wall_of(i) {
+                rho += rho0 * b.volume[p.j as usize] * p.w;
+            }
+            rho + rho0 * b.wall_terms(x[i], kernel.h).0
+        })
+        .collect()
+}
+
 /// The flat walls of a scene: its floors, tables and ceilings (tables over their rectangle)
 /// and the six sides of the domain.
 pub fn scene_walls(scene: &icemelt_framework::scene::Scene) -> Vec<Wall> {
@@ -1167,7 +1199,7 @@ pub fn run(
         lattice: lat,
         lo,
         hi,
-        radius: 0.5 * spacing,
+        radius: GUARD * spacing,
         restitution: sph.restitution,
     };
     let collide = |a: Vec3, b: Vec3, u: Vec3| walls.collide(a, b, u);
@@ -1212,6 +1244,9 @@ pub fn run(
         worst = worst.max(stats.density_error);
         t += dt;
     }
+    // The density written is that of the positions written (the last substep's was of its
+    // start).
+    let rho = densities(&x, &mass, boundary, kernel, lo, hi);
     {
         let mut p = ctx.write::<Vec3>(POSITION.name)?;
         let mut u = ctx.write::<Vec3>(VELOCITY.name)?;

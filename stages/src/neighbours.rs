@@ -79,23 +79,7 @@ impl Grid {
     /// grid of cells of half the query radius: 15.6 instead of 27 radius^3 of candidates), in
     /// a fixed order; rows outside the grid are empty runs.
     pub fn rows2(&self, p: Vec3) -> [std::ops::Range<usize>; 25] {
-        let c = self.coords(p);
-        let (x0, x1) = ((c.x - 2).max(0), (c.x + 2).min(self.dims.x - 1));
-        let mid = self.key(IVec3::new(x0, c.y, c.z)) as isize;
-        let (len, dy, dz) = (
-            (x1 - x0 + 1) as isize,
-            self.dims.x as isize,
-            (self.dims.x * self.dims.y) as isize,
-        );
-        std::array::from_fn(|k| {
-            let (oy, oz) = (k as i32 % 5 - 2, k as i32 / 5 - 2);
-            let (y, z) = (c.y + oy, c.z + oz);
-            if y < 0 || z < 0 || y >= self.dims.y || z >= self.dims.z {
-                return 0..0;
-            }
-            let first = (mid + oy as isize * dy + oz as isize * dz) as usize;
-            self.start[first] as usize..self.start[first + len as usize] as usize
-        })
+        self.block_rows::<25>(p, 2)
     }
 
     /// The 9 runs of the sorted order that make up the 27 cells around `p` (the three cells
@@ -103,8 +87,15 @@ impl Grid {
     /// are empty runs), in a fixed order. After the points are permuted into sorted order the
     /// runs index them directly, so a query reads contiguous memory.
     pub fn rows(&self, p: Vec3) -> [std::ops::Range<usize>; 9] {
+        self.block_rows::<9>(p, 1)
+    }
+
+    /// The `K = (2 reach + 1)^2` rows of the block of cells within `reach` cells of `p`'s.
+    fn block_rows<const K: usize>(&self, p: Vec3, reach: i32) -> [std::ops::Range<usize>; K] {
+        let side = 2 * reach + 1;
+        debug_assert_eq!(K as i32, side * side);
         let c = self.coords(p);
-        let (x0, x1) = ((c.x - 1).max(0), (c.x + 1).min(self.dims.x - 1));
+        let (x0, x1) = ((c.x - reach).max(0), (c.x + reach).min(self.dims.x - 1));
         // The first cell of the middle row, and the steps to the rows around it.
         let mid = self.key(IVec3::new(x0, c.y, c.z)) as isize;
         let (len, dy, dz) = (
@@ -113,7 +104,7 @@ impl Grid {
             (self.dims.x * self.dims.y) as isize,
         );
         std::array::from_fn(|k| {
-            let (oy, oz) = (k as i32 % 3 - 1, k as i32 / 3 - 1);
+            let (oy, oz) = (k as i32 % side - reach, k as i32 / side - reach);
             let (y, z) = (c.y + oy, c.z + oz);
             if y < 0 || z < 0 || y >= self.dims.y || z >= self.dims.z {
                 return 0..0;
