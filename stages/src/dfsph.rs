@@ -247,7 +247,7 @@ impl HalfSpace {
 }
 
 /// The solid around the fluid: flat walls (volume maps) and boundary samples (Akinci et al.
-/// 2012) with their volumes.
+/// 2012) with their volumes (for the ice, each the lattice's [`lattice_volume`]).
 pub struct Boundary {
     /// Flat walls.
     pub walls: Vec<Wall>,
@@ -260,32 +260,8 @@ pub struct Boundary {
 }
 
 impl Boundary {
-    /// Boundary samples at `x` inside `lo .. hi`, their volumes computed for kernel `kernel`.
-    pub fn new(x: Vec<Vec3>, lo: Vec3, hi: Vec3, kernel: Cubic) -> Self {
-        let grid = Grid::build(&x, lo, hi, 0.5 * kernel.h);
-        let volume = (0..x.len())
-            .into_par_iter()
-            .map(|b| {
-                let mut sum = 0.0f32;
-                for run in grid.rows2(x[b]) {
-                    for &k in &grid.sorted[run] {
-                        sum += kernel.w((x[b] - x[k as usize]).length());
-                    }
-                }
-                1.0 / sum.max(f32::MIN_POSITIVE)
-            })
-            .collect();
-        Boundary {
-            walls: vec![],
-            x,
-            volume,
-            grid,
-            half: HalfSpace::new(),
-        }
-    }
-
     /// Boundary samples at `x` inside `lo .. hi`, each of volume `volume` (m^3), with the flat
-    /// walls `walls`; the grid's cells are `h` (the kernel support).
+    /// walls `walls`, for a kernel of support `h`.
     pub fn uniform(
         x: Vec<Vec3>,
         volume: f32,
@@ -1737,5 +1713,78 @@ mod tests {
             eprintln!("T {tt}: Z {z:.3}, experiment {known:?}, outside by {off:+.3}");
         }
         assert!(worst < 0.1, "front off the experiments by {worst}");
+    }
+
+    #[test]
+    fn the_ice_samples_give_a_slab_the_share_of_a_half_space() {
+        // A slab of ice voxels of 5 mm, 4 cells deep, under a kernel of support 11.4 mm: the
+        // samples' share at a height d above the slab's top face is the half space's phi(d / h).
+        use icemelt_framework::glam::IVec3;
+        use icemelt_framework::lattice::Lattice;
+        let (a, h) = (0.005f32, 0.0114f32);
+        let kernel = Cubic::new(h);
+        let lat = Lattice::new([16, 8, 16], Vec3::ZERO, a);
+        let mut x = vec![];
+        for i in 0..16 {
+            for j in 0..4 {
+                for k in 0..16 {
+                    x.push(lat.centre(IVec3::new(i, j, k)));
+                }
+            }
+        }
+        let v = lattice_volume(a, kernel);
+        let b = Boundary::uniform(x, v, vec![], Vec3::ZERO, Vec3::splat(0.08), h);
+        let half = HalfSpace::new();
+        for &d in &[0.0f32, 0.002, 0.004, 0.006, 0.009] {
+            // Over a cell corner and over a cell centre.
+            for &(px, pz) in &[(0.04f32, 0.04f32), (0.0425, 0.0425)] {
+                let p = Vec3::new(px, 4.0 * a + d, pz);
+                let share: f32 =
+                    b.x.iter()
+                        .zip(&b.volume)
+                        .map(|(q, v)| v * kernel.w((p - *q).length()))
+                        .sum();
+                let want = half.at(d / h).0;
+                assert!(
+                    (share - want).abs() < 0.03,
+                    "at {d} m above the slab: share {share}, half space {want}"
+                );
+            }
+        }
+        // Incremental updates give what a fresh build gives, in the same order.
+        let mut store = icemelt_framework::Store::new();
+        store.set_lattice(lat);
+        for i in 0..16 {
+            for j in 0..4 {
+                for k in 0..16 {
+                    store.push(&[], Some(IVec3::new(i, j, k))).unwrap();
+                }
+            }
+        }
+        let (lo, hi) = (Vec3::ZERO, Vec3::splat(0.08));
+        let mut ice = IceBoundary::default();
+        let (_, first) = ice.update(store.lattice().unwrap(), vec![], lo, hi, kernel);
+        assert_eq!(first, 1024);
+        // Three cells melt, one settles onto the top.
+        let gone: Vec<usize> = [
+            IVec3::new(3, 3, 3),
+            IVec3::new(10, 3, 1),
+            IVec3::new(0, 0, 0),
+        ]
+        .iter()
+        .map(|&c| store.lattice().unwrap().at(c).unwrap() as usize)
+        .collect();
+        store.remove(&gone);
+        store.push(&[], Some(IVec3::new(5, 4, 5))).unwrap();
+        let lat = store.lattice().unwrap();
+        let (kept, changed) = ice.update(lat, vec![], lo, hi, kernel);
+        assert_eq!(changed, 4);
+        let kept = kept.x.clone();
+        let mut other = IceBoundary::default();
+        let (fresh, _) = other.update(lat, vec![], lo, hi, kernel);
+        assert_eq!(kept, fresh.x);
+        assert_eq!(kept.len(), 1024 - 3 + 1);
+        let (_, again) = ice.update(lat, vec![], lo, hi, kernel);
+        assert_eq!(again, 0);
     }
 }
