@@ -202,7 +202,7 @@ pub fn error_vs_time(
         .results
         .iter()
         .map(|p| {
-            let label: Vec<&str> = p.point.values.iter().map(|(_, v)| v.as_str()).collect();
+            let label = r.study.shown(&p.point);
             (
                 r.study.cost.of(p).max(1e-6),
                 p.error.max(1e-16),

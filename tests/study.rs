@@ -227,6 +227,59 @@ fn bad_studies_are_refused_with_the_file_and_what_is_wrong() {
     let o = run(&["study", s.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("at least one knob"), "{}", stderr(&o));
+    let s = study_file(
+        d.path(),
+        r#"(name: "x", scene: "a.ron", metric: CubeInAir,
+            knobs: [(name: "k", key: "x", values: ["1", "2"], labels: ["one"])])"#,
+    );
+    let o = run(&["study", s.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("knob 'k': 1 labels for 2 values"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn the_dam_break_study_puts_the_incompressible_front_on_martin_and_moyce() {
+    // Two points of configs/studies/water_front.ron: the weakly compressible law at the
+    // baseline's 1 m/s, and the pressure solver at its default tolerance.
+    let d = tempfile::tempdir().unwrap();
+    let scene = root().join("configs/studies/references/dam_break.ron");
+    let s = study_file(
+        d.path(),
+        &format!(
+            r#"(name: "front", scene: "{}", metric: DamBreakFront,
+                knobs: [(name: "model", key: "set", values: [
+                    "stages.SphFluid.pressure=WeaklyCompressible; stages.SphFluid.sound_speed=1",
+                    "stages.SphFluid.pressure=DivergenceFree(())",
+                ], labels: ["WCSPH 1 m/s", "DFSPH"])])"#,
+            scene.display()
+        ),
+    );
+    let out = d.path().join("out");
+    let o = run(&[
+        "study",
+        s.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let e = errors(results(&out));
+    // RMS of Z / Z_experiment - 1 over T = 0.83 .. 3.35: measured 0.24 and 0.04.
+    assert!(
+        e[1] < 0.1,
+        "the DFSPH front is off the experiment by {}",
+        e[1]
+    );
+    assert!(e[0] > 2.0 * e[1], "{e:?}");
+    let md = std::fs::read_to_string(out.join("study.md")).unwrap();
+    assert!(
+        md.contains("| WCSPH 1 m/s |") && md.contains("| DFSPH |"),
+        "{md}"
+    );
 }
 
 #[test]

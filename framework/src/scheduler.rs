@@ -226,7 +226,7 @@ impl Simulation {
         let mut setup_stage = None;
         for p in &self.plan.stages {
             if let Some(sp) = p.stage.setup_plan(&self.scene) {
-                cells = sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d));
+                cells = cells.max(sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d)));
                 particles = particles.saturating_add(sp.particles_max);
                 scratch = scratch.max(sp.scratch_bytes);
                 setup_stage.get_or_insert_with(|| p.label());

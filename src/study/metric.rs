@@ -34,6 +34,15 @@ pub enum Metric {
     Finest(String),
     /// Largest magnitude of a report column over the run, e.g. `mass_drift_rel`.
     MaxAbs(String),
+    /// RMS of a report column over the second half of the frames: an error measured once a
+    /// scene has come to rest, e.g. `water_hydrostatic_error` of a column let settle.
+    Settled(String),
+    /// A dam break (a column of water twice as high as wide released at frame 0, the
+    /// `WaterProbe` stage's `water_front_m`) against Martin & Moyce (1952), a = 2.25 in: the
+    /// front `Z = z / a` against `T = t sqrt(2 g / a)`, with `a` the front at frame 0. RMS of
+    /// `Z / Z_experiment - 1` over the frames within the experiment's range, T 0.83 .. 3.35
+    /// (the fourth width).
+    DamBreakFront,
     /// Largest `|energy_balance_J|` over the run divided by the largest heat absorbed or latent
     /// heat spent (`latent_converted_J`: heat a reservoir object moves inside the scene is
     /// absorbed from nowhere outside).
@@ -312,6 +321,43 @@ impl Metric {
                     })))
             }
             Metric::MaxAbs(key) => Ok(col(s, key).iter().fold(0.0f64, |m, x| m.max(x.abs()))),
+            Metric::Settled(key) => {
+                let late: Vec<f64> = s[s.len() / 2..].iter().filter_map(|r| r.get(key)).collect();
+                if late.is_empty() {
+                    return Err(format!("no frame of the second half has a '{key}' column"));
+                }
+                Ok(rms(late.into_iter()))
+            }
+            Metric::DamBreakFront => {
+                use crate::stages::water_probe::{interpolate, MARTIN_MOYCE_225};
+                let front: Vec<Option<f64>> = s.iter().map(|r| r.get("water_front_m")).collect();
+                let a = front
+                    .first()
+                    .copied()
+                    .flatten()
+                    .filter(|&a| a > 0.0)
+                    .ok_or(
+                        "DamBreakFront needs the WaterProbe stage's water_front_m from frame 0",
+                    )?;
+                let g = scene.gravity.length() as f64;
+                let scale = (2.0 * g / a).sqrt();
+                let errs: Vec<f64> = col(s, "time_s")
+                    .iter()
+                    .zip(&front)
+                    .filter_map(|(&t, z)| {
+                        let want = interpolate(&MARTIN_MOYCE_225, t * scale)?;
+                        Some((*z)? / a / want - 1.0)
+                    })
+                    .collect();
+                if errs.is_empty() {
+                    return Err(format!(
+                        "DamBreakFront: no frame lies within T = 0.83 .. 3.35 (t = {:.3} .. {:.3} s for a = {a:.4} m); run more frames",
+                        MARTIN_MOYCE_225[0].0 / scale,
+                        MARTIN_MOYCE_225[4].0 / scale
+                    ));
+                }
+                Ok(rms(errs.into_iter()))
+            }
             Metric::SurfaceVolume => {
                 let rho_w = crate::stages::constants::RHO_WATER;
                 let errs: Vec<f64> = s
@@ -618,5 +664,56 @@ mod tests {
             .error(&scene, &m, None)
             .unwrap();
         assert_eq!(e, 3e-7);
+    }
+
+    #[test]
+    fn a_front_on_the_experiment_has_no_error_and_one_ahead_its_lead() {
+        use crate::stages::water_probe::{interpolate, MARTIN_MOYCE_225};
+        let scene = cube_scene(1.0); // gravity 9.81 m/s^2 down (f32: 1e-7 relative)
+        let a = 0.05715f64;
+        let scale = (2.0 * 9.81 / a).sqrt();
+        // Frames every 0.2 of T from 0 to 4: the front on the experiment's curve where it has
+        // one (its first value before), and 5% ahead of it.
+        let run = |lead: f64| -> Vec<FrameRecord> {
+            (0..=20)
+                .map(|k| {
+                    let tt = 0.2 * k as f64;
+                    let z = interpolate(&MARTIN_MOYCE_225, tt).unwrap_or(1.0);
+                    let mut r = FrameRecord::default();
+                    r.set("time_s", tt / scale, false);
+                    r.set(
+                        "water_front_m",
+                        if k == 0 { a } else { lead * z * a },
+                        false,
+                    );
+                    r
+                })
+                .collect()
+        };
+        let e = Metric::DamBreakFront
+            .error(&scene, &run(1.0), None)
+            .unwrap();
+        assert!(e < 1e-6, "{e}");
+        let e = Metric::DamBreakFront
+            .error(&scene, &run(1.05), None)
+            .unwrap();
+        assert!((e - 0.05).abs() < 1e-6, "{e}");
+        // Without the probe's column, or with no frame in the experiment's range: an error.
+        let none = series(&[(0.0, 1.0), (1.0, 2.0)], "x");
+        assert!(Metric::DamBreakFront.error(&scene, &none, None).is_err());
+        let short = run(1.0)[..3].to_vec();
+        let msg = Metric::DamBreakFront
+            .error(&scene, &short, None)
+            .unwrap_err();
+        assert!(msg.contains("run more frames"), "{msg}");
+    }
+
+    #[test]
+    fn settled_is_the_rms_of_the_second_half() {
+        let scene = cube_scene(1.0);
+        let s = series(&[(0.0, 9.0), (1.0, 9.0), (2.0, 3.0), (3.0, -4.0)], "e");
+        let e = Metric::Settled("e".into()).error(&scene, &s, None).unwrap();
+        assert!((e - (12.5f64).sqrt()).abs() < 1e-12, "{e}");
+        assert!(Metric::Settled("f".into()).error(&scene, &s, None).is_err());
     }
 }

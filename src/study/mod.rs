@@ -86,6 +86,30 @@ pub struct Knob {
     pub key: String,
     /// Values in RON, e.g. `"Cells(16)"`, `"0.5"`.
     pub values: Vec<String>,
+    /// Short names of the values for tables and the plot (default: the values themselves);
+    /// as many as `values` when given.
+    #[serde(default)]
+    pub labels: Vec<String>,
+}
+
+impl Study {
+    /// How a point's knob values are shown in tables and on the plot: each value's label
+    /// where its knob has labels.
+    pub fn shown<'a>(&'a self, p: &'a Point) -> Vec<&'a str> {
+        p.values
+            .iter()
+            .map(|(name, v)| {
+                self.knobs
+                    .iter()
+                    .find(|k| &k.name == name)
+                    .and_then(|k| {
+                        let i = k.values.iter().position(|x| x == v)?;
+                        k.labels.get(i)
+                    })
+                    .map_or(v.as_str(), String::as_str)
+            })
+            .collect()
+    }
 }
 
 /// One point of a sweep: the knob values, by knob.
@@ -147,6 +171,21 @@ pub fn load(path: &Path) -> Result<Study, Error> {
             message: e.code.to_string(),
         })
     })?;
+    if let Some(k) = study
+        .knobs
+        .iter()
+        .find(|k| !k.labels.is_empty() && k.labels.len() != k.values.len())
+    {
+        return Err(bad(
+            path,
+            format!(
+                "knob '{}': {} labels for {} values; give one label per value or none",
+                k.name,
+                k.labels.len(),
+                k.values.len()
+            ),
+        ));
+    }
     if study.knobs.is_empty() || study.knobs.iter().any(|k| k.values.is_empty()) {
         return Err(bad(
             path,
@@ -384,11 +423,11 @@ pub fn csv(r: &StudyResult) -> String {
     s.extend(["error", "ms_per_frame", "particles", "frames", "pareto"].map(String::from));
     let mut out = s.join(",") + "\n";
     for p in &r.results {
-        let mut row: Vec<String> = p
-            .point
-            .values
+        let mut row: Vec<String> = r
+            .study
+            .shown(&p.point)
             .iter()
-            .map(|(_, v)| format!("\"{v}\""))
+            .map(|v| format!("\"{v}\""))
             .collect();
         row.push(format!("{:e}", p.error));
         row.push(format!("{:.4}", p.ms_per_frame));
@@ -413,7 +452,7 @@ pub fn markdown(r: &StudyResult) -> String {
         "---|".repeat(knobs.len())
     );
     for p in &r.results {
-        let vals: Vec<&str> = p.point.values.iter().map(|(_, v)| v.as_str()).collect();
+        let vals = r.study.shown(&p.point);
         s += &format!(
             "| {} | {} | {:.3e} | {:.2} | {} |\n",
             vals.join(" | "),

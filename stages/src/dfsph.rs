@@ -1183,7 +1183,7 @@ pub fn run(
     let (mut kappa, mut kappa_v) = (vec![0.0f32; n], vec![0.0f32; n]);
     let dt_total = ctx.dt() as f32;
     let (mut t, mut steps, mut fastest) = (0.0f32, 0u32, 0.0f32);
-    let (mut iterations, mut worst) = (0u64, 0.0f32);
+    let (mut iterations, mut worst, mut last_dt) = (0u64, 0.0f32, 0.0f32);
     while t < dt_total {
         let vmax = v.iter().fold(0.0f32, |a, u| a.max(u.length()));
         fastest = fastest.max(vmax);
@@ -1218,6 +1218,7 @@ pub fn run(
         }
         iterations += (stats.density_iterations + stats.divergence_iterations) as u64;
         worst = worst.max(stats.density_error);
+        last_dt = dt;
         t += dt;
     }
     // The density written is that of the positions written (the last substep's was of its
@@ -1227,11 +1228,20 @@ pub fn run(
         let mut p = ctx.write::<Vec3>(POSITION.name)?;
         let mut u = ctx.write::<Vec3>(VELOCITY.name)?;
         let mut r = ctx.write::<f32>(DENSITY.name)?;
+        let mut pr = ctx.write::<f32>(PRESSURE.name)?;
         let mut age = ctx.write::<f32>(AGE.name)?;
+        // The pressure of the last constant-density solve (kappa is per unit rest density
+        // and dt^2 of its substep).
+        let to_pa = if last_dt > 0.0 {
+            rho0 / (last_dt * last_dt)
+        } else {
+            0.0
+        };
         for (k, &i) in water.iter().enumerate() {
             p[i] = x[k];
             u[i] = v[k];
             r[i] = rho[k];
+            pr[i] = kappa[k] * to_pa;
             age[i] += dt_total;
         }
     }
@@ -1654,33 +1664,6 @@ mod tests {
         assert!(top < 2.0 * r * s, "the drop is {top} m high");
     }
 
-    /// Martin & Moyce (1952), Fig. 3, n^2 = 2 (a column twice as high as wide): front Z = z / a
-    /// against T = t sqrt(2 g / a), for a = 2.25 in and a = 1.125 in (as tabulated by PySPH's
-    /// `db_exp_data.py`), up to the fourth width.
-    const MARTIN_MOYCE_225: [(f32, f32); 5] = [
-        (0.832, 1.217),
-        (1.219, 1.474),
-        (1.997, 2.292),
-        (2.547, 2.995),
-        (3.345, 4.134),
-    ];
-    const MARTIN_MOYCE_1125: [(f32, f32); 5] = [
-        (0.849, 1.245),
-        (1.212, 1.443),
-        (1.602, 1.884),
-        (2.283, 2.689),
-        (2.950, 3.728),
-    ];
-
-    fn interpolate(data: &[(f32, f32)], t: f32) -> Option<f32> {
-        data.windows(2)
-            .find(|w| w[0].0 <= t && t <= w[1].0)
-            .map(|w| {
-                let f = (t - w[0].0) / (w[1].0 - w[0].0);
-                w[0].1 + f * (w[1].1 - w[0].1)
-            })
-    }
-
     #[test]
     fn a_dam_break_front_follows_martin_and_moyce() {
         let a = 0.05715f32;
@@ -1694,11 +1677,13 @@ mod tests {
             tank.run(tt / scale);
             // The front: the farthest particle's far side.
             let z = (tank.x.iter().fold(0.0f32, |m, p| m.max(p.x)) + 0.5 * s) / a;
+            // Martin & Moyce at a = 2.25 in and 1.125 in: the experiment's scatter.
+            use crate::water_probe::{interpolate, MARTIN_MOYCE_1125, MARTIN_MOYCE_225};
             let lo = [
-                interpolate(&MARTIN_MOYCE_225, tt),
-                interpolate(&MARTIN_MOYCE_1125, tt),
+                interpolate(&MARTIN_MOYCE_225, tt as f64),
+                interpolate(&MARTIN_MOYCE_1125, tt as f64),
             ];
-            let known: Vec<f32> = lo.iter().flatten().cloned().collect();
+            let known: Vec<f32> = lo.iter().flatten().map(|&z| z as f32).collect();
             let (min, max) = known
                 .iter()
                 .fold((f32::MAX, f32::MIN), |(a, b), &z| (a.min(z), b.max(z)));

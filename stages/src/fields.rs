@@ -97,3 +97,8 @@ pub const DENSITY: FieldSpec = FieldSpec::f32(
     "SPH density of a water particle",
     1000.0,
 );
+/// Pressure of a water particle, Pa (gauge: 0 at the free surface): the state law's
+/// `c_s^2 (rho - rho_0)` of the weakly compressible model, or the constant-density solve's
+/// `rho_0 kappa / dt^2` of the divergence-free one.
+pub const PRESSURE: FieldSpec =
+    FieldSpec::f32("pressure", "Pa", "pressure of a water particle", 0.0);

@@ -37,13 +37,16 @@ pub mod sph_fluid;
 pub mod virtual_water_transfer;
 pub mod voxelize;
 pub mod water_absorption;
+pub mod water_block;
 pub mod water_emission;
+pub mod water_probe;
 
 use icemelt_framework::registry::{Origin, Registry, RegistryError};
 
 /// Registers every built-in stage.
 pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<voxelize::Voxelize>(Origin::Builtin)?;
+    r.register::<water_block::WaterBlock>(Origin::Builtin)?;
     r.register::<air_heat::AirHeat>(Origin::Builtin)?;
     r.register::<radiation::PanelRadiation>(Origin::Builtin)?;
     r.register::<radiation::PointRadiation>(Origin::Builtin)?;
@@ -63,6 +66,7 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<density_field::DensityField>(Origin::Builtin)?;
     r.register::<marching_cubes::MarchingCubes>(Origin::Builtin)?;
     r.register::<diagnostics::Diagnostics>(Origin::Builtin)?;
+    r.register::<water_probe::WaterProbe>(Origin::Builtin)?;
     r.register::<povray_export::PovrayExport>(Origin::Builtin)?;
     r.register::<ray_tracer::RayTracer>(Origin::Builtin)?;
 

@@ -165,8 +165,30 @@ const SPH_KERNELS: [(&str, &[u32]); 6] = [
     ("densities", &[0, 8, 12, 30, 34, 35]),
     ("forces", &[0, 8, 9, 10, 11, 12, 17, 30, 34, 35]),
     ("integrate", &[0, 8, 9, 10, 18, 19, 20]),
-    ("scatter_back", &[0, 1, 2, 3, 6, 7, 8, 9, 12]),
+    ("scatter_back", &[0, 1, 2, 3, 6, 7, 8, 9, 12, 13]),
 ];
+
+/// The poly6 density of water on a cubic lattice of its particle spacing `s` with support
+/// `support s`, kg/m^3: the weakly compressible law's rest density (`p = c_s^2 (rho - this)`),
+/// so that water laid down at rest is at zero pressure (the sum is 1% above `rho_water` at a
+/// support of 2; a block of water at `c_s` = 30 m/s would otherwise start at 9 kPa and burst).
+pub fn rest_density(support: f32) -> f32 {
+    let h2 = (support as f64).powi(2);
+    let k = 315.0 / (64.0 * std::f64::consts::PI * h2.powi(4) * support as f64);
+    let n = support.ceil() as i32;
+    let mut sum = 0.0f64;
+    for i in -n..=n {
+        for j in -n..=n {
+            for l in -n..=n {
+                let r2 = (i * i + j * j + l * l) as f64;
+                if r2 < h2 {
+                    sum += k * (h2 - r2).powi(3);
+                }
+            }
+        }
+    }
+    (RHO_WATER * sum) as f32
+}
 
 impl SphFluid {
     /// The largest substep the CFL and acceleration limits allow, s.
@@ -222,7 +244,7 @@ impl SphFluid {
             f(lat.spacing).to_vec(),
             [
                 f(self.sound_speed * self.sound_speed),
-                f(RHO_WATER as f32),
+                f(rest_density(self.support)),
                 f(self.viscosity),
                 f(self.restitution),
             ]
@@ -287,6 +309,7 @@ impl SphFluid {
             (10, aw.as_entire_binding()),
             (11, ew.as_entire_binding()),
             (12, rho.as_entire_binding()),
+            (13, ctx.device_binding(PRESSURE.name)?),
             (17, maxima.as_entire_binding()),
             (18, planes_buf.as_entire_binding()),
             (19, lattice.as_entire_binding()),
@@ -367,6 +390,7 @@ impl Stage for SphFluid {
             .read_key(Key::Particles)
             .reads(&[PHASE.name, MASS.name, EXTERNAL_ACCEL.name])
             .updates(&[POSITION.name, VELOCITY.name, AGE.name, DENSITY.name])
+            .writes(&[PRESSURE.name])
             .fields(&[
                 PHASE,
                 MASS,
@@ -375,6 +399,7 @@ impl Stage for SphFluid {
                 VELOCITY,
                 AGE,
                 DENSITY,
+                PRESSURE,
             ])
     }
 
@@ -488,7 +513,8 @@ impl Stage for SphFluid {
         let h = self.support * spacing;
         let mut rho = vec![RHO_WATER as f32; nw];
         let cs2 = self.sound_speed * self.sound_speed;
-        let rho0 = RHO_WATER as f32;
+        // The state law's zero: the density its kernel gives water at rest on a cubic lattice.
+        let rho0 = rest_density(self.support);
         let spiky = -45.0 / (std::f32::consts::PI * h.powi(6));
         let visc = 45.0 / (std::f32::consts::PI * h.powi(6));
         let poly6_scale = 315.0 / (64.0 * std::f32::consts::PI * h.powi(9));
@@ -575,12 +601,14 @@ impl Stage for SphFluid {
             let mut p = ctx.write::<Vec3>(POSITION.name)?;
             let mut u = ctx.write::<Vec3>(VELOCITY.name)?;
             let mut r = ctx.write::<f32>(DENSITY.name)?;
+            let mut pr = ctx.write::<f32>(PRESSURE.name)?;
             let mut age = ctx.write::<f32>(AGE.name)?;
             for (k, &id) in ids.iter().enumerate() {
                 let i = water[id as usize];
                 p[i] = x[k];
                 u[i] = v[k];
                 r[i] = rho[k];
+                pr[i] = cs2 * (rho[k] - rho0).max(0.0);
                 age[i] += dt_total;
             }
         }

@@ -290,6 +290,11 @@ fn override_value(raw: &str) -> Result<Json, String> {
                 Json::Array(mut a) if a.len() == 1 => a.pop().expect("one"),
                 other => other,
             };
+            // `Name(())`: a variant whose struct takes its defaults.
+            let inner = match inner {
+                Json::Null => Json::Object(serde_json::Map::new()),
+                other => other,
+            };
             let mut m = serde_json::Map::new();
             m.insert(name.to_string(), inner);
             return Ok(Json::Object(m));
@@ -303,5 +308,31 @@ fn override_value(raw: &str) -> Result<Json, String> {
             e.code, e.span.start.col
         )),
         Err(_) => Ok(Json::String(raw.to_string())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::override_value;
+    use serde_json::json;
+
+    #[test]
+    fn an_override_names_a_variant_with_its_data_or_its_defaults() {
+        assert_eq!(
+            override_value("Size(0.002)").unwrap(),
+            json!({"Size": 0.002})
+        );
+        assert_eq!(
+            override_value("DivergenceFree((density_tolerance: 0.01))").unwrap(),
+            json!({"DivergenceFree": {"density_tolerance": 0.01}})
+        );
+        assert_eq!(
+            override_value("DivergenceFree(())").unwrap(),
+            json!({"DivergenceFree": {}})
+        );
+        assert_eq!(
+            override_value("WeaklyCompressible").unwrap(),
+            json!("WeaklyCompressible")
+        );
     }
 }

@@ -28,6 +28,7 @@ struct Params {
 @group(0) @binding(10) var<storage, read_write> aw: array<vec4<f32>>; // acceleration, -
 @group(0) @binding(11) var<storage, read_write> ew: array<vec4<f32>>; // external accel., -
 @group(0) @binding(12) var<storage, read_write> rho: array<f32>;
+@group(0) @binding(13) var<storage, read_write> pressure: array<f32>; // store column
 @group(0) @binding(17) var<storage, read_write> maxima: array<atomic<u32>, 2>; // |v|, |a| bits
 @group(0) @binding(18) var<storage, read> planes: array<vec4<f32>>; // (height, facing, has rect, -), rect
 @group(0) @binding(19) var<storage, read> lattice: array<u32>;
@@ -241,5 +242,6 @@ fn scatter_back(@builtin(global_invocation_id) id: vec3<u32>) {
     vel[3u * i + 1u] = v.y;
     vel[3u * i + 2u] = v.z;
     density[i] = rho[k];
+    pressure[i] = P.cs2 * max(rho[k] - P.rho0, 0.0);
     age[i] = age[i] + P.dt_total;
 }
