@@ -208,7 +208,10 @@ mod tests {
 
     /// A `w x 10 x w` column of 1 cm particles filling a `w` cm square floor (H = 10 cm), at
     /// exactly hydrostatic pressure.
-    fn column(w: usize) -> (Vec<Vec3>, Vec<f32>, Vec<f32>, Vec<f32>, (Vec3, Vec3)) {
+    /// Positions, masses, densities, pressures and the domain.
+    type Column = (Vec<Vec3>, Vec<f32>, Vec<f32>, Vec<f32>, (Vec3, Vec3));
+
+    fn column(w: usize) -> Column {
         let s = 0.01f32;
         let (mut x, mut p) = (vec![], vec![]);
         for j in 0..10 {
