@@ -27,18 +27,25 @@ fn tiny(dir: &Path) -> std::path::PathBuf {
     )
 }
 
+/// Runs the study file `s` into `out` quietly, with `extra` options, and expects success.
+fn study_into(s: &Path, out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "study",
+        s.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
+
 /// The tiny sweep's file, and the directory of its whole (unsharded) results.
 fn tiny_whole(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
     let s = tiny(dir);
     let whole = dir.join("whole");
-    let o = run(&[
-        "study",
-        s.to_str().unwrap(),
-        "--out",
-        whole.to_str().unwrap(),
-        "-q",
-    ]);
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    study_into(&s, &whole, &[]);
     (s, whole)
 }
 
@@ -61,16 +68,7 @@ fn a_tiny_sweep_writes_its_table_plot_and_json_with_the_pareto_front() {
     let d = tempfile::tempdir().unwrap();
     let s = tiny(d.path());
     let out = d.path().join("out");
-    let o = run(&[
-        "study",
-        s.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--jobs",
-        "2",
-        "-q",
-    ]);
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    study_into(&s, &out, &["--jobs", "2"]);
     for f in ["study.json", "study.csv", "study.md", "study.png"] {
         assert!(out.join(f).is_file(), "{f}");
     }
@@ -104,16 +102,7 @@ fn shards_merge_into_the_whole_studys_errors() {
     for i in 0..2 {
         let dir = d.path().join(format!("shard{i}"));
         let shard = format!("{i}/2");
-        let o = run(&[
-            "study",
-            s.to_str().unwrap(),
-            "--shard",
-            &shard,
-            "--out",
-            dir.to_str().unwrap(),
-            "-q",
-        ]);
-        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        study_into(&s, &dir, &["--shard", &shard]);
         assert!(!dir.join("study.png").exists(), "a shard draws no plot");
         files.push(dir.join("study.json"));
     }
@@ -259,14 +248,7 @@ fn the_dam_break_study_puts_the_incompressible_front_on_martin_and_moyce() {
         ),
     );
     let out = d.path().join("out");
-    let o = run(&[
-        "study",
-        s.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "-q",
-    ]);
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    study_into(&s, &out, &[]);
     let e = errors(results(&out));
     // RMS of Z / Z_experiment - 1 over T = 0.83 .. 3.35: measured 0.24 and 0.04.
     assert!(

@@ -226,10 +226,15 @@ impl Simulation {
         let mut setup_stage = None;
         for p in &self.plan.stages {
             if let Some(sp) = p.stage.setup_plan(&self.scene) {
-                cells = cells.max(sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d)));
+                let laid = sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d));
+                cells = cells.max(laid);
                 particles = particles.saturating_add(sp.particles_max);
                 scratch = scratch.max(sp.scratch_bytes);
-                setup_stage.get_or_insert_with(|| p.label());
+                // Named in a refusal as the stage that lays the lattice down (a stage that
+                // only adds particles, like a block of water, lays none).
+                if laid > 0 {
+                    setup_stage.get_or_insert_with(|| p.label());
+                }
             }
         }
         let per_particle: u64 = self

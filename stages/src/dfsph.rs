@@ -211,6 +211,12 @@ impl HalfSpace {
         }
     }
 
+    /// The tables, computed once per process (they depend on nothing: unit support).
+    fn shared() -> &'static HalfSpace {
+        static TABLES: std::sync::OnceLock<HalfSpace> = std::sync::OnceLock::new();
+        TABLES.get_or_init(HalfSpace::new)
+    }
+
     /// drag at q (nearest entry).
     fn drag_at(&self, q: f32) -> (f32, f32) {
         if q >= 1.0 {
@@ -256,7 +262,7 @@ pub struct Boundary {
     /// Sample volumes `V_b = 1 / sum_k W_bk`, m^3.
     pub volume: Vec<f32>,
     grid: Grid,
-    half: HalfSpace,
+    half: &'static HalfSpace,
 }
 
 impl Boundary {
@@ -276,7 +282,7 @@ impl Boundary {
             volume: vec![volume; x.len()],
             x,
             grid,
-            half: HalfSpace::new(),
+            half: HalfSpace::shared(),
         }
     }
 
@@ -287,7 +293,7 @@ impl Boundary {
             x: vec![],
             volume: vec![],
             grid: Grid::build(&[], Vec3::ZERO, Vec3::ONE, 1.0),
-            half: HalfSpace::new(),
+            half: HalfSpace::shared(),
         }
     }
 
@@ -559,20 +565,16 @@ impl Lists {
     const CHUNK: usize = 256;
 
     fn fluid_of(&self, i: usize) -> &[Pair] {
-        let a = if i == 0 {
-            0
-        } else {
-            self.fluid_end[i - 1] as usize
-        };
-        &self.fluid[a..self.fluid_end[i] as usize]
+        &self.fluid[Self::span(&self.fluid_end, i)]
     }
     fn wall_of(&self, i: usize) -> &[Pair] {
-        let a = if i == 0 {
-            0
-        } else {
-            self.wall_end[i - 1] as usize
-        };
-        &self.wall[a..self.wall_end[i] as usize]
+        &self.wall[Self::span(&self.wall_end, i)]
+    }
+    /// Particle `i`'s entries in a list whose particles end at `ends`.
+    #[inline]
+    fn span(ends: &[u32], i: usize) -> std::ops::Range<usize> {
+        let a = if i == 0 { 0 } else { ends[i - 1] as usize };
+        a..ends[i] as usize
     }
 
     /// The lists of the particles at `x` against themselves (grid `grid`) and the boundary
@@ -1113,16 +1115,16 @@ pub fn run(
         .into_iter()
         .map(|i| i as usize)
         .collect();
+    let spacing = {
+        let m = ctx.read::<f32>(MASS.name)?;
+        water_spacing(water.iter().map(|&i| m[i]))
+    };
     // The water in the order of a grid of cells of a few spacings (neighbours close in
     // memory); the order follows from the positions alone, so a resumed run takes the same.
     let water: Vec<usize> = {
-        let (p, m) = (
-            ctx.read::<Vec3>(POSITION.name)?,
-            ctx.read::<f32>(MASS.name)?,
-        );
+        let p = ctx.read::<Vec3>(POSITION.name)?;
         let pts: Vec<Vec3> = water.iter().map(|&i| p[i]).collect();
-        let big = water.iter().fold(0.0f32, |a, &i| a.max(m[i]));
-        let cell = 2.0 * (big / RHO_WATER as f32).cbrt();
+        let cell = 2.0 * spacing;
         let grid = Grid::build(&pts, scene.domain.min, scene.domain.max, cell.max(1e-6));
         grid.sorted.iter().map(|&k| water[k as usize]).collect()
     };
@@ -1145,7 +1147,6 @@ pub fn run(
     };
     let n = water.len();
     let rho0 = RHO_WATER as f32;
-    let spacing = (mass.iter().fold(0.0f32, |a, &m| a.max(m)) / rho0).cbrt();
     let h = sph.support * spacing;
     let kernel = Cubic::new(h);
     let (lo, hi) = (scene.domain.min, scene.domain.max);
@@ -1666,6 +1667,7 @@ mod tests {
 
     #[test]
     fn a_dam_break_front_follows_martin_and_moyce() {
+        use crate::water_probe::{interpolate, MARTIN_MOYCE_1125, MARTIN_MOYCE_225};
         let a = 0.05715f32;
         let s = a / 10.0;
         let mut tank = Tank::block((10, 20, 4), s, 5.0 * a, 4.17 * s);
@@ -1678,7 +1680,6 @@ mod tests {
             // The front: the farthest particle's far side.
             let z = (tank.x.iter().fold(0.0f32, |m, p| m.max(p.x)) + 0.5 * s) / a;
             // Martin & Moyce at a = 2.25 in and 1.125 in: the experiment's scatter.
-            use crate::water_probe::{interpolate, MARTIN_MOYCE_1125, MARTIN_MOYCE_225};
             let lo = [
                 interpolate(&MARTIN_MOYCE_225, tt as f64),
                 interpolate(&MARTIN_MOYCE_1125, tt as f64),

@@ -58,6 +58,13 @@ pub fn water_indices(phase: &[u32]) -> Vec<u32> {
         .collect()
 }
 
+/// The water particles' spacing, m: the edge of the cube the largest of `masses` (kg) fills
+/// at the rest density of water (0 without water). The fluid solvers size their kernels by it.
+pub fn water_spacing(masses: impl IntoIterator<Item = f32>) -> f32 {
+    let big = masses.into_iter().fold(0.0f32, f32::max);
+    (big as f64 / crate::constants::RHO_WATER).cbrt() as f32
+}
+
 /// Low part of the ice volume (compensated f32 pair: V = ice_volume + ice_volume_lo), m^3.
 pub const ICE_VOLUME_LO: FieldSpec = FieldSpec::f32(
     "ice_volume_lo",

@@ -171,7 +171,8 @@ const SPH_KERNELS: [(&str, &[u32]); 6] = [
 /// The poly6 density of water on a cubic lattice of its particle spacing `s` with support
 /// `support s`, kg/m^3: the weakly compressible law's rest density (`p = c_s^2 (rho - this)`),
 /// so that water laid down at rest is at zero pressure (the sum is 1% above `rho_water` at a
-/// support of 2; a block of water at `c_s` = 30 m/s would otherwise start at 9 kPa and burst).
+/// support of 2: a block of water laid down at rest at `c_s` = 30 m/s would otherwise start at
+/// 9 kPa).
 pub fn rest_density(support: f32) -> f32 {
     let h2 = (support as f64).powi(2);
     let k = 315.0 / (64.0 * std::f64::consts::PI * h2.powi(4) * support as f64);
@@ -213,11 +214,10 @@ impl SphFluid {
             .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
         let water = water_indices(&ctx.read::<u32>(PHASE.name)?);
         let nw = water.len();
-        let vmax_particle = {
+        let spacing = {
             let m = ctx.read::<f32>(MASS.name)?;
-            water.iter().fold(0.0f32, |a, &i| a.max(m[i as usize])) as f64 / RHO_WATER
+            water_spacing(water.iter().map(|&i| m[i as usize]))
         };
-        let spacing = vmax_particle.cbrt() as f32;
         let h = self.support * spacing;
         let (lo, hi) = (scene.domain.min, scene.domain.max);
         let dt_total = ctx.dt() as f32;
@@ -507,9 +507,7 @@ impl Stage for SphFluid {
                 columns: Columns::default(),
             }
         };
-        // Particle spacing from the (largest) water-particle volume.
-        let vmax_particle = slots.mass.iter().fold(0.0f32, |a, &m| a.max(m)) as f64 / RHO_WATER;
-        let spacing = vmax_particle.cbrt() as f32;
+        let spacing = water_spacing(slots.mass.iter().copied());
         let h = self.support * spacing;
         let mut rho = vec![RHO_WATER as f32; nw];
         let cs2 = self.sound_speed * self.sound_speed;

@@ -98,8 +98,7 @@ pub fn gauges(
     let mut r: Vec<f64> = rho.iter().map(|&r| r as f64 / RHO_WATER).collect();
     r.sort_by(f64::total_cmp);
     let at = |q: f64| r[((r.len() - 1) as f64 * q).round() as usize];
-    let big = mass.iter().fold(0.0f32, |a, &m| a.max(m)) as f64;
-    let spacing = (big / RHO_WATER).cbrt();
+    let spacing = water_spacing(mass.iter().copied()) as f64;
     let front = x.iter().fold(f64::MIN, |a, p| a.max(p.x as f64)) - lo.x as f64 + 0.5 * spacing;
     let (mut hydrostatic_error, mut hydrostatic_slope_error) = (None, None);
     if column {
@@ -172,9 +171,9 @@ impl Stage for WaterProbe {
                 ctx.read::<f32>(DENSITY.name)?,
                 ctx.read::<f32>(PRESSURE.name)?,
             );
-            let w: Vec<usize> = (0..phase.len()).filter(|&i| phase[i] == WATER).collect();
-            let pick = |c: &[f32]| w.iter().map(|&i| c[i]).collect::<Vec<f32>>();
-            let x: Vec<Vec3> = w.iter().map(|&i| pos[i]).collect();
+            let w = water_indices(&phase);
+            let pick = |c: &[f32]| w.iter().map(|&i| c[i as usize]).collect::<Vec<f32>>();
+            let x: Vec<Vec3> = w.iter().map(|&i| pos[i as usize]).collect();
             let scene = ctx.scene();
             gauges(
                 &x,
