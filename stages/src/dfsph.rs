@@ -132,7 +132,6 @@ struct HalfSpace {
 
 impl HalfSpace {
     const N: usize = 1024;
-
     fn new() -> Self {
         let unit = Cubic::new(1.0);
         // a(q) = 2 pi int_q^1 W(r) r dr, phi(q) = int_q^1 a(z) dz, by the midpoint rule on a
@@ -534,6 +533,14 @@ pub struct SolveStats {
     pub divergence_iterations: u32,
     /// Whether a solve stopped at the iteration cap before its tolerance.
     pub capped: bool,
+    /// The pressure force of the solid (walls and ice samples) on the water in this substep,
+    /// N: `-sum_i m_i (k_i + k_v,i) (grad phi_i + sum_b V_b grad W_ib)` over both solves. A
+    /// column at rest on a floor: its weight.
+    pub boundary_force: Vec3,
+    /// The impulse the collision guard gave the water in this substep, N s
+    /// (`sum_i m_i (v_after - v_before)`): zero while the pressure holds the water off the
+    /// solid by itself.
+    pub guard_impulse: Vec3,
 }
 
 /// A neighbour within the support: its index, the kernel and its gradient at it.
@@ -715,10 +722,12 @@ pub fn max_step(cfl: f32, spacing: f32, vmax: f32, h: f32, nu: f32, g: f32) -> f
 const GRAVITY_CFL: f32 = 0.125;
 
 /// The collision guard's radius, in spacings: how close to a wall, plane or ice voxel face a
-/// particle may end a substep. The pressure solve keeps the water about half a spacing away
-/// by itself; a guard of half a spacing moved 22% of the cube's water every substep and left
-/// the layers behind them 1% compressed, so it only catches what the solve lets through.
-const GUARD: f32 = 0.25;
+/// particle may end a substep. It only catches what the solve lets through: in a resting
+/// column the pressure holds the outer layer 0.16 spacings off the walls by itself. A guard
+/// of a quarter spacing caught that layer, carried 5.5% of the column's weight and left the
+/// layer behind it 0.6% compressed (the solve pushes the outer layer into the guard to relax
+/// it); one of half a spacing moved 22% of the cube's water every substep.
+pub const GUARD: f32 = 0.05;
 
 /// One substep of length `dt`; `collide(x0, x1, v)` corrects a particle's move (walls as a
 /// guard). Returns what the solves did.
@@ -1032,12 +1041,30 @@ pub fn substep(
     for (kp, s) in f.kappa.iter_mut().zip(&k_sum) {
         *kp = s * dt * dt;
     }
+    // The solid's pressure force on the water (summed in particle order: deterministic).
+    let push: Vec<Vec3> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let mut g = wall_grad[i];
+            for p in lists.wall_of(i) {
+                g += p.g * b.volume[p.j as usize];
+            }
+            -g * (mass[i] * (k_sum[i] + kv_sum[i]))
+        })
+        .collect();
+    stats.boundary_force = push.iter().fold(Vec3::ZERO, |a, &p| a + p);
     // 5. Positions, with the collision guard.
-    f.x.par_iter_mut()
-        .zip(f.v.par_iter_mut())
-        .for_each(|(x, v)| {
-            (*x, *v) = collide(*x, *x + *v * dt, *v);
-        });
+    let kicks: Vec<Vec3> =
+        f.x.par_iter_mut()
+            .zip(f.v.par_iter_mut())
+            .zip(mass.par_iter())
+            .map(|((x, v), &m)| {
+                let before = *v;
+                (*x, *v) = collide(*x, *x + *v * dt, *v);
+                (*v - before) * m
+            })
+            .collect();
+    stats.guard_impulse = kicks.iter().fold(Vec3::ZERO, |a, &p| a + p);
     stats
 }
 
@@ -1185,6 +1212,8 @@ pub fn run(
     let dt_total = ctx.dt() as f32;
     let (mut t, mut steps, mut fastest) = (0.0f32, 0u32, 0.0f32);
     let (mut iterations, mut worst, mut last_dt) = (0u64, 0.0f32, 0.0f32);
+    // Time integrals over the step of the solid's pressure force and the guard's impulse.
+    let (mut pressure_impulse, mut guard_impulse) = (Vec3::ZERO, Vec3::ZERO);
     while t < dt_total {
         let vmax = v.iter().fold(0.0f32, |a, u| a.max(u.length()));
         fastest = fastest.max(vmax);
@@ -1218,6 +1247,8 @@ pub fn run(
             )));
         }
         iterations += (stats.density_iterations + stats.divergence_iterations) as u64;
+        pressure_impulse += stats.boundary_force * dt;
+        guard_impulse += stats.guard_impulse;
         worst = worst.max(stats.density_error);
         last_dt = dt;
         t += dt;
@@ -1250,6 +1281,17 @@ pub fn run(
     ctx.record_sum("sph_solver_iterations", iterations as f64);
     ctx.record_max("sph_density_error", worst as f64);
     ctx.record_max("sph_boundary_samples", samples as f64);
+    // Who carries the water's weight over the step: the solid's pressure (1 for water at
+    // rest on a floor) or the collision guard (0 when the pressure holds it by itself).
+    let gravity = ctx.scene().gravity;
+    let g = gravity.length();
+    let weight: f64 = mass.iter().map(|&m| (m * g) as f64).sum();
+    if weight > 0.0 && t > 0.0 {
+        let up = -gravity / g;
+        let per = |j: Vec3| up.dot(j) as f64 / (weight * t as f64);
+        ctx.record("sph_pressure_support", per(pressure_impulse));
+        ctx.record("sph_guard_support", per(guard_impulse));
+    }
     Ok(())
 }
 
@@ -1406,12 +1448,11 @@ mod tests {
                 lo,
                 hi,
             };
-            // The guard stops the velocity into a wall it clamps, and keeps the rest.
+            // The guard (as the stage's) stops the velocity into a wall it clamps, and keeps
+            // the rest.
+            let gq = GUARD;
             let clamp = |_x0: Vec3, x1: Vec3, v: Vec3| {
-                let c = x1.clamp(
-                    Vec3::splat(0.25 * s),
-                    Vec3::new(w - 0.25 * s, top, d - 0.25 * s),
-                );
+                let c = x1.clamp(Vec3::splat(gq * s), Vec3::new(w - gq * s, top, d - gq * s));
                 let keep = Vec3::select(c.cmpeq(x1), Vec3::ONE, Vec3::ZERO);
                 (c, v * keep)
             };
@@ -1538,7 +1579,8 @@ mod tests {
     #[test]
     fn a_resting_column_has_hydrostatic_pressure() {
         // 10 x 16 x 10 particles of 1 cm at a 0.01% density tolerance: p = rho_0 g (H - y)
-        // below the free surface, with H the column's volume over the tank's floor area.
+        // below the free surface, with H the column's volume over the tank's floor area; the
+        // pressure on the floor (the walls' pressure force over the floor area) rho_0 g H.
         let tol = Tolerances {
             density: 1e-4,
             divergence: 1e-3,
@@ -1597,14 +1639,51 @@ mod tests {
             -(rho0 * g), r[r.len() / 2], r[r.len() * 95 / 100], tank.stats
         );
         let median = r[r.len() / 2] as f64;
+        // Below the free surface (a kernel's support under the highest particle; the surface
+        // layers lack neighbours, as in any SPH).
+        let top = tank.x.iter().fold(0.0f32, |a, x| a.max(x.y));
+        let inner: Vec<f64> = tank
+            .x
+            .iter()
+            .zip(&tank.rho)
+            .filter(|(x, _)| x.y < top - 2.0 * s)
+            .map(|(_, r)| (r / rho0) as f64)
+            .collect();
+        let mut off: Vec<f64> = inner.iter().map(|r| (r - 1.0).abs()).collect();
+        off.sort_by(f64::total_cmp);
+        let p99 = off[off.len() * 99 / 100];
+        let lowest = inner.iter().copied().fold(f64::INFINITY, f64::min);
+        let highest = inner.iter().copied().fold(0.0, f64::max);
+        // The floor's pressure carries the column's weight (the pressure on the floor is
+        // rho_0 g H), and the guard none of it.
+        let weight = (nx * ny * nz) as f64 * (rho0 * s * s * s * g) as f64;
+        let floor = tank.stats.boundary_force.y as f64 / weight;
+        let guard = tank.stats.guard_impulse.y as f64 / (tank.dt as f64 * weight);
+        eprintln!("density {lowest} .. {highest} (99% within {p99}); floor force / weight {floor}; guard {guard}");
 
         assert!((median - 1.0).abs() < 1e-3, "median density {median} rho_0");
+        // Hydrostatic density: 99% of the particles below the surface within 0.1% of rho_0,
+        // next to the walls and the floor too; the rest (at the floor's edges, where a particle
+        // below rest density gets no push from the walls) within 0.3%.
+        assert!(p99 < 1e-3, "99% of the densities within {p99} of rho_0");
         assert!(
-            (mean_density - 1.0).abs() < 3e-3,
+            lowest > 1.0 - 3e-3 && highest < 1.0 + 3e-3,
+            "density {lowest} .. {highest} rho_0"
+        );
+        assert!(
+            (mean_density - 1.0).abs() < 1e-3,
             "mean density {mean_density} rho_0"
         );
         assert!(
-            (slope / -(rho0 as f64 * g as f64) - 1.0).abs() < 0.02,
+            (floor - 1.0).abs() < 1e-3,
+            "the floor carries {floor} of the weight"
+        );
+        assert!(
+            guard.abs() < 1e-3,
+            "the guard carries {guard} of the weight"
+        );
+        assert!(
+            (slope / -(rho0 as f64 * g as f64) - 1.0).abs() < 0.01,
             "dp/dy {slope} Pa/m"
         );
         assert!(
