@@ -721,6 +721,11 @@ pub fn max_step(cfl: f32, spacing: f32, vmax: f32, h: f32, nu: f32, g: f32) -> f
 /// See [`max_step`].
 const GRAVITY_CFL: f32 = 0.125;
 
+/// The fewest particles a parallel pass of a substep hands one task: each of the dozen passes
+/// per solver iteration is a few microseconds of work per hundred particles, about rayon's
+/// cost of splitting it further.
+const MIN_LEN: usize = 128;
+
 /// The collision guard's radius, in spacings: how close to a wall, plane or ice voxel face a
 /// particle may end a substep. It only catches what the solve lets through: in a resting
 /// column the pressure holds the outer layer 0.16 spacings off the walls by itself. A guard
@@ -748,6 +753,7 @@ pub fn substep(
     let (x, mass) = (&*f.x, f.mass);
     let dens_factor: Vec<(f32, f32, Vec3)> = (0..n)
         .into_par_iter()
+        .with_min_len(MIN_LEN)
         .map(|i| {
             let mut rho = mass[i] * kernel.w(0.0);
             let mut g = Vec3::ZERO;
@@ -792,6 +798,7 @@ pub fn substep(
     let apply = |v: &mut [Vec3], k: &[f32], dt: f32| {
         let dv: Vec<Vec3> = (0..n)
             .into_par_iter()
+            .with_min_len(MIN_LEN)
             .map(|i| {
                 let mut a = Vec3::ZERO;
                 for p in lists.fluid_of(i) {
@@ -813,6 +820,7 @@ pub fn substep(
     let divergence = |v: &[Vec3]| -> Vec<f32> {
         (0..n)
             .into_par_iter()
+            .with_min_len(MIN_LEN)
             .map(|i| {
                 // Too few neighbours (a drop, a thin film): no divergence to correct.
                 if lists.fluid_of(i).len() + lists.wall_of(i).len() < 20
@@ -866,6 +874,7 @@ pub fn substep(
     let normals: Vec<Vec3> = if s.gamma > 0.0 {
         (0..n)
             .into_par_iter()
+            .with_min_len(MIN_LEN)
             .map(|i| {
                 let mut g = Vec3::ZERO;
                 for p in lists.fluid_of(i) {
@@ -879,6 +888,7 @@ pub fn substep(
     };
     let other: Vec<Vec3> = (0..n)
         .into_par_iter()
+        .with_min_len(MIN_LEN)
         .map(|i| {
             let mut a = f.accel[i];
             if s.gamma > 0.0 {
@@ -942,6 +952,7 @@ pub fn substep(
         let v = &*f.v;
         let dv: Vec<Vec3> = (0..n)
             .into_par_iter()
+            .with_min_len(MIN_LEN)
             .map(|i| {
                 let mut a = Vec3::ZERO;
                 for p in lists.fluid_of(i) {
@@ -964,11 +975,13 @@ pub fn substep(
     let predicted = |v: &[Vec3], i: usize| (rho[i] / rho0 + dt * rate(v, i)).max(1.0) - 1.0;
     let target: Vec<f32> = (0..n)
         .into_par_iter()
+        .with_min_len(MIN_LEN)
         .map(|i| (rho[i] / rho0 - 1.0 - most).max(0.0))
         .collect();
     let density_error = |v: &[Vec3]| -> Vec<f32> {
         (0..n)
             .into_par_iter()
+            .with_min_len(MIN_LEN)
             // A particle the solve cannot move (no kernel gradient: one that coincides with
             // its neighbours) is left out.
             .map(|i| {
@@ -1030,6 +1043,7 @@ pub fn substep(
     // The same for their neighbours, which the relaxing particles' stiffness pushes too.
     let relaxing: Vec<bool> = (0..n)
         .into_par_iter()
+        .with_min_len(MIN_LEN)
         .map(|i| target[i] > 0.0 || lists.fluid_of(i).iter().any(|p| target[p.j as usize] > 0.0))
         .collect();
     for ((v, v0), r) in f.v.iter_mut().zip(&before).zip(&relaxing) {
@@ -1044,6 +1058,7 @@ pub fn substep(
     // The solid's pressure force on the water (summed in particle order: deterministic).
     let push: Vec<Vec3> = (0..n)
         .into_par_iter()
+        .with_min_len(MIN_LEN)
         .map(|i| {
             let mut g = wall_grad[i];
             for p in lists.wall_of(i) {
