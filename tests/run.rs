@@ -17,6 +17,18 @@ fn run_small(dir: &Path, text: &str, extra: &[&str]) -> std::path::PathBuf {
     out
 }
 
+/// `icemelt run SCENE --out OUT -q`, which must succeed.
+fn run_quietly(scene: &Path, out: &Path) {
+    let o = run(&[
+        "run",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
+
 #[test]
 fn the_run_directory_explains_itself() {
     let d = tempfile::tempdir().unwrap();
@@ -368,14 +380,7 @@ fn pov_block(text: &str, keyword: &str) -> (usize, usize) {
 fn the_povray_and_obj_exports_hold_the_surface_mesh_and_the_water_blob() {
     let (dir, scene) = scene_file(POV_SCENE);
     let out = dir.path().join("run");
-    let o = run(&[
-        "run",
-        scene.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "-q",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    run_quietly(&scene, &out);
     let text = std::fs::read_to_string(out.join("povray/frame_00030.pov")).unwrap();
     assert!(text.contains("camera {") && text.contains("light_source {"));
     let (verts, vlines) = pov_block(&text, "vertex_vectors");
@@ -443,5 +448,29 @@ fn the_icicles_stay_frozen_to_the_ceiling() {
     let (h, rows) = diagnostics(&out);
     if let Some(k) = h.iter().position(|c| c == "ice_settled_voxels") {
         assert!(rows.iter().all(|r| r[k] == 0.0), "an icicle fell: {rows:?}");
+    }
+}
+
+#[test]
+fn a_resting_column_stands_on_its_pressure_not_on_the_guard() {
+    // configs/studies/references/water_column.ron: 1,600 particles of 1 cm laid at rest in a
+    // tank, 1.5 s. Once settled, the walls' pressure carries the water's weight and the
+    // collision guard none of it (a guard of a quarter spacing carried 5.5%).
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("run");
+    run_quietly(
+        &root().join("configs/studies/references/water_column.ron"),
+        &out,
+    );
+    let t = diagnostics(&out);
+    let pressure = column(&t, "sph_pressure_support");
+    let guard = column(&t, "sph_guard_support");
+    assert_eq!(pressure.len(), 31, "frames 0..=30");
+    for (p, g) in pressure.iter().zip(&guard).skip(20) {
+        assert!(
+            (p - 1.0).abs() < 3e-3,
+            "the walls' pressure carries {p} of the weight"
+        );
+        assert!(g.abs() < 1e-3, "the guard carries {g} of the weight");
     }
 }

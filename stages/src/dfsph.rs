@@ -132,6 +132,7 @@ struct HalfSpace {
 
 impl HalfSpace {
     const N: usize = 1024;
+
     fn new() -> Self {
         let unit = Cubic::new(1.0);
         // a(q) = 2 pi int_q^1 W(r) r dr, phi(q) = int_q^1 a(z) dz, by the midpoint rule on a
@@ -732,7 +733,7 @@ const MIN_LEN: usize = 128;
 /// of a quarter spacing caught that layer, carried 5.5% of the column's weight and left the
 /// layer behind it 0.6% compressed (the solve pushes the outer layer into the guard to relax
 /// it); one of half a spacing moved 22% of the cube's water every substep.
-pub const GUARD: f32 = 0.05;
+const GUARD: f32 = 0.05;
 
 /// One substep of length `dt`; `collide(x0, x1, v)` corrects a particle's move (walls as a
 /// guard). Returns what the solves did.
@@ -1465,9 +1466,11 @@ mod tests {
             };
             // The guard (as the stage's) stops the velocity into a wall it clamps, and keeps
             // the rest.
-            let gq = GUARD;
             let clamp = |_x0: Vec3, x1: Vec3, v: Vec3| {
-                let c = x1.clamp(Vec3::splat(gq * s), Vec3::new(w - gq * s, top, d - gq * s));
+                let c = x1.clamp(
+                    Vec3::splat(GUARD * s),
+                    Vec3::new(w - GUARD * s, top, d - GUARD * s),
+                );
                 let keep = Vec3::select(c.cmpeq(x1), Vec3::ONE, Vec3::ZERO);
                 (c, v * keep)
             };
