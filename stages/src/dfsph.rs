@@ -67,6 +67,29 @@ impl Cubic {
         }
     }
 
+    /// `(W(r), grad W(x))` at offset `x` of length `r` (`r = |x|`, given), as [`Cubic::w`]
+    /// and [`Cubic::grad`] compute them (bit for bit), with one square root and one branch.
+    #[inline]
+    pub fn w_grad(&self, x: Vec3, r: f32) -> (f32, Vec3) {
+        let q = r / self.h;
+        if q > 1.0 {
+            return (0.0, Vec3::ZERO);
+        }
+        let (w, dw) = if q <= 0.5 {
+            (
+                self.k * (6.0 * q * q * (q - 1.0) + 1.0),
+                self.k * (18.0 * q * q - 12.0 * q) / self.h,
+            )
+        } else {
+            let a = 1.0 - q;
+            (self.k * 2.0 * a * a * a, -6.0 * self.k * a * a / self.h)
+        };
+        if r < 1e-9 * self.h {
+            return (w, Vec3::ZERO);
+        }
+        (w, x * (dw / r))
+    }
+
     /// grad W at offset `x` (from the neighbour to the particle), 1/m^4.
     #[inline]
     pub fn grad(&self, x: Vec3) -> Vec3 {
@@ -594,12 +617,8 @@ impl Lists {
         let near = |p: Pair, d: Vec3, out: &mut Vec<Pair>| {
             let r2 = d.length_squared();
             if r2 < h2 {
-                let r = r2.sqrt();
-                out.push(Pair {
-                    w: kernel.w(r),
-                    g: kernel.grad(d),
-                    ..p
-                });
+                let (w, g) = kernel.w_grad(d, r2.sqrt());
+                out.push(Pair { w, g, ..p });
             }
         };
         let parts: Vec<ChunkLists> = (0..n.div_ceil(Self::CHUNK))
@@ -749,10 +768,10 @@ pub fn substep(
     let b = s.boundary;
     let lists = Lists::build(f.x, &grid, b, kernel);
     let vol: Vec<f32> = f.mass.iter().map(|m| m / rho0).collect();
-    // Densities and factors; the flat walls' share and its gradient at each particle (fixed
-    // during the substep).
+    // Densities and factors; the flat walls' share and its gradient at each particle, and the
+    // gradient of the whole solid's share (walls and samples), fixed during the substep.
     let (x, mass) = (&*f.x, f.mass);
-    let dens_factor: Vec<(f32, f32, Vec3)> = (0..n)
+    let dens_factor: Vec<(f32, f32, Vec3, Vec3)> = (0..n)
         .into_par_iter()
         .with_min_len(MIN_LEN)
         .map(|i| {
@@ -766,16 +785,25 @@ pub fn substep(
                 g += t;
                 sq += t.length_squared();
             }
+            let mut solid = Vec3::ZERO;
             for p in lists.wall_of(i) {
                 let k = p.j as usize;
                 rho += rho0 * b.volume[k] * p.w;
-                g += p.g * b.volume[k];
+                let t = p.g * b.volume[k];
+                g += t;
+                solid += t;
             }
             let (phi, gphi) = b.wall_terms(x[i], kernel.h);
             rho += rho0 * phi;
             g += gphi;
+            solid += gphi;
             let denom = g.length_squared() + sq;
-            (rho, if denom > 1e-6 { 1.0 / denom } else { 0.0 }, gphi)
+            (
+                rho,
+                if denom > 1e-6 { 1.0 / denom } else { 0.0 },
+                gphi,
+                solid,
+            )
         })
         .collect();
     for (r, d) in f.rho.iter_mut().zip(&dens_factor) {
@@ -783,6 +811,7 @@ pub fn substep(
     }
     let factor: Vec<f32> = dens_factor.iter().map(|d| d.1).collect();
     let wall_grad: Vec<Vec3> = dens_factor.iter().map(|d| d.2).collect();
+    let solid_grad: Vec<Vec3> = dens_factor.iter().map(|d| d.3).collect();
     let mut stats = SolveStats::default();
     // Relative density change rate of each particle at the current velocities.
     let rate = |v: &[Vec3], i: usize| -> f32 {
@@ -1057,18 +1086,9 @@ pub fn substep(
         *kp = s * dt * dt;
     }
     // The solid's pressure force on the water (summed in particle order: deterministic).
-    let push: Vec<Vec3> = (0..n)
-        .into_par_iter()
-        .with_min_len(MIN_LEN)
-        .map(|i| {
-            let mut g = wall_grad[i];
-            for p in lists.wall_of(i) {
-                g += p.g * b.volume[p.j as usize];
-            }
-            -g * (mass[i] * (k_sum[i] + kv_sum[i]))
-        })
-        .collect();
-    stats.boundary_force = push.iter().fold(Vec3::ZERO, |a, &p| a + p);
+    stats.boundary_force = (0..n).fold(Vec3::ZERO, |a, i| {
+        a - solid_grad[i] * (mass[i] * (k_sum[i] + kv_sum[i]))
+    });
     // 5. Positions, with the collision guard.
     let kicks: Vec<Vec3> =
         f.x.par_iter_mut()
@@ -1370,10 +1390,18 @@ mod tests {
             "{fd} {}",
             k.grad(x)
         );
+        // The fused evaluation of the lists is the two, bit for bit: at the centre, across
+        // the kernel's joint at h / 2, at and beyond the support.
+        for i in 0..=240 {
+            let d = Vec3::new(0.6, -0.3, 0.74).normalize() * (i as f32 * 0.125 / 240.0);
+            let (w, g) = k.w_grad(d, d.length_squared().sqrt());
+            assert_eq!(w.to_bits(), k.w(d.length()).to_bits(), "w at {d}");
+            assert_eq!(g, k.grad(d), "grad at {d}");
+        }
     }
 
     /// Water particles in an open box `[0, w] x [0, inf) x [0, d]` (flat walls as volume
-    /// maps, a clamp 0.25 spacings inside them as the collision guard).
+    /// maps, a clamp GUARD spacings inside them as the collision guard).
     pub(crate) struct Tank {
         pub x: Vec<Vec3>,
         pub v: Vec<Vec3>,
