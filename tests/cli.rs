@@ -312,24 +312,24 @@ fn the_surface_and_the_renderers_are_built_only_when_an_output_asks_for_them() {
 #[test]
 fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
     let dir = tempfile::tempdir().unwrap();
+    let scene = |backend: &str, out: &std::path::Path| {
+        run(&[
+            "run",
+            "--frames",
+            "40",
+            "--backend",
+            backend,
+            "--set",
+            "thermal_speedup=6000.0",
+            "--set",
+            "outputs=[]",
+            "--out",
+            out.to_str().unwrap(),
+            "-q",
+        ])
+    };
     let out = dir.path().join("run");
-    let o = run(&[
-        "run",
-        "--frames",
-        "40",
-        "--backend",
-        "gpu",
-        "--set",
-        "thermal_speedup=6000.0",
-        "--set",
-        "outputs=[]",
-        // The weakly compressible water has a device path (the divergence-free solver not yet).
-        "--set",
-        "stages.SphFluid.pressure=WeaklyCompressible",
-        "--out",
-        out.to_str().unwrap(),
-        "-q",
-    ]);
+    let o = scene("gpu", &out);
     let err = stderr(&o);
     if o.status.success() {
         assert!(err.contains("icemelt: GPU adapter "), "{err}");
@@ -366,6 +366,28 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
             last[water] > 0.0,
             "the GPU run should melt into water particles"
         );
+        // The same scene on the CPU: the same melt and the same water (the default
+        // divergence-free solver on both), to a few particles.
+        let cpu = dir.path().join("cpu");
+        assert!(scene("cpu", &cpu).status.success());
+        let csv = std::fs::read_to_string(cpu.join("diagnostics.csv")).unwrap();
+        let ice = col("ice_particles");
+        let on_cpu: Vec<f64> = csv
+            .lines()
+            .last()
+            .unwrap()
+            .split(',')
+            .map(|v| v.parse().unwrap_or(f64::NAN))
+            .collect();
+        for k in [water, ice] {
+            assert!(
+                (last[k] - on_cpu[k]).abs() <= 0.02 * on_cpu[k].max(100.0),
+                "{}: {} on the GPU, {} on the CPU",
+                head[k],
+                last[k],
+                on_cpu[k]
+            );
+        }
         let o = run(&["check", "configs/cube.ron", "--backend", "gpu"]);
         let text = stdout(&o);
         assert!(

@@ -23,6 +23,25 @@ pub fn material_table(scene: &Scene) -> Vec<u8> {
     bytemuck::cast_slice(&rows).to_vec()
 }
 
+/// Two `vec4<f32>` per scene plane, then one of zeros (never empty): `(height, facing (1 up,
+/// -1 down), has a rectangle (1 or 0), 0)` and the rectangle `(x min, z min, x max, z max)`
+/// (m). The collision kernels read it with the plane count.
+pub fn plane_table(scene: &Scene) -> Vec<[f32; 4]> {
+    use icemelt_framework::scene::Facing;
+    let mut planes: Vec<[f32; 4]> = vec![];
+    for p in &scene.planes {
+        let up = if p.facing == Facing::Up { 1.0 } else { -1.0 };
+        let (rect, r) = match p.rect {
+            Some((a, b)) => (1.0, [a.x, a.y, b.x, b.y]),
+            None => (0.0, [0.0; 4]),
+        };
+        planes.push([p.height, up, rect, 0.0]);
+        planes.push(r);
+    }
+    planes.push([0.0; 4]);
+    planes
+}
+
 /// Numbers resources 0, 1, 2, ... for [`icemelt_framework::gpu::Gpu::bind`].
 pub fn numbered(resources: Vec<BindingResource<'_>>) -> Vec<(u32, BindingResource<'_>)> {
     resources

@@ -275,6 +275,20 @@ impl HalfSpace {
     }
 }
 
+/// The half-space tables for a device kernel: for q = i / 1024 (i = 0..=1024), `(phi, a, adh,
+/// 0)` then `(drag t, drag n, 0, 0)`, read there as [`HalfSpace`] reads them here.
+pub(crate) fn half_space_table() -> Vec<[f32; 4]> {
+    let t = HalfSpace::shared();
+    (0..=HalfSpace::N)
+        .flat_map(|i| {
+            [
+                [t.phi[i], t.a[i], t.adh[i], 0.0],
+                [t.drag[i].0, t.drag[i].1, 0.0, 0.0],
+            ]
+        })
+        .collect()
+}
+
 /// The solid around the fluid: flat walls (volume maps) and boundary samples (Akinci et al.
 /// 2012) with their volumes (for the ice, each the lattice's [`lattice_volume`]).
 pub struct Boundary {
@@ -752,7 +766,7 @@ const MIN_LEN: usize = 128;
 /// of a quarter spacing caught that layer, carried 5.5% of the column's weight and left the
 /// layer behind it 0.6% compressed (the solve pushes the outer layer into the guard to relax
 /// it); one of half a spacing moved 22% of the cube's water every substep.
-const GUARD: f32 = 0.05;
+pub(crate) const GUARD: f32 = 0.05;
 
 /// One substep of length `dt`; `collide(x0, x1, v)` corrects a particle's move (walls as a
 /// guard). Returns what the solves did.
@@ -1261,10 +1275,7 @@ pub fn run(
         }
         steps += 1;
         if steps > sph.max_substeps {
-            return Err(StageError::input(format!(
-                "SphFluid.max_substeps: the water needs more than {} substeps in a step of {dt_total} s (max speed {vmax:.3} m/s); raise max_substeps or use more scene substeps",
-                sph.max_substeps
-            )));
+            return Err(too_many_substeps(sph, dt_total, vmax));
         }
         let mut f = Fluid {
             x: &mut x,
@@ -1277,10 +1288,7 @@ pub fn run(
         };
         let stats = substep(&step, &mut f, dt, &collide);
         if stats.capped {
-            return Err(StageError::input(format!(
-                "SphFluid.pressure.DivergenceFree.max_iterations: the solves did not reach their tolerances in {} iterations (mean density error {:.2e}, tolerance {:.1e}); raise max_iterations or the tolerances",
-                d.max_iterations, stats.density_error, d.density_tolerance
-            )));
+            return Err(capped(d, stats.density_error));
         }
         iterations += (stats.density_iterations + stats.divergence_iterations) as u64;
         pressure_impulse += stats.boundary_force * dt;
@@ -1313,22 +1321,76 @@ pub fn run(
             age[i] += dt_total;
         }
     }
-    record_substeps(ctx, steps, fastest);
-    ctx.record_sum("sph_solver_iterations", iterations as f64);
-    ctx.record_max("sph_density_error", worst as f64);
-    ctx.record_max("sph_boundary_samples", samples as f64);
+    record(
+        ctx,
+        &Totals {
+            steps,
+            fastest,
+            iterations,
+            worst,
+            samples,
+            pressure_impulse,
+            guard_impulse,
+            time: t,
+        },
+        &mass,
+    );
+    Ok(())
+}
+
+/// The error of a step that needs more than `max_substeps` substeps.
+pub(crate) fn too_many_substeps(sph: &SphFluid, dt_total: f32, vmax: f32) -> StageError {
+    StageError::input(format!(
+        "SphFluid.max_substeps: the water needs more than {} substeps in a step of {dt_total} s (max speed {vmax:.3} m/s); raise max_substeps or use more scene substeps",
+        sph.max_substeps
+    ))
+}
+
+/// The error of a solve stopped at its iteration cap with mean density error `error`.
+pub(crate) fn capped(d: &DivergenceFree, error: f32) -> StageError {
+    StageError::input(format!(
+        "SphFluid.pressure.DivergenceFree.max_iterations: the solves did not reach their tolerances in {} iterations (mean density error {error:.2e}, tolerance {:.1e}); raise max_iterations or the tolerances",
+        d.max_iterations, d.density_tolerance
+    ))
+}
+
+/// What the solver did over a step (either path), for the diagnostics.
+pub(crate) struct Totals {
+    /// Substeps.
+    pub(crate) steps: u32,
+    /// Fastest water at a substep's start, m/s.
+    pub(crate) fastest: f32,
+    /// Iterations of both solves over all substeps.
+    pub(crate) iterations: u64,
+    /// Largest mean density error a constant-density solve ended with.
+    pub(crate) worst: f32,
+    /// Boundary samples of the ice.
+    pub(crate) samples: usize,
+    /// Time integral of the solid's pressure force on the water, N s.
+    pub(crate) pressure_impulse: Vec3,
+    /// The collision guard's impulse, N s.
+    pub(crate) guard_impulse: Vec3,
+    /// Time advanced, s.
+    pub(crate) time: f32,
+}
+
+/// Records a step's [`Totals`] for water particles of masses `mass` (kg).
+pub(crate) fn record(ctx: &mut StageCtx<'_>, t: &Totals, mass: &[f32]) {
+    record_substeps(ctx, t.steps, t.fastest);
+    ctx.record_sum("sph_solver_iterations", t.iterations as f64);
+    ctx.record_max("sph_density_error", t.worst as f64);
+    ctx.record_max("sph_boundary_samples", t.samples as f64);
     // Who carries the water's weight over the step: the solid's pressure (1 for water at
     // rest on a floor) or the collision guard (0 when the pressure holds it by itself).
     let gravity = ctx.scene().gravity;
     let g = gravity.length();
     let weight: f64 = mass.iter().map(|&m| (m * g) as f64).sum();
-    if weight > 0.0 && t > 0.0 {
+    if weight > 0.0 && t.time > 0.0 {
         let up = -gravity / g;
-        let per = |j: Vec3| up.dot(j) as f64 / (weight * t as f64);
-        ctx.record("sph_pressure_support", per(pressure_impulse));
-        ctx.record("sph_guard_support", per(guard_impulse));
+        let per = |j: Vec3| up.dot(j) as f64 / (weight * t.time as f64);
+        ctx.record("sph_pressure_support", per(t.pressure_impulse));
+        ctx.record("sph_guard_support", per(t.guard_impulse));
     }
-    Ok(())
 }
 
 /// How fast a particle's constant-density solve may remove its compression: at most

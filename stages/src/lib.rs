@@ -15,6 +15,7 @@ pub mod contact_heat;
 pub mod density_field;
 pub mod device_tables;
 pub mod dfsph;
+pub mod dfsph_device;
 pub mod diagnostics;
 pub mod direct_conversion;
 pub mod exposure;

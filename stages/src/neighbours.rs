@@ -55,6 +55,12 @@ impl Grid {
         }
     }
 
+    /// Each cell's first slot in [`Grid::sorted`] and, last, the number of points (cells in
+    /// x-fastest order): what a device kernel walks to visit a cell's points.
+    pub fn starts(&self) -> &[u32] {
+        &self.start
+    }
+
     fn coords(&self, p: Vec3) -> IVec3 {
         // Truncation equals floor wherever the clamp keeps the value (at and above zero).
         ((p - self.origin) / self.cell)

@@ -147,7 +147,7 @@ impl StageType for SphFluid {
         ParamDoc {
             name: "pressure",
             unit: "-",
-            doc: "WeaklyCompressible, or DivergenceFree((density_tolerance: 1e-3, divergence_tolerance: 1e-2, max_iterations: 100, kinematic_viscosity: 1e-4 m^2/s, surface_tension: 0.05, adhesion: 0.01, xsph: 0)) (incompressible; CPU only)",
+            doc: "WeaklyCompressible, or DivergenceFree((density_tolerance: 1e-3, divergence_tolerance: 1e-2, max_iterations: 100, kinematic_viscosity: 1e-4 m^2/s, surface_tension: 0.05, adhesion: 0.01, xsph: 0)) (incompressible)",
         },
     ];
 }
@@ -259,17 +259,7 @@ impl SphFluid {
             [f(dt_total), u(0), u(0), u(0)].concat(),
         ]
         .concat();
-        let mut planes: Vec<[f32; 4]> = vec![];
-        for p in &scene.planes {
-            let up = if p.facing == Facing::Up { 1.0 } else { -1.0 };
-            let (rect, r) = match p.rect {
-                Some((a, b)) => (1.0, [a.x, a.y, b.x, b.y]),
-                None => (0.0, [0.0; 4]),
-            };
-            planes.push([p.height, up, rect, 0.0]);
-            planes.push(r);
-        }
-        planes.push([0.0; 4]);
+        let planes = crate::device_tables::plane_table(scene);
         let storage = wgpu::BufferUsages::STORAGE;
         let uniform = ctx.upload("sph params", &params, wgpu::BufferUsages::UNIFORM)?;
         let water_buf = ctx.upload(
@@ -379,13 +369,9 @@ impl SphFluid {
 #[typetag::serde]
 impl Stage for SphFluid {
     fn info(&self) -> StageInfo {
-        let info = StageInfo::new("motion of particles");
-        // The divergence-free solver has no device path yet.
-        let info = match self.pressure {
-            Pressure::WeaklyCompressible => info.gpu(),
-            Pressure::DivergenceFree(_) => info,
-        };
-        info.effect("drops")
+        StageInfo::new("motion of particles")
+            .gpu()
+            .effect("drops")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .reads(&[PHASE.name, MASS.name, EXTERNAL_ACCEL.name])
@@ -470,7 +456,11 @@ impl Stage for SphFluid {
         if let Pressure::DivergenceFree(d) = &self.pressure {
             let mut ice = std::mem::take(&mut self.ice);
             let d = d.clone();
-            let result = crate::dfsph::run(self, &d, &mut ice, ctx);
+            let result = if ctx.gpu().is_some() {
+                crate::dfsph_device::run(self, &d, &mut ice, ctx)
+            } else {
+                crate::dfsph::run(self, &d, &mut ice, ctx)
+            };
             self.ice = ice;
             return result;
         }

@@ -228,24 +228,41 @@ const SPLASH: &str = r#"(
     objects: [(shape: Box(size: (0.012, 0.012, 0.012)), center: (0.0, 0.006, 0.0), temperature: 263.15)],
     planes: [(height: 0.0)],
     effects: ["drops"], outputs: ["particles_vtk"], output_every: 1000,
-    stages: [(type: "Voxelize", params: (cell: Cells(8))), ATTRACTION (type: "SphFluid"),
+    stages: [(type: "Voxelize", params: (cell: Cells(8))), ATTRACTION (type: "SphFluid"SPH),
              (type: "Diagnostics")],
 )"#;
 
-/// Runs [`SPLASH`]; `nudge` (m) moves the first particle's start along (1, 1, 1).
+/// The pressure models the SPH tests run: name, SphFluid parameters.
+const MODELS: [(&str, &str); 3] = [
+    (
+        "weakly compressible",
+        ", params: (pressure: WeaklyCompressible)",
+    ),
+    ("divergence-free (tension, adhesion)", ""),
+    (
+        "divergence-free (XSPH, no tension)",
+        ", params: (pressure: DivergenceFree((xsph: 0.2, surface_tension: 0.0)))",
+    ),
+];
+
+/// Runs [`SPLASH`] with SphFluid parameters `sph`; `nudge` (m) moves the first particle's start
+/// along (1, 1, 1). Positions, densities, substeps, external accelerations of the water, and
+/// the solver iterations.
 fn splash(
     gpu: Option<Arc<Gpu>>,
     frames: usize,
     attraction: bool,
     nudge: f32,
-) -> (Vec<Vec3>, Vec<f32>, f64, Vec<Vec3>) {
+    sph: &str,
+) -> (Vec<Vec3>, Vec<f32>, f64, Vec<Vec3>, f64) {
     use icemelt_framework::Value;
     let stage = if attraction {
         r#"(type: "IceWaterAttraction"),"#
     } else {
         ""
     };
-    let mut s = sim(&SPLASH.replace("ATTRACTION", stage), gpu);
+    let scene = SPLASH.replace("ATTRACTION", stage).replace("SPH", sph);
+    let mut s = sim(&scene, gpu);
     let spacing = 0.0015f32;
     for i in 0..6 {
         for j in 0..6 {
@@ -266,9 +283,11 @@ fn splash(
             }
         }
     }
-    let mut substeps = 0.0;
+    let (mut substeps, mut iterations) = (0.0, 0.0);
     for _ in 0..frames {
-        substeps += s.step().unwrap().get("sph_substeps").unwrap();
+        let r = s.step().unwrap();
+        substeps += r.get("sph_substeps").unwrap();
+        iterations += r.get("sph_solver_iterations").unwrap_or(0.0);
     }
     s.sync_host().unwrap();
     let phase = s.store.read::<u32>("phase").unwrap().to_vec();
@@ -301,40 +320,174 @@ fn splash(
         .filter(|p| lat.occupied(lat.cell_of_point(**p)))
         .count();
     assert_eq!(in_ice, 0, "water particles inside ice voxels");
-    (x, rho, substeps, ext)
+    (x, rho, substeps, ext, iterations)
 }
 
 #[test]
 fn sph_on_the_gpu_matches_the_cpu() {
     let Some(g) = gpu() else { return };
     let adapter = g.adapter.clone();
-    // Two frames: the block falls freely and starts to hit the ice; after that the contact
-    // makes the flow chaotic and f32 rounding differences grow.
-    let (xc, rc, sc, _) = splash(None, 2, false, 0.0);
-    let (xg, rg, sg, _) = splash(Some(g.clone()), 2, false, 0.0);
-    // Deterministic: the grid's cells are sorted, the maxima are exact, sums run in order.
-    let (xg2, rg2, ..) = splash(Some(g), 2, false, 0.0);
-    assert!(xg == xg2 && rg == rg2, "{adapter}: two GPU runs differ");
-    assert_eq!(xc.len(), 216);
-    let dx = xc
-        .iter()
-        .zip(&xg)
-        .map(|(a, b)| a.distance(*b))
-        .fold(0.0f32, f32::max);
-    let drho = rc
-        .iter()
-        .zip(&rg)
-        .map(|(a, b)| (a - b).abs() / a)
-        .fold(0.0f32, f32::max);
+    for (model, sph) in MODELS {
+        // Two frames: the block falls freely and starts to hit the ice; after that the contact
+        // makes the flow chaotic and f32 rounding differences grow.
+        let (xc, rc, sc, _, ic) = splash(None, 2, false, 0.0, sph);
+        let (xg, rg, sg, _, ig) = splash(Some(g.clone()), 2, false, 0.0, sph);
+        // Deterministic: the grid's cells are sorted, the maxima are exact, sums run in order.
+        let (xg2, rg2, ..) = splash(Some(g.clone()), 2, false, 0.0, sph);
+        assert!(
+            xg == xg2 && rg == rg2,
+            "{adapter}, {model}: two GPU runs differ"
+        );
+        assert_eq!(xc.len(), 216);
+        let dx = xc
+            .iter()
+            .zip(&xg)
+            .map(|(a, b)| a.distance(*b))
+            .fold(0.0f32, f32::max);
+        let drho = rc
+            .iter()
+            .zip(&rg)
+            .map(|(a, b)| (a - b).abs() / a)
+            .fold(0.0f32, f32::max);
+        let fell = xc.iter().map(|x| 0.02 - x.y).fold(0.0f32, f32::max);
+        eprintln!(
+            "{adapter}, {model}: CPU vs GPU after {sc} / {sg} substeps ({ic} / {ig} solver iterations): positions {dx} m (fell {fell} m), densities {drho}"
+        );
+        assert!(fell > 0.01, "{model}: the block should fall ({fell} m)");
+        assert_eq!(sc, sg, "{adapter}, {model}: substep counts differ");
+        assert!(
+            dx < 1e-5,
+            "{adapter}, {model}: positions differ by up to {dx} m"
+        );
+        assert!(
+            drho < 1e-3,
+            "{adapter}, {model}: densities differ by up to {drho} (relative)"
+        );
+        // The solves stop at the same iteration but where a mean lands within rounding of
+        // its tolerance.
+        assert!(
+            (ic - ig).abs() <= 0.05 * ic,
+            "{adapter}, {model}: solver iterations {ic} (CPU) vs {ig} (GPU)"
+        );
+    }
+}
+
+/// A column of 6 x 8 x 6 water particles of 1 cm at rest in a tank (the walls 0.085 spacings
+/// off), let settle for 0.6 s with the divergence-free solver.
+const COLUMN: &str = r#"(
+    frames: 12, frame_time: 0.05, substeps: 1,
+    domain: (min: (0.0, 0.0, 0.0), max: (0.0617, 0.2, 0.0617)),
+    objects: [], effects: ["drops"],
+    stages: [
+        (type: "Voxelize", params: (cell: Size(0.02))),
+        (type: "WaterBlock", params: (min: (0.00085, 0.00085, 0.00085),
+            max: (0.06085, 0.08085, 0.06085), spacing: 0.01, temperature: 293.15)),
+        (type: "SphFluid"),
+        (type: "WaterProbe", params: (column: true)),
+        (type: "Diagnostics"),
+    ],
+)"#;
+
+/// Runs [`COLUMN`]: the last frame's densities of the water, the mean pressure per layer of
+/// its inner particles (Pa, from the floor up), and per frame the share of the weight the solid's
+/// pressure carries and the guard's.
+fn column(gpu: Option<Arc<Gpu>>) -> (Vec<f32>, Vec<f64>, Vec<[f64; 2]>) {
+    let mut s = sim(COLUMN, gpu);
+    let mut frames = vec![];
+    for _ in 0..12 {
+        let r = s.step().unwrap();
+        frames.push([
+            r.get("sph_pressure_support").unwrap(),
+            r.get("sph_guard_support").unwrap(),
+        ]);
+    }
+    s.sync_host().unwrap();
+    let phase = s.store.read::<u32>("phase").unwrap().to_vec();
+    let water = |col: &str| -> Vec<f32> {
+        let c = s.store.read::<f32>(col).unwrap();
+        c.iter()
+            .zip(&phase)
+            .filter(|(_, &p)| p == 1)
+            .map(|(r, _)| *r)
+            .collect()
+    };
+    let (rho, p) = (water("density"), water("pressure"));
+    let x: Vec<Vec3> = {
+        let c = s.store.read::<Vec3>("position").unwrap();
+        c.iter()
+            .zip(&phase)
+            .filter(|(_, &p)| p == 1)
+            .map(|(x, _)| *x)
+            .collect()
+    };
+    let mut layers = [(0.0f64, 0usize); 8];
+    // The inner particles (the pressure of a particle beside a wall also holds the wall's
+    // share, which the wall's volume map does not carry).
+    for (x, p) in x.iter().zip(&p) {
+        let inner = |c: f32| (0.015..=0.0467).contains(&c);
+        if !(inner(x.x) && inner(x.z)) {
+            continue;
+        }
+        let l = ((x.y / 0.01) as usize).min(7);
+        layers[l].0 += *p as f64;
+        layers[l].1 += 1;
+    }
+    let layers = layers.iter().map(|(s, n)| s / (*n).max(1) as f64).collect();
+    (rho, layers, frames)
+}
+
+#[test]
+fn a_resting_column_on_the_gpu_stands_on_its_pressure_as_on_the_cpu() {
+    let Some(g) = gpu() else { return };
+    let adapter = g.adapter.clone();
+    let (rc, pc, fc) = column(None);
+    let (rg, pg, fg) = column(Some(g));
+    assert_eq!(rc.len(), 288);
+    assert_eq!(rg.len(), 288, "{adapter}: water particles made or lost");
+    let median = |r: &[f32]| {
+        let mut r = r.to_vec();
+        r.sort_by(f32::total_cmp);
+        r[r.len() / 2]
+    };
+    let (mc, mg) = (median(&rc), median(&rg));
+    let last = |f: &[[f64; 2]], k: usize| f[f.len() - 4..].iter().map(|a| a[k]).sum::<f64>() / 4.0;
+    // Hydrostatic: the pressure at the floor is rho_0 g H (H: the water's height at rest
+    // density over the tank's floor).
+    let (rho0, g) = (1000.0, 9.81);
+    let depth = 0.08 * (0.06f64 / 0.0617).powi(2);
+    let floor = rho0 * g * depth;
     eprintln!(
-        "{adapter}: SPH CPU vs GPU after {sc} / {sg} substeps: positions {dx} m, densities {drho}"
+        "{adapter}: resting column, median density {mc} (CPU) / {mg} (GPU); pressure support {:.5} / {:.5}; guard {:.2e} / {:.2e}; layer pressures (Pa) {pc:.0?} / {pg:.0?}, rho_0 g H = {floor:.0} Pa",
+        last(&fc, 0),
+        last(&fg, 0),
+        last(&fc, 1),
+        last(&fg, 1),
     );
-    assert_eq!(sc, sg, "{adapter}: substep counts differ");
-    assert!(dx < 1e-5, "{adapter}: positions differ by up to {dx} m");
     assert!(
-        drho < 1e-3,
-        "{adapter}: densities differ by up to {drho} (relative)"
+        (mg / rho0 as f32 - 1.0).abs() < 2e-3 && (mg - mc).abs() < 0.2,
+        "{adapter}: median density {mg} on the GPU, {mc} on the CPU"
     );
+    for (side, f) in [("CPU", &fc), ("GPU", &fg)] {
+        // The floor carries the weight through the pressure, not the guard.
+        assert!(
+            (last(f, 0) - 1.0).abs() < 5e-3,
+            "{adapter}: {side} pressure support {}",
+            last(f, 0)
+        );
+        assert!(
+            last(f, 1) < 1e-3,
+            "{adapter}: {side} guard support {}",
+            last(f, 1)
+        );
+    }
+    // The layers' pressures agree to the scatter of the particles' pressures (the Lagrange
+    // multipliers of the solve scatter by 50-150 Pa about their layer's mean; 16 per layer).
+    for (a, b) in pc.iter().zip(&pg) {
+        assert!(
+            (a - b).abs() < 0.06 * floor,
+            "{adapter}: layer pressures {pc:?} (CPU) vs {pg:?} (GPU)"
+        );
+    }
 }
 
 #[test]
@@ -342,8 +495,8 @@ fn attraction_on_the_gpu_matches_the_cpu_and_the_coupled_flow_stays_sane() {
     let Some(g) = gpu() else { return };
     let adapter = g.adapter.clone();
     // One frame: the pull of the first substeps is the same to f32 rounding.
-    let (_, _, _, ec) = splash(None, 1, true, 0.0);
-    let (_, _, _, eg) = splash(Some(g.clone()), 1, true, 0.0);
+    let (_, _, _, ec, _) = splash(None, 1, true, 0.0, "");
+    let (_, _, _, eg, _) = splash(Some(g.clone()), 1, true, 0.0, "");
     let scale = ec.iter().map(|a| a.length()).fold(0.0f32, f32::max);
     let dext = ec
         .iter()
@@ -364,12 +517,12 @@ fn attraction_on_the_gpu_matches_the_cpu_and_the_coupled_flow_stays_sane() {
     // nudge says little: the largest of three is the spread). So the coupled GPU run is held
     // to the invariants (finite, inside the domain, out of the ice voxels: checked in
     // `splash`) and its centre of mass to within 3x that spread of the CPU's.
-    let (xc, ..) = splash(None, 4, true, 0.0);
+    let (xc, ..) = splash(None, 4, true, 0.0, "");
     let nudged: Vec<Vec<Vec3>> = [1e-7, -1e-7, 3e-7]
         .into_iter()
-        .map(|dx| splash(None, 4, true, dx).0)
+        .map(|dx| splash(None, 4, true, dx, "").0)
         .collect();
-    let (xg, ..) = splash(Some(g), 4, true, 0.0);
+    let (xg, ..) = splash(Some(g), 4, true, 0.0, "");
     let centre = |x: &[Vec3]| x.iter().copied().sum::<Vec3>() / x.len() as f32;
     for p in &xg {
         assert!(p.is_finite(), "{adapter}: non-finite position");
