@@ -236,7 +236,9 @@ pub fn error_vs_time(
         let mut mesh = chart.configure_mesh();
         if text {
             mesh.x_desc(format!("simulation {}", r.study.cost.label()))
-                .y_desc(format!("error ({:?})", r.study.metric));
+                .y_desc(format!("error ({:?})", r.study.metric))
+                .x_label_formatter(&tick)
+                .y_label_formatter(&tick);
         } else {
             mesh.x_labels(0).y_labels(0);
         }
@@ -265,4 +267,33 @@ pub fn error_vs_time(
         root.present().map_err(|e| fail(&e))?;
     }
     publish(&rgb, SIZE, path, run, text)
+}
+
+/// A log axis's tick label: three significant digits at most, without trailing zeros
+/// (`0.30000000000000004` reads 0.3), in e-notation below 0.001.
+fn tick(v: &f64) -> String {
+    if *v != 0.0 && v.abs() < 1e-3 {
+        return format!("{v:.1e}");
+    }
+    let digits = (2 - v.abs().log10().floor() as i32).max(0) as usize;
+    let s = format!("{v:.digits$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn tick_labels_are_short() {
+        let t = |v: f64| super::tick(&v);
+        assert_eq!(t(0.30000000000000004), "0.3");
+        assert_eq!(t(10.0), "10");
+        assert_eq!(t(9.0), "9");
+        assert_eq!(t(0.0059), "0.0059");
+        assert_eq!(t(123.456), "123");
+        assert_eq!(t(2e-4), "2.0e-4");
+    }
 }

@@ -1421,7 +1421,7 @@ fn mean(v: &[f32]) -> f32 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -1477,6 +1477,8 @@ mod tests {
         pub gamma: f32,
         pub beta: f32,
         pub tol: Tolerances,
+        /// Gravity, m/s^2 (down).
+        pub g: f32,
         pub t: f32,
         /// The last substep's length, s, and stats.
         pub dt: f32,
@@ -1517,6 +1519,7 @@ mod tests {
                     divergence: 1e-3,
                     max_iterations: 200,
                 },
+                g: 9.81,
                 t: 0.0,
                 dt: 0.0,
                 stats: SolveStats::default(),
@@ -1540,7 +1543,7 @@ mod tests {
             let boundary = Boundary::walls(walls);
             let n = self.x.len();
             let mass = vec![rho0 * s * s * s; n];
-            let accel = vec![Vec3::new(0.0, -9.81, 0.0); n];
+            let accel = vec![Vec3::new(0.0, -self.g, 0.0); n];
             let step = Step {
                 kernel,
                 spacing: s,
@@ -1567,7 +1570,7 @@ mod tests {
             while self.t < until - 1e-7 {
                 let vmax = self.v.iter().fold(0.0f32, |a, u| a.max(u.length()));
                 // Equal substeps to the end (no sliver of a step at the end).
-                let cfl = max_step(0.4, s, vmax, 2.0 * s, step.nu, 9.81);
+                let cfl = max_step(0.4, s, vmax, 2.0 * s, step.nu, self.g);
                 let left = until - self.t;
                 let dt = left / (left / cfl).ceil();
                 let mut f = Fluid {
@@ -1800,6 +1803,79 @@ mod tests {
         );
     }
 
+    /// Rayleigh (1879): a drop of radius R and surface tension sigma, deformed into its second
+    /// mode, oscillates at `omega^2 = 8 sigma / (rho R^3)`. A drop of 179 particles of 5 mm
+    /// (R = 1.75 cm) in zero gravity, stretched by 15% along x, at the default gamma: the
+    /// period of `<x^2> - <(y^2 + z^2) / 2>` gives the model's sigma, which should be water's
+    /// 0.072 N/m. (Measured: 0.075 N/m at gamma 0.1, 0.031 at 0.05; 0.078 at R = 2.26 cm.)
+    #[test]
+    fn a_drop_in_zero_gravity_oscillates_at_rayleighs_frequency() {
+        let s = 0.005f32;
+        let r = 3.5f32;
+        let w = 4.0 * r * s + 0.1;
+        let c = Vec3::splat(0.5 * w);
+        let k = r.ceil() as i32;
+        let mut x = vec![];
+        let e = 1.15f32;
+        for i in -k..=k {
+            for j in -k..=k {
+                for l in -k..=k {
+                    let o = Vec3::new(i as f32, j as f32, l as f32);
+                    if o.length() <= r {
+                        x.push(c + Vec3::new(o.x * e, o.y / e.sqrt(), o.z / e.sqrt()) * s);
+                    }
+                }
+            }
+        }
+        let n = x.len();
+        let gamma = crate::sph_fluid::DivergenceFree::default().surface_tension;
+        let mut tank = Tank::new(x, s, w, w);
+        // Little viscosity (its damping would shift the frequency by under 1%), no walls near.
+        (tank.nu, tank.gamma, tank.beta, tank.g) = (1e-5, gamma, 0.0, 0.0);
+        tank.tol.divergence = 1e-2;
+        let radius = (n as f32 * s * s * s * 3.0 / (4.0 * std::f32::consts::PI)).cbrt();
+        let dt = 0.01;
+        let trace: Vec<f32> = (1..=270)
+            .map(|k| {
+                tank.run(dt * k as f32);
+                let m = tank.x.iter().copied().sum::<Vec3>() / n as f32;
+                tank.x
+                    .iter()
+                    .map(|p| {
+                        let d = *p - m;
+                        d.x * d.x - 0.5 * (d.y * d.y + d.z * d.z)
+                    })
+                    .sum::<f32>()
+                    / n as f32
+            })
+            .collect();
+        assert_eq!(tank.x.len(), n);
+        // Zero crossings about the late mean; the half period by least squares over all but
+        // the first (the start is not a pure second mode).
+        let mean = trace[135..].iter().sum::<f32>() / 135.0;
+        let mut crossings = vec![];
+        for k in 1..trace.len() {
+            let (u, v) = (trace[k - 1] - mean, trace[k] - mean);
+            if u * v < 0.0 {
+                crossings.push(dt * (k as f32 - 1.0 + u / (u - v)));
+            }
+        }
+        assert!(crossings.len() >= 6, "no oscillation: {crossings:?}");
+        let c = &crossings[1..];
+        let m = c.len() as f32;
+        let (sx, sy) = ((m - 1.0) * m / 2.0, c.iter().sum::<f32>());
+        let sxx = (0..c.len()).map(|k| (k * k) as f32).sum::<f32>();
+        let sxy = c.iter().enumerate().map(|(k, t)| k as f32 * t).sum::<f32>();
+        let period = 2.0 * (m * sxy - sx * sy) / (m * sxx - sx * sx);
+        let omega = 2.0 * std::f32::consts::PI / period;
+        let sigma = omega * omega * 1000.0 * radius.powi(3) / 8.0;
+        eprintln!("gamma {gamma}: period {period} s, sigma {sigma} N/m; crossings {crossings:?}");
+        assert!(
+            (0.85 * 0.072..=1.25 * 0.072).contains(&sigma),
+            "sigma {sigma} N/m at gamma {gamma} (water: 0.072 N/m)"
+        );
+    }
+
     #[test]
     fn a_drop_on_a_floor_spreads_and_comes_to_rest() {
         let s = 0.005f32;
@@ -1819,7 +1895,8 @@ mod tests {
         }
         let n = x.len();
         let mut tank = Tank::new(x, s, w, w);
-        (tank.nu, tank.gamma, tank.beta) = (1e-4, 0.05, 0.01);
+        let d = crate::sph_fluid::DivergenceFree::default();
+        (tank.nu, tank.gamma, tank.beta) = (d.kinematic_viscosity, d.surface_tension, d.adhesion);
         tank.tol.divergence = 1e-2;
         let radius = |t: &Tank| {
             t.x.iter()

@@ -87,7 +87,7 @@ impl Default for DivergenceFree {
             divergence_tolerance: 1e-2,
             max_iterations: 100,
             kinematic_viscosity: 1e-4,
-            surface_tension: 0.05,
+            surface_tension: 0.1,
             adhesion: 0.01,
             xsph: 0.0,
         }
@@ -147,7 +147,7 @@ impl StageType for SphFluid {
         ParamDoc {
             name: "pressure",
             unit: "-",
-            doc: "WeaklyCompressible, or DivergenceFree((density_tolerance: 1e-3, divergence_tolerance: 1e-2, max_iterations: 100, kinematic_viscosity: 1e-4 m^2/s, surface_tension: 0.05, adhesion: 0.01, xsph: 0)) (incompressible)",
+            doc: "WeaklyCompressible, or DivergenceFree((density_tolerance: 1e-3, divergence_tolerance: 1e-2, max_iterations: 100, kinematic_viscosity: 1e-4 m^2/s, surface_tension: 0.1, adhesion: 0.01, xsph: 0)) (incompressible)",
         },
     ];
 }
