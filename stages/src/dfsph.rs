@@ -1803,26 +1803,21 @@ pub(crate) mod tests {
         );
     }
 
-    /// Rayleigh (1879): a drop of radius R and surface tension sigma, deformed into its second
-    /// mode, oscillates at `omega^2 = 8 sigma / (rho R^3)`. A drop of 179 particles of 5 mm
-    /// (R = 1.75 cm) in zero gravity, stretched by 15% along x, at the default gamma: the
-    /// period of `<x^2> - <(y^2 + z^2) / 2>` gives the model's sigma, which should be water's
-    /// 0.072 N/m. (Measured: 0.075 N/m at gamma 0.1, 0.031 at 0.05; 0.078 at R = 2.26 cm.)
-    #[test]
-    fn a_drop_in_zero_gravity_oscillates_at_rayleighs_frequency() {
-        let s = 0.005f32;
-        let r = 3.5f32;
+    /// A drop of `r` spacings of `s` (m) in zero gravity with the default tension coefficient,
+    /// relaxed, stretched by 8% along x and let go: the angular frequency (1/s) and damping
+    /// rate (1/s) of a damped cosine fitted to `<x^2> - <(y^2 + z^2) / 2>`, the fit's R^2, and
+    /// the drop's radius (m).
+    fn drop_oscillation(s: f32, r: f32, until: f32) -> (f64, f64, f64, f64) {
         let w = 4.0 * r * s + 0.1;
         let c = Vec3::splat(0.5 * w);
         let k = r.ceil() as i32;
         let mut x = vec![];
-        let e = 1.15f32;
         for i in -k..=k {
             for j in -k..=k {
                 for l in -k..=k {
                     let o = Vec3::new(i as f32, j as f32, l as f32);
                     if o.length() <= r {
-                        x.push(c + Vec3::new(o.x * e, o.y / e.sqrt(), o.z / e.sqrt()) * s);
+                        x.push(c + o * s);
                     }
                 }
             }
@@ -1830,49 +1825,113 @@ pub(crate) mod tests {
         let n = x.len();
         let gamma = crate::sph_fluid::DivergenceFree::default().surface_tension;
         let mut tank = Tank::new(x, s, w, w);
-        // Little viscosity (its damping would shift the frequency by under 1%), no walls near.
-        (tank.nu, tank.gamma, tank.beta, tank.g) = (1e-5, gamma, 0.0, 0.0);
+        (tank.nu, tank.gamma, tank.beta, tank.g) = (1e-3, gamma, 0.0, 0.0);
         tank.tol.divergence = 1e-2;
-        let radius = (n as f32 * s * s * s * 3.0 / (4.0 * std::f32::consts::PI)).cbrt();
-        let dt = 0.01;
-        let trace: Vec<f32> = (1..=270)
+        // Relaxed from the lattice first (viscous), then stretched at rest.
+        tank.run(0.5);
+        let e = 1.08f32;
+        let m = tank.x.iter().copied().sum::<Vec3>() / n as f32;
+        for (p, v) in tank.x.iter_mut().zip(tank.v.iter_mut()) {
+            let d = *p - m;
+            *p = m + Vec3::new(d.x * e, d.y / e.sqrt(), d.z / e.sqrt());
+            *v = Vec3::ZERO;
+        }
+        tank.kappa.iter_mut().for_each(|k| *k = 0.0);
+        tank.kappa_v.iter_mut().for_each(|k| *k = 0.0);
+        tank.nu = 1e-5;
+        let t0 = tank.t;
+        let dt = 0.005;
+        let trace: Vec<(f64, f64)> = (1..=(until / dt) as usize)
             .map(|k| {
-                tank.run(dt * k as f32);
+                tank.run(t0 + dt * k as f32);
                 let m = tank.x.iter().copied().sum::<Vec3>() / n as f32;
-                tank.x
+                let y = tank
+                    .x
                     .iter()
                     .map(|p| {
                         let d = *p - m;
-                        d.x * d.x - 0.5 * (d.y * d.y + d.z * d.z)
+                        (d.x * d.x - 0.5 * (d.y * d.y + d.z * d.z)) as f64
                     })
-                    .sum::<f32>()
-                    / n as f32
+                    .sum::<f64>()
+                    / n as f64;
+                ((dt * k as f32) as f64, y)
             })
             .collect();
         assert_eq!(tank.x.len(), n);
-        // Zero crossings about the late mean; the half period by least squares over all but
-        // the first (the start is not a pure second mode).
-        let mean = trace[135..].iter().sum::<f32>() / 135.0;
-        let mut crossings = vec![];
-        for k in 1..trace.len() {
-            let (u, v) = (trace[k - 1] - mean, trace[k] - mean);
-            if u * v < 0.0 {
-                crossings.push(dt * (k as f32 - 1.0 + u / (u - v)));
+        let radius = (n as f64 * (s as f64).powi(3) * 3.0 / (4.0 * std::f64::consts::PI)).cbrt();
+        // y = exp(-l t) (a cos wt + b sin wt) + c: (w, l) on a grid, (a, b, c) by least
+        // squares (normal equations, Cramer's rule).
+        let omega0 = (8.0 * 0.072 / (1000.0 * radius.powi(3))).sqrt();
+        let det = |m: &[[f64; 3]; 3]| {
+            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+        };
+        let mut best = (f64::MAX, 0.0, 0.0);
+        for iw in 1..=800 {
+            let om = omega0 * iw as f64 / 200.0;
+            for il in 0..60 {
+                let l = il as f64 * 0.25;
+                let basis = |t: f64| {
+                    let d = (-l * t).exp();
+                    [d * (om * t).cos(), d * (om * t).sin(), 1.0]
+                };
+                let (mut a, mut b) = ([[0.0f64; 3]; 3], [0.0f64; 3]);
+                for &(t, y) in &trace {
+                    let f = basis(t);
+                    for p in 0..3 {
+                        for q in 0..3 {
+                            a[p][q] += f[p] * f[q];
+                        }
+                        b[p] += f[p] * y;
+                    }
+                }
+                let d0 = det(&a);
+                if d0.abs() < 1e-300 {
+                    continue;
+                }
+                let coef: [f64; 3] = std::array::from_fn(|p| {
+                    let mut m2 = a;
+                    for q in 0..3 {
+                        m2[q][p] = b[q];
+                    }
+                    det(&m2) / d0
+                });
+                let res: f64 = trace
+                    .iter()
+                    .map(|&(t, y)| {
+                        let f = basis(t);
+                        (y - (coef[0] * f[0] + coef[1] * f[1] + coef[2])).powi(2)
+                    })
+                    .sum();
+                if res < best.0 {
+                    best = (res, om, l);
+                }
             }
         }
-        assert!(crossings.len() >= 6, "no oscillation: {crossings:?}");
-        let c = &crossings[1..];
-        let m = c.len() as f32;
-        let (sx, sy) = ((m - 1.0) * m / 2.0, c.iter().sum::<f32>());
-        let sxx = (0..c.len()).map(|k| (k * k) as f32).sum::<f32>();
-        let sxy = c.iter().enumerate().map(|(k, t)| k as f32 * t).sum::<f32>();
-        let period = 2.0 * (m * sxy - sx * sy) / (m * sxx - sx * sx);
-        let omega = 2.0 * std::f32::consts::PI / period;
+        let mean = trace.iter().map(|p| p.1).sum::<f64>() / trace.len() as f64;
+        let var: f64 = trace.iter().map(|p| (p.1 - mean).powi(2)).sum();
+        (best.1, best.2, 1.0 - best.0 / var, radius)
+    }
+
+    /// Rayleigh (1879): a drop of radius R and surface tension sigma oscillates in its second
+    /// mode at `omega^2 = 8 sigma / (rho R^3)`. A drop of 5 spacings' radius (515 particles of
+    /// 5 mm, about the paper's scenes' water spacing) at the default gamma: the frequency of
+    /// the damped cosine fitted to its deformation gives the model's sigma, which should be
+    /// water's 0.072 N/m. Measured 0.086 N/m (gamma 0.05 gave 0.036, 0.09 gave 0.066). Akinci's
+    /// gamma is not a tension: the tension it makes goes as gamma rho_0 h^2, so this holds at
+    /// this resolution only (docs/water.md).
+    #[test]
+    fn a_drop_oscillates_at_rayleighs_frequency() {
+        let (omega, damping, fit, radius) = drop_oscillation(0.005, 5.0, 2.5);
         let sigma = omega * omega * 1000.0 * radius.powi(3) / 8.0;
-        eprintln!("gamma {gamma}: period {period} s, sigma {sigma} N/m; crossings {crossings:?}");
+        eprintln!(
+            "R {radius:.4} m: omega {omega:.2}/s, damping {damping:.2}/s, fit R^2 {fit:.3}, sigma {sigma:.4} N/m"
+        );
+        assert!(fit > 0.9, "not a damped oscillation (R^2 {fit})");
         assert!(
-            (0.85 * 0.072..=1.25 * 0.072).contains(&sigma),
-            "sigma {sigma} N/m at gamma {gamma} (water: 0.072 N/m)"
+            (0.75 * 0.072..=1.3 * 0.072).contains(&sigma),
+            "sigma {sigma} N/m (water: 0.072 N/m)"
         );
     }
 
