@@ -354,13 +354,15 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
         let head: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
         let col = |k: &str| head.iter().position(|h| *h == k).unwrap();
         let (drift, water) = (col("mass_drift_rel"), col("water_particles"));
-        let last: Vec<f64> = csv
-            .lines()
-            .last()
-            .unwrap()
-            .split(',')
-            .map(|v| v.parse().unwrap_or(f64::NAN))
-            .collect();
+        let last_row = |csv: &str| -> Vec<f64> {
+            csv.lines()
+                .last()
+                .unwrap()
+                .split(',')
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        };
+        let last = last_row(&csv);
         assert!(last[drift].abs() < 1e-6, "mass drift {}", last[drift]);
         assert!(
             last[water] > 0.0,
@@ -372,13 +374,7 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
         assert!(scene("cpu", &cpu).status.success());
         let csv = std::fs::read_to_string(cpu.join("diagnostics.csv")).unwrap();
         let ice = col("ice_particles");
-        let on_cpu: Vec<f64> = csv
-            .lines()
-            .last()
-            .unwrap()
-            .split(',')
-            .map(|v| v.parse().unwrap_or(f64::NAN))
-            .collect();
+        let on_cpu = last_row(&csv);
         for k in [water, ice] {
             assert!(
                 (last[k] - on_cpu[k]).abs() <= 0.02 * on_cpu[k].max(100.0),

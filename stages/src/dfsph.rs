@@ -1803,13 +1803,9 @@ pub(crate) mod tests {
         );
     }
 
-    /// A drop of `r` spacings of `s` (m) in zero gravity with the default tension coefficient,
-    /// relaxed, stretched by 8% along x and let go: the angular frequency (1/s) and damping
-    /// rate (1/s) of a damped cosine fitted to `<x^2> - <(y^2 + z^2) / 2>`, the fit's R^2, and
-    /// the drop's radius (m).
-    fn drop_oscillation(s: f32, r: f32, until: f32) -> (f64, f64, f64, f64) {
-        let w = 4.0 * r * s + 0.1;
-        let c = Vec3::splat(0.5 * w);
+    /// The points of the cubic lattice of spacing `s` (m) centred at `c` within `r` spacings of
+    /// it: a drop.
+    fn ball(c: Vec3, r: f32, s: f32) -> Vec<Vec3> {
         let k = r.ceil() as i32;
         let mut x = vec![];
         for i in -k..=k {
@@ -1822,6 +1818,17 @@ pub(crate) mod tests {
                 }
             }
         }
+        x
+    }
+
+    /// A drop of `r` spacings of `s` (m) in zero gravity with the default tension coefficient,
+    /// relaxed, stretched by 8% along x and let go: the angular frequency (1/s) and damping
+    /// rate (1/s) of a damped cosine fitted to `<x^2> - <(y^2 + z^2) / 2>`, the fit's R^2, and
+    /// the drop's radius (m).
+    fn drop_oscillation(s: f32, r: f32, until: f32) -> (f64, f64, f64, f64) {
+        let w = 4.0 * r * s + 0.1;
+        let c = Vec3::splat(0.5 * w);
+        let x = ball(c, r, s);
         let n = x.len();
         let gamma = crate::sph_fluid::DivergenceFree::default().surface_tension;
         let mut tank = Tank::new(x, s, w, w);
@@ -1939,19 +1946,8 @@ pub(crate) mod tests {
     fn a_drop_on_a_floor_spreads_and_comes_to_rest() {
         let s = 0.005f32;
         let (w, r) = (40.0 * s, 3.5f32);
-        let mut x = vec![];
         let c = Vec3::new(0.5 * w, (r + 1.0) * s, 0.5 * w);
-        let k = r.ceil() as i32;
-        for i in -k..=k {
-            for j in -k..=k {
-                for l in -k..=k {
-                    let o = Vec3::new(i as f32, j as f32, l as f32);
-                    if o.length() <= r {
-                        x.push(c + o * s);
-                    }
-                }
-            }
-        }
+        let x = ball(c, r, s);
         let n = x.len();
         let mut tank = Tank::new(x, s, w, w);
         let d = crate::sph_fluid::DivergenceFree::default();

@@ -34,7 +34,8 @@ use crate::sph_fluid::{DivergenceFree, SphFluid};
 /// The kernels of the device path.
 const DFSPH_WGSL: &str = concat!(
     include_str!("shaders/grid.wgsl"),
-    include_str!("shaders/dfsph.wgsl")
+    include_str!("shaders/dfsph.wgsl"),
+    include_str!("shaders/collide.wgsl")
 );
 
 /// Bindings each kernel of `shaders/dfsph.wgsl` uses (the grid's come from [`GRID_KERNELS`]).

@@ -155,7 +155,8 @@ impl StageType for SphFluid {
 /// The WGSL kernels of [`SphFluid`]'s device path.
 const SPH_WGSL: &str = concat!(
     include_str!("shaders/grid.wgsl"),
-    include_str!("shaders/sph.wgsl")
+    include_str!("shaders/sph.wgsl"),
+    include_str!("shaders/collide.wgsl")
 );
 
 /// Bindings each kernel of `shaders/sph.wgsl` uses (the grid's come from [`GRID_KERNELS`]).

@@ -38,8 +38,6 @@ struct Params {
 @group(0) @binding(15) var<storage, read_write> wgrad: array<vec4<f32>>; // walls' grad, partners
 @group(0) @binding(16) var<storage, read_write> sgrad: array<vec4<f32>>; // solid's grad
 @group(0) @binding(17) var<storage, read_write> maxima: array<atomic<u32>, 1>; // |v| bits
-@group(0) @binding(18) var<storage, read> planes: array<vec4<f32>>; // (height, facing, has rect, -), rect
-@group(0) @binding(19) var<storage, read> lattice: array<u32>;
 @group(0) @binding(20) var<uniform> step_dt: vec4<f32>;              // x: this substep's dt
 @group(0) @binding(21) var<storage, read_write> kappa: array<f32>;   // m^2 (k dt^2)
 @group(0) @binding(22) var<storage, read_write> kappa_v: array<f32>; // m^2/s (kv dt)
@@ -820,20 +818,7 @@ fn dens_finish(@builtin(global_invocation_id) id: vec3<u32>) {
     impulse[2u * i] = impulse[2u * i] + vec4<f32>(force * dt, 0.0);
 }
 
-// ---- 5. positions, with the collision guard (sph_fluid.rs Walls::collide) ----
-
-fn ice_at(c: vec3<i32>) -> bool {
-    if (any(c < vec3<i32>(0)) || any(vec3<u32>(c) >= P.ldims)) {
-        return false;
-    }
-    let u = vec3<u32>(c);
-    return lattice[u.x + P.ldims.x * (u.y + P.ldims.y * u.z)] != 0xffffffffu;
-}
-
-const FACES = array<vec3<i32>, 6>(
-    vec3<i32>(1, 0, 0), vec3<i32>(-1, 0, 0), vec3<i32>(0, 1, 0),
-    vec3<i32>(0, -1, 0), vec3<i32>(0, 0, 1), vec3<i32>(0, 0, -1),
-);
+// ---- 5. positions, with the collision guard (collide.wgsl) ----
 
 @compute @workgroup_size(64)
 fn df_integrate(@builtin(global_invocation_id) id: vec3<u32>) {
@@ -842,68 +827,13 @@ fn df_integrate(@builtin(global_invocation_id) id: vec3<u32>) {
         return;
     }
     let dt = step_dt.x;
-    let e = P.restitution;
     let x0 = xw[k].xyz;
-    let vstart = vw[k].xyz;
-    var vi = vstart;
-    var xi = x0 + vi * dt;
-    for (var p = 0u; p < P.nplanes; p++) {
-        let pl = planes[2u * p];
-        let rect = planes[2u * p + 1u];
-        if (pl.z > 0.5 && (xi.x < rect.x || xi.x > rect.z || xi.z < rect.y || xi.z > rect.w)) {
-            continue;
-        }
-        let hgt = pl.x;
-        if (pl.y > 0.0) {
-            if (x0.y >= hgt - P.radius && xi.y < hgt + P.radius) {
-                xi.y = hgt + P.radius;
-                vi.y = -e * min(vi.y, 0.0);
-            }
-        } else {
-            if (x0.y <= hgt + P.radius && xi.y > hgt - P.radius) {
-                xi.y = hgt - P.radius;
-                vi.y = -e * max(vi.y, 0.0);
-            }
-        }
-    }
-    let c = vec3<i32>(floor((xi - P.lorigin) / P.lspacing));
-    if (ice_at(c)) {
-        let centre = P.lorigin + (vec3<f32>(c) + vec3<f32>(0.5)) * P.lspacing;
-        let local = (xi - centre) / P.lspacing;
-        var best = -1;
-        var best_depth = 0.0;
-        for (var f = 0; f < 6; f++) {
-            if (ice_at(c + FACES[f])) {
-                continue;
-            }
-            let depth = 0.5 - dot(local, vec3<f32>(FACES[f]));
-            if (best < 0 || depth < best_depth) {
-                best = f;
-                best_depth = depth;
-            }
-        }
-        if (best >= 0) {
-            let n = vec3<f32>(FACES[best]);
-            xi += n * (best_depth * P.lspacing + 1e-4 * P.lspacing);
-            let vn = dot(vi, n);
-            if (vn < 0.0) {
-                vi -= (1.0 + e) * vn * n;
-            }
-        }
-    }
-    for (var a = 0; a < 3; a++) {
-        if (xi[a] < P.lo[a] + P.radius) {
-            xi[a] = P.lo[a] + P.radius;
-            vi[a] = -e * min(vi[a], 0.0);
-        } else if (xi[a] > P.hi[a] - P.radius) {
-            xi[a] = P.hi[a] - P.radius;
-            vi[a] = -e * max(vi[a], 0.0);
-        }
-    }
-    xw[k] = vec4<f32>(xi, xw[k].w);
-    vw[k] = vec4<f32>(vi, 0.0);
-    impulse[2u * k + 1u] = impulse[2u * k + 1u] + vec4<f32>((vi - vstart) * xw[k].w, 0.0);
-    atomicMax(&maxima[0], bitcast<u32>(length(vi)));
+    let v = vw[k].xyz;
+    let m = collide(x0, x0 + v * dt, v);
+    xw[k] = vec4<f32>(m.x, xw[k].w);
+    vw[k] = vec4<f32>(m.v, 0.0);
+    impulse[2u * k + 1u] = impulse[2u * k + 1u] + vec4<f32>((m.v - v) * xw[k].w, 0.0);
+    atomicMax(&maxima[0], bitcast<u32>(length(m.v)));
 }
 
 @compute @workgroup_size(64)

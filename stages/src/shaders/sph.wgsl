@@ -30,8 +30,6 @@ struct Params {
 @group(0) @binding(12) var<storage, read_write> rho: array<f32>;
 @group(0) @binding(13) var<storage, read_write> pressure: array<f32>; // store column
 @group(0) @binding(17) var<storage, read_write> maxima: array<atomic<u32>, 2>; // |v|, |a| bits
-@group(0) @binding(18) var<storage, read> planes: array<vec4<f32>>; // (height, facing, has rect, -), rect
-@group(0) @binding(19) var<storage, read> lattice: array<u32>;
 @group(0) @binding(20) var<uniform> step_dt: vec4<f32>;              // x: this substep's dt
 
 fn poly6(r2: f32) -> f32 {
@@ -144,19 +142,6 @@ fn forces(@builtin(global_invocation_id) id: vec3<u32>) {
     atomicMax(&maxima[1], bitcast<u32>(length(a)));
 }
 
-fn ice_at(c: vec3<i32>) -> bool {
-    if (any(c < vec3<i32>(0)) || any(vec3<u32>(c) >= P.ldims)) {
-        return false;
-    }
-    let u = vec3<u32>(c);
-    return lattice[u.x + P.ldims.x * (u.y + P.ldims.y * u.z)] != 0xffffffffu;
-}
-
-const FACES = array<vec3<i32>, 6>(
-    vec3<i32>(1, 0, 0), vec3<i32>(-1, 0, 0), vec3<i32>(0, 1, 0),
-    vec3<i32>(0, -1, 0), vec3<i32>(0, 0, 1), vec3<i32>(0, 0, -1),
-);
-
 @compute @workgroup_size(64)
 fn integrate(@builtin(global_invocation_id) id: vec3<u32>) {
     let k = id.x;
@@ -164,66 +149,11 @@ fn integrate(@builtin(global_invocation_id) id: vec3<u32>) {
         return;
     }
     let dt = step_dt.x;
-    let e = P.restitution;
     let x0 = xw[k].xyz;
-    var vi = vw[k].xyz + aw[k].xyz * dt;
-    var xi = x0 + vi * dt;
-    for (var p = 0u; p < P.nplanes; p++) {
-        let pl = planes[2u * p];
-        let rect = planes[2u * p + 1u];
-        if (pl.z > 0.5 && (xi.x < rect.x || xi.x > rect.z || xi.z < rect.y || xi.z > rect.w)) {
-            continue;
-        }
-        let hgt = pl.x;
-        if (pl.y > 0.0) {
-            if (x0.y >= hgt - P.radius && xi.y < hgt + P.radius) {
-                xi.y = hgt + P.radius;
-                vi.y = -e * min(vi.y, 0.0);
-            }
-        } else {
-            if (x0.y <= hgt + P.radius && xi.y > hgt - P.radius) {
-                xi.y = hgt - P.radius;
-                vi.y = -e * max(vi.y, 0.0);
-            }
-        }
-    }
-    // Ice voxels: a particle that ends inside one leaves through its nearest open face.
-    let c = vec3<i32>(floor((xi - P.lorigin) / P.lspacing));
-    if (ice_at(c)) {
-        let centre = P.lorigin + (vec3<f32>(c) + vec3<f32>(0.5)) * P.lspacing;
-        let local = (xi - centre) / P.lspacing;
-        var best = -1;
-        var best_depth = 0.0;
-        for (var f = 0; f < 6; f++) {
-            if (ice_at(c + FACES[f])) {
-                continue;
-            }
-            let depth = 0.5 - dot(local, vec3<f32>(FACES[f]));
-            if (best < 0 || depth < best_depth) {
-                best = f;
-                best_depth = depth;
-            }
-        }
-        if (best >= 0) {
-            let n = vec3<f32>(FACES[best]);
-            xi += n * (best_depth * P.lspacing + 1e-4 * P.lspacing);
-            let vn = dot(vi, n);
-            if (vn < 0.0) {
-                vi -= (1.0 + e) * vn * n;
-            }
-        }
-    }
-    for (var a = 0; a < 3; a++) {
-        if (xi[a] < P.lo[a] + P.radius) {
-            xi[a] = P.lo[a] + P.radius;
-            vi[a] = -e * min(vi[a], 0.0);
-        } else if (xi[a] > P.hi[a] - P.radius) {
-            xi[a] = P.hi[a] - P.radius;
-            vi[a] = -e * max(vi[a], 0.0);
-        }
-    }
-    xw[k] = vec4<f32>(xi, xw[k].w);
-    vw[k] = vec4<f32>(vi, 0.0);
+    let vi = vw[k].xyz + aw[k].xyz * dt;
+    let m = collide(x0, x0 + vi * dt, vi);
+    xw[k] = vec4<f32>(m.x, xw[k].w);
+    vw[k] = vec4<f32>(m.v, 0.0);
 }
 
 @compute @workgroup_size(64)
