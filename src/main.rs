@@ -54,7 +54,11 @@ enum Command {
         set: Vec<String>,
     },
     /// List every registered stage with its parameters, defaults and units.
-    Stages,
+    Stages {
+        /// Write the stage reference as Markdown (docs/stage-reference.md is this output).
+        #[arg(long)]
+        markdown: bool,
+    },
     /// Run two scenes with the same seed and write a side-by-side report (Markdown, JSON, PNG).
     Compare(CompareArgs),
     /// Sweep knobs over a scene, measure each point's error and time, and write a table and
@@ -233,8 +237,13 @@ fn dispatch(command: Option<Command>) -> Result<()> {
                 (None, false) => bench(frames, only, configs, json),
             }
         }
-        Some(Command::Stages) => {
-            print!("{}", describe_stages(&icemelt::registry()));
+        Some(Command::Stages { markdown }) => {
+            let r = icemelt::registry();
+            if markdown {
+                print!("{}", icemelt::describe_stages_markdown(&r));
+            } else {
+                print!("{}", describe_stages(&r));
+            }
             Ok(())
         }
     }

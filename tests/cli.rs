@@ -449,3 +449,102 @@ fn bench_scaling_prints_time_and_memory_per_particle_for_each_grid() {
         );
     }
 }
+
+/// The relative links of a Markdown text: `[text](target)` and `src="target"`, without
+/// web and mail links.
+fn relative_links(text: &str) -> Vec<String> {
+    let mut out = vec![];
+    for (open, close) in [("](", ')'), ("src=\"", '"')] {
+        let mut rest = text;
+        while let Some(i) = rest.find(open) {
+            rest = &rest[i + open.len()..];
+            let Some(j) = rest.find(close) else { break };
+            let target = rest[..j].trim();
+            if !target.is_empty()
+                && !target.contains("://")
+                && !target.starts_with("mailto:")
+                && !target.contains(' ')
+            {
+                out.push(target.to_string());
+            }
+        }
+    }
+    out
+}
+
+/// GitHub's anchor of a heading: lower case, punctuation dropped, spaces as hyphens.
+fn anchor(heading: &str) -> String {
+    heading
+        .trim()
+        .to_lowercase()
+        .chars()
+        .filter(|c| c.is_alphanumeric() || *c == ' ' || *c == '-' || *c == '_')
+        .map(|c| if c == ' ' { '-' } else { c })
+        .collect()
+}
+
+#[test]
+fn every_relative_link_of_the_readme_and_the_docs_resolves() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut pages = vec![root.join("README.md"), root.join("CHANGELOG.md")];
+    for e in std::fs::read_dir(root.join("docs")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "md") {
+            pages.push(p);
+        }
+    }
+    let mut broken = vec![];
+    let mut checked = 0;
+    for page in &pages {
+        let text = std::fs::read_to_string(page).unwrap();
+        for link in relative_links(&text) {
+            let (file, frag) = match link.split_once('#') {
+                Some((f, a)) => (f, Some(a)),
+                None => (link.as_str(), None),
+            };
+            let target = if file.is_empty() {
+                page.clone()
+            } else {
+                page.parent().unwrap().join(file)
+            };
+            checked += 1;
+            if !target.exists() {
+                broken.push(format!("{}: {link} (no such file)", page.display()));
+                continue;
+            }
+            if let Some(frag) = frag {
+                let body = std::fs::read_to_string(&target).unwrap_or_default();
+                let found = body
+                    .lines()
+                    .filter(|l| l.starts_with('#'))
+                    .any(|l| anchor(l.trim_start_matches('#')) == frag);
+                if !found {
+                    broken.push(format!("{}: {link} (no such heading)", page.display()));
+                }
+            }
+        }
+    }
+    assert!(checked > 50, "only {checked} links found");
+    assert!(broken.is_empty(), "broken links:\n{}", broken.join("\n"));
+    // The front door stays short: depth goes in docs/.
+    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let n = readme.lines().count();
+    assert!(n <= 300, "README.md has {n} lines (at most 300)");
+}
+
+#[test]
+fn the_committed_stage_reference_is_what_the_binary_writes() {
+    let o = run(&["stages", "--markdown"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let now = String::from_utf8(o.stdout).unwrap();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/stage-reference.md");
+    let committed = std::fs::read_to_string(&path).unwrap_or_default();
+    assert!(
+        now.contains("## SphFluid") && now.contains("| `pressure` |"),
+        "{now}"
+    );
+    assert!(
+        committed == now,
+        "docs/stage-reference.md is not the binary's stage reference: run `cargo run --release -- stages --markdown > docs/stage-reference.md`"
+    );
+}

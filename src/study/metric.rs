@@ -1,4 +1,4 @@
-//! What a study measures: the error of a run against an analytic answer (method.md Sec. 10)
+//! What a study measures: the error of a run against an analytic answer (docs/method.md, Cases with known answers)
 //! or against the finest point of the sweep, computed from the run's per-frame report.
 
 use serde::{Deserialize, Serialize};
@@ -393,7 +393,7 @@ mod tests {
 
     #[test]
     fn a_two_centimetre_cube_in_twenty_kelvin_air_lasts_15291_seconds() {
-        // method.md Sec. 10: h = 10, dT = 20 K.
+        // docs/method.md, Cases with known answers: h = 10, dT = 20 K.
         let r = recession_speed(10.0, 20.0, 917.0, 333.5e3);
         let life = 0.02 / (2.0 * r);
         assert!((life - 15_291.0).abs() < 1.0, "{life}");
@@ -401,7 +401,7 @@ mod tests {
 
     #[test]
     fn the_sphere_centre_series_gives_the_tabulated_values() {
-        // method.md Sec. 10: ice, R = 1 cm: 0.626, 0.068, 0.0023 at 10, 30, 60 s.
+        // docs/method.md, Cases with known answers: ice, R = 1 cm: 0.626, 0.068, 0.0023 at 10, 30, 60 s.
         let alpha = 2.2 / (917.0 * 2100.0);
         for (t, want) in [(10.0, 0.626), (30.0, 0.068), (60.0, 0.0023)] {
             let got = sphere_centre(alpha, 0.01, t);
@@ -454,8 +454,8 @@ mod tests {
     }
 
     #[test]
-    fn the_stefan_root_and_fronts_match_method_md() {
-        // method.md Sec. 10: dT = 10 K, lambda = 0.2455; with rho_water in alpha, 4.40 mm at
+    fn the_stefan_root_and_fronts_match_the_method() {
+        // docs/method.md, Cases with known answers: dT = 10 K, lambda = 0.2455; with rho_water in alpha, 4.40 mm at
         // 600 s and 10.78 mm at 3600 s.
         assert!((erf(0.5) - 0.520_499_877_813_046_5).abs() < 1e-15);
         assert!((erf(2.0) - 0.995_322_265_018_952_7).abs() < 1e-14);
@@ -582,7 +582,7 @@ mod tests {
     #[test]
     fn the_slab_series_decays_with_the_slowest_modes_time_constant_and_the_cube_metric_uses_its_cube(
     ) {
-        // method.md Sec. 10: ice, l = 2 cm: the slowest mode decays with l^2 / (pi^2 alpha) =
+        // docs/method.md, Cases with known answers: ice, l = 2 cm: the slowest mode decays with l^2 / (pi^2 alpha) =
         // 35.5 s; late on the series is that mode alone, 4/pi exp(-t / tau).
         let alpha = 2.2 / (917.0 * 2100.0);
         let tau = 0.02f64.powi(2) / (std::f64::consts::PI.powi(2) * alpha);

@@ -1,4 +1,4 @@
-//! Heat from the surrounding air, IUDN10 style (method.md Sec. 3): Newton exchange
+//! Heat from the surrounding air, IUDN10 style (docs/method.md, Heat): Newton exchange
 //! `Q_a = h_air (T_air - T_a) A_exposed dt` with `A_exposed` = voxel face area x faces open to
 //! air. Integrated exactly over the step (exponential approach to the air temperature, then
 //! latent heat at the melting point), so it is stable at any step size. With a GPU
@@ -49,7 +49,7 @@ pub enum AreaModel {
 impl StageType for AirHeat {
     const NAME: &'static str = "AirHeat";
     const SUMMARY: &'static str =
-        "warm air: Newton exchange on voxel faces exposed to air (IUDN10; method.md Sec. 3)";
+        "warm air: Newton exchange on voxel faces exposed to air (IUDN10; docs/method.md, Heat)";
     const PARAMS: &'static [ParamDoc] = &[
         ParamDoc {
             name: "coefficient",

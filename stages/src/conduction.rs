@@ -1,4 +1,4 @@
-//! Heat conduction inside the ice (method.md Sec. 3): the heat equation on the lattice, six
+//! Heat conduction inside the ice (docs/method.md, Beyond the paper): the heat equation on the lattice, six
 //! face neighbours, `dQ_ab = G_ab (T_b - T_a) dt` with `G_ab = k_ab dx a_ab`, `k_ab` the
 //! harmonic mean of the two conductivities and `a_ab` the smaller contact-area factor
 //! `(V / V_init)^(2/3)` of the two (a shrinking particle touches less).
@@ -42,7 +42,7 @@ pub struct Conduction {
     pub max_substeps: u32,
     /// The melt-layer model (with `PhaseTransition.retain_melt`): melt stays in its voxel as
     /// water that conducts (K_WATER) and warms above the melting point, the one-phase Stefan
-    /// problem (method.md Sec. 10). Each cell moves its enthalpy (`heat::MeltCell`); it
+    /// problem (docs/method.md, Cases with known answers). Each cell moves its enthalpy (`heat::MeltCell`); it
     /// conducts as ice while it holds ice and as water once melted, re-evaluated every
     /// internal substep; no contact-area factor (ice and melt fill the voxel). CPU only.
     pub melt_layer: bool,
@@ -61,7 +61,7 @@ impl Default for Conduction {
 impl StageType for Conduction {
     const NAME: &'static str = "Conduction";
     const SUMMARY: &'static str =
-        "heat equation on the ice lattice, harmonic-mean conductivities, stable at any step (method.md Sec. 3)";
+        "heat equation on the ice lattice, harmonic-mean conductivities, stable at any step (docs/method.md, Beyond the paper)";
     const PARAMS: &'static [ParamDoc] = &[
         ParamDoc {
             name: "safety",

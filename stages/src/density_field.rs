@@ -614,7 +614,7 @@ mod tests {
         for vf in [VolumeFunction::Exact, VolumeFunction::CubeRoot] {
             assert!((vf.f(1.0, 0.5) - 1.0).abs() < 1e-6);
         }
-        // method.md Sec. 7: X = 2 V_init gives exact 1.351, shortcut 1.260.
+        // docs/method.md, Surface: X = 2 V_init gives exact 1.351, shortcut 1.260.
         assert!((VolumeFunction::Exact.f(2.0, 0.5) - 1.351).abs() < 1e-3);
         assert!((VolumeFunction::CubeRoot.f(2.0, 0.5) - 1.260).abs() < 1e-3);
         // Lone-particle radius (1 - theta / f) h: its cube is proportional to X.

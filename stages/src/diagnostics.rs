@@ -1,4 +1,4 @@
-//! Conservation diagnostics for the run report (method.md Sec. 10): total mass
+//! Conservation diagnostics for the run report (docs/method.md, Cases with known answers): total mass
 //! `rho_ice sum V + rho_water (sum Z + water particles)` and the energy balance
 //! (heat absorbed = sensible + latent heat stored), accumulated in f64 every frame.
 
@@ -28,7 +28,7 @@ pub struct Diagnostics {
 impl StageType for Diagnostics {
     const NAME: &'static str = "Diagnostics";
     const SUMMARY: &'static str =
-        "mass and energy totals per frame in f64 (method.md Sec. 10), for the run report";
+        "mass and energy totals per frame in f64 (docs/method.md, Cases with known answers), for the run report";
     const PARAMS: &'static [ParamDoc] = &[];
 }
 

@@ -1,4 +1,4 @@
-//! Direct conversion, the [IUDN10] baseline the paper compares against (method.md Sec. 4):
+//! Direct conversion, the [IUDN10] baseline the paper compares against (docs/method.md, The baseline [IUDN10]):
 //! an ice particle that has absorbed its full latent heat, `E_a >= m_a L`, is replaced in place
 //! by `n_w` water particles of mass `m_a / n_w` each, at rest, on a fixed sub-grid of its voxel.
 //! There is no virtual water and no gradual loss of ice volume: the ice shrinks one whole voxel

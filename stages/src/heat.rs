@@ -54,7 +54,7 @@ pub fn deposit_f64(dq: f64, m: f64, c: f64, tm: f64, t: &mut f64, e: &mut f64) {
 /// A lattice cell of the melt-layer model (`PhaseTransition.retain_melt`,
 /// `Conduction.melt_layer`): its ice stays in place and its melt stays in its voxel as water
 /// that conducts and warms above the melting point (the one-phase Stefan problem,
-/// method.md Sec. 10). The cell's state is its enthalpy relative to ice at the melting point.
+/// docs/method.md, Cases with known answers). The cell's state is its enthalpy relative to ice at the melting point.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MeltCell {
     /// Ice mass, kg.

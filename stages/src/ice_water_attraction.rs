@@ -1,5 +1,4 @@
-//! Ice-water interaction (IUDN10's "springs", as transcribed by re-implementations; method.md
-//! Sec. 6): water particle i is pulled by `sum_j k (x_j - x_i) / |x_j - x_i|^2` over nearby
+//! Ice-water interaction (IUDN10's "springs", as transcribed by re-implementations; docs/method.md, Water particles): water particle i is pulled by `sum_j k (x_j - x_i) / |x_j - x_i|^2` over nearby
 //! ice and water particles, with k_ice > k_water so water wets ice. Strengths are given as the
 //! pull at one voxel's distance in units of g, so they do not change with the resolution. Ice
 //! feels nothing (the paper's ice is static). Written to `external_acceleration`, which the

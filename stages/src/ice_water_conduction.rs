@@ -1,4 +1,4 @@
-//! Heat conduction between water particles and the ice they touch (method.md Sec. 3): for a
+//! Heat conduction between water particles and the ice they touch (docs/method.md, Beyond the paper): for a
 //! water particle within `radius` voxels of an ice particle, `dQ = G (T_ice - T_water) dt` with
 //! `G = k_h dx`, k_h the harmonic mean of the two conductivities (ice conducts about four times
 //! better than water). Water below the melting point freezes: its latent-heat field goes

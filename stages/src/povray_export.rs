@@ -1,4 +1,4 @@
-//! POV-Ray scene export (method.md Sec. 8; the paper's Fig. 6 was rendered with POV-Ray): one
+//! POV-Ray scene export (docs/method.md, Rendering; the paper's Fig. 6 was rendered with POV-Ray): one
 //! `.pov` file per output frame under `povray/`, with the ice surface as a `mesh2` (vertices,
 //! normals, faces) of refractive ice and the water particles as a `blob` of metaballs of
 //! refractive water, the scene's camera, lights, floor and tables. Render a frame with

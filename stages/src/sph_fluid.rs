@@ -1,4 +1,4 @@
-//! Water-water motion by SPH (method.md Sec. 6; IUDN10 builds on Mueller et al. 2003): poly6
+//! Water-water motion by SPH (docs/method.md, Water particles; IUDN10 builds on Mueller et al. 2003): poly6
 //! density, a weakly compressible pressure `p = c_s^2 (rho - rho_0)` (no tension), the spiky
 //! pressure gradient and the viscosity Laplacian; gravity; the acceleration that interaction
 //! stages left in `external_acceleration`; collisions with floors, tables, ceilings, the domain

@@ -11,7 +11,7 @@
 //!   [`Downhill::AllSidesOpen`] is the paper's literal rule.
 //!
 //! The paper prints `Z_b += lambda Z_b dt` for Types II/III, which creates water; this is the
-//! conserving form `Z_b += lambda Z_a dt` (method.md Sec. 5). The paper also applies its update
+//! conserving form `Z_b += lambda Z_a dt` (docs/method.md, Virtual-water transfer). The paper also applies its update
 //! lists one entry at a time, so its result depends on the order; here every flux is computed
 //! from the Z of the start of the step, a particle's outflows are scaled so that its Z never
 //! goes negative, and then all are applied: order-independent, deterministic, parallel in the

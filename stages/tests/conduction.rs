@@ -1,4 +1,4 @@
-//! Conduction against the analytic answers of method.md Sec. 10.
+//! Conduction against the analytic answers of docs/method.md, Cases with known answers.
 
 use icemelt_framework::glam::IVec3;
 use icemelt_framework::scene::load_text;
@@ -133,7 +133,7 @@ fn sphere_centre_follows_the_analytic_series() {
     };
     let analytic = |t: f64, rad: f64| theta_at(t, rad, 0.0);
     let sample_r = 3f64.sqrt() / 2.0 * h;
-    // method.md's figures for R = 1 cm.
+    // docs/method.md's figures for R = 1 cm.
     assert!((analytic(10.0, 0.01) - 0.626).abs() < 2e-3);
     assert!((analytic(30.0, 0.01) - 0.068).abs() < 1e-3);
     let mut theta = vec![];

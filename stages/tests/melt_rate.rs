@@ -1,4 +1,4 @@
-//! An ice cube at the melting point in warm air (method.md Sec. 10): the ice volume falls at
+//! An ice cube at the melting point in warm air (docs/method.md, Cases with known answers): the ice volume falls at
 //! `dV/dt = -h A (T_air - T_m) / (rho_ice L)`, A the exposed area; with every face exposed the
 //! edge shrinks at twice `v = h dT / (rho_ice L)`, so `V(t) = (L0 - 2 v t)^3`.
 

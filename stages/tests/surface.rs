@@ -1,4 +1,4 @@
-//! The surface: the density field of Eq. 4 and marching cubes (method.md Sec. 7).
+//! The surface: the density field of Eq. 4 and marching cubes (docs/method.md, Surface).
 
 use std::collections::HashMap;
 
@@ -156,7 +156,7 @@ fn a_lone_particles_surface_encloses_a_volume_proportional_to_x_with_the_exact_f
             "X = {x} V_init: volume ratio {ratio}"
         );
     }
-    // The paper's cube root is off for large X (method.md Sec. 7).
+    // The paper's cube root is off for large X (docs/method.md, Surface).
     let shortcut = DensityField {
         volume_function: VolumeFunction::CubeRoot,
         ..field.clone()
