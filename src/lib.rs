@@ -330,13 +330,7 @@ pub fn describe_stages(registry: &Registry) -> String {
         };
         let _ = writeln!(s, "{} ({}; {}; {})", e.name, e.origin, what, e.info.rate);
         let _ = writeln!(s, "    {}", e.summary);
-        let defaults = default_values(&e.defaults);
-        for p in e.params {
-            let d = defaults
-                .iter()
-                .find(|(k, _)| k == p.name)
-                .map(|(_, v)| v.as_str())
-                .unwrap_or("?");
+        for (p, d) in params_with_defaults(e) {
             let _ = writeln!(s, "    - {} = {}  [{}]  {}", p.name, d, p.unit, p.doc);
         }
     }
@@ -395,19 +389,13 @@ pub fn describe_stages_markdown(registry: &Registry) -> String {
             s,
             "\n| parameter | default | unit | meaning |\n|---|---|---|---|"
         );
-        let defaults = default_values(&e.defaults);
-        for p in e.params {
-            let d = defaults
-                .iter()
-                .find(|(k, _)| k == p.name)
-                .map(|(_, v)| v.as_str())
-                .unwrap_or("?");
-            let cell = |t: &str| t.replace('|', "\\|");
+        let cell = |t: &str| t.replace('|', "\\|");
+        for (p, d) in params_with_defaults(e) {
             let _ = writeln!(
                 s,
                 "| `{}` | `{}` | {} | {} |",
                 p.name,
-                cell(d),
+                cell(&d),
                 cell(p.unit),
                 cell(p.doc)
             );
@@ -420,6 +408,24 @@ pub fn describe_stages_markdown(registry: &Registry) -> String {
         registry.outputs().join(", ")
     );
     s
+}
+
+/// A registered stage's parameter docs, each with its default as RON text (`?` where the
+/// defaults do not name it).
+fn params_with_defaults(
+    e: &framework::registry::Entry,
+) -> Vec<(&'static framework::ParamDoc, String)> {
+    let defaults = default_values(&e.defaults);
+    e.params
+        .iter()
+        .map(|p| {
+            let d = defaults
+                .iter()
+                .find(|(k, _)| k == p.name)
+                .map_or("?".to_string(), |(_, v)| v.clone());
+            (p, d)
+        })
+        .collect()
 }
 
 /// Splits the RON of a default parameter struct `(a: 1, b: Some(2))` into (name, value) pairs.

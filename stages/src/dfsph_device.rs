@@ -35,7 +35,7 @@ use crate::sph_fluid::{DivergenceFree, SphFluid};
 const DFSPH_WGSL: &str = concat!(
     include_str!("shaders/grid.wgsl"),
     include_str!("shaders/dfsph.wgsl"),
-    include_str!("shaders/collide.wgsl")
+    include_str!("shaders/water_shared.wgsl")
 );
 
 /// Bindings each kernel of `shaders/dfsph.wgsl` uses (the grid's come from [`GRID_KERNELS`]).

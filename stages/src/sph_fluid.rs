@@ -156,7 +156,7 @@ impl StageType for SphFluid {
 const SPH_WGSL: &str = concat!(
     include_str!("shaders/grid.wgsl"),
     include_str!("shaders/sph.wgsl"),
-    include_str!("shaders/collide.wgsl")
+    include_str!("shaders/water_shared.wgsl")
 );
 
 /// Bindings each kernel of `shaders/sph.wgsl` uses (the grid's come from [`GRID_KERNELS`]).

@@ -818,7 +818,7 @@ fn dens_finish(@builtin(global_invocation_id) id: vec3<u32>) {
     impulse[2u * i] = impulse[2u * i] + vec4<f32>(force * dt, 0.0);
 }
 
-// ---- 5. positions, with the collision guard (collide.wgsl) ----
+// ---- 5. positions, with the collision guard (water_shared.wgsl) ----
 
 @compute @workgroup_size(64)
 fn df_integrate(@builtin(global_invocation_id) id: vec3<u32>) {
@@ -842,17 +842,7 @@ fn df_scatter_back(@builtin(global_invocation_id) id: vec3<u32>) {
     if (k >= P.nw) {
         return;
     }
-    let i = water[k];
-    let x = xw[k];
-    let v = vw[k];
-    pos[3u * i] = x.x;
-    pos[3u * i + 1u] = x.y;
-    pos[3u * i + 2u] = x.z;
-    vel[3u * i] = v.x;
-    vel[3u * i + 1u] = v.y;
-    vel[3u * i + 2u] = v.z;
-    density[i] = rho[k];
+    write_back(k);
     let dt = step_dt.x;
-    pressure[i] = select(0.0, kappa[k] * P.rho0 / (dt * dt), dt > 0.0);
-    age[i] = age[i] + P.dt_total;
+    pressure[water[k]] = select(0.0, kappa[k] * P.rho0 / (dt * dt), dt > 0.0);
 }

@@ -162,16 +162,6 @@ fn scatter_back(@builtin(global_invocation_id) id: vec3<u32>) {
     if (k >= P.nw) {
         return;
     }
-    let i = water[k];
-    let x = xw[k];
-    let v = vw[k];
-    pos[3u * i] = x.x;
-    pos[3u * i + 1u] = x.y;
-    pos[3u * i + 2u] = x.z;
-    vel[3u * i] = v.x;
-    vel[3u * i + 1u] = v.y;
-    vel[3u * i + 2u] = v.z;
-    density[i] = rho[k];
-    pressure[i] = P.cs2 * max(rho[k] - P.rho0, 0.0);
-    age[i] = age[i] + P.dt_total;
+    write_back(k);
+    pressure[water[k]] = P.cs2 * max(rho[k] - P.rho0, 0.0);
 }

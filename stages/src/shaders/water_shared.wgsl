@@ -1,7 +1,8 @@
-// The collision guard of SphFluid's two device paths (sph_fluid.rs `Walls::collide`),
-// appended to sph.wgsl and dfsph.wgsl: their Params name the same fields (radius,
-// restitution, lo, hi, nplanes, ldims, lorigin, lspacing) and bind the planes at 18 and the
-// ice lattice at 19.
+// What SphFluid's two device paths share, appended to sph.wgsl and dfsph.wgsl: the collision
+// guard (sph_fluid.rs `Walls::collide`) and the write of a water particle back to the store.
+// Their Params name the same fields (nw, radius, restitution, lo, hi, nplanes, ldims,
+// lorigin, lspacing, dt_total), they bind the store's columns and the compact arrays at the
+// same numbers (1-9), the planes at 18 and the ice lattice at 19.
 @group(0) @binding(18) var<storage, read> planes: array<vec4<f32>>; // (height, facing, has rect, -), rect
 @group(0) @binding(19) var<storage, read> lattice: array<u32>;
 
@@ -84,4 +85,20 @@ fn collide(x0: vec3<f32>, x1: vec3<f32>, v: vec3<f32>) -> Moved {
         }
     }
     return Moved(xi, vi);
+}
+
+// Water particle k's position, velocity and density back into the store's columns, its age
+// advanced by the step.
+fn write_back(k: u32) {
+    let i = water[k];
+    let x = xw[k];
+    let v = vw[k];
+    pos[3u * i] = x.x;
+    pos[3u * i + 1u] = x.y;
+    pos[3u * i + 2u] = x.z;
+    vel[3u * i] = v.x;
+    vel[3u * i + 1u] = v.y;
+    vel[3u * i + 2u] = v.z;
+    density[i] = rho[k];
+    age[i] = age[i] + P.dt_total;
 }
