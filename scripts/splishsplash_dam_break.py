@@ -51,7 +51,7 @@ ICEMELT_TANK = (5 * A, 0.15, (NZ + 0.17) * S)
 TANK = tuple(t + 2 * EXTRA for t in ICEMELT_TANK)
 FRAME = 0.005
 FRAMES = 38
-# Martin & Moyce (1952), a = 2.25 in: (T, Z), as stages/src/water_probe.rs.
+# Martin & Moyce (1952), a = 2.25 in: (T, Z), as stages/src/measure/water_probe.rs.
 MM225 = [(0.832, 1.217), (1.219, 1.474), (1.997, 2.292), (2.547, 2.995), (3.345, 4.134)]
 
 

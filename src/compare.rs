@@ -12,7 +12,7 @@ use crate::framework::error::Error;
 use crate::framework::report::{FrameRecord, RunSummary};
 use crate::framework::run_dir::RunDir;
 use crate::framework::Simulation;
-use crate::stages::births::{WATER_BORN, WATER_BORN_AT_FLOOR};
+use crate::stages::phase::births::{WATER_BORN, WATER_BORN_AT_FLOOR};
 use crate::SceneSource;
 
 /// The diagnostics of one frame that the comparison uses.

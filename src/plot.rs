@@ -72,7 +72,8 @@ fn publish(
     run: &RunDir,
     text: bool,
 ) -> Result<Plotted, Error> {
-    let png = crate::stages::ray_tracer::encode_png(w, h, rgb).map_err(|e| draw_error(path, &e))?;
+    let png = crate::stages::render::ray_tracer::encode_png(w, h, rgb)
+        .map_err(|e| draw_error(path, &e))?;
     run.write(path, &png).map_err(|source| Error::Io {
         path: path.to_path_buf(),
         source,

@@ -245,8 +245,8 @@ impl<'a> StageCtx<'a> {
             Ok(())
         } else {
             Err(StageError::Undeclared(format!(
-                "read of {key} by '{}'",
-                self.name
+                "a read of {}",
+                described(&key)
             )))
         }
     }
@@ -255,8 +255,8 @@ impl<'a> StageCtx<'a> {
             Ok(())
         } else {
             Err(StageError::Undeclared(format!(
-                "write of {key} by '{}'",
-                self.name
+                "a write of {}",
+                described(&key)
             )))
         }
     }
@@ -475,4 +475,14 @@ pub fn splitmix(mut x: u64) -> u64 {
     x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     x ^ (x >> 31)
+}
+
+/// What an access key names, for a refusal.
+fn described(key: &Key) -> String {
+    match key {
+        Key::Field(n) => format!("field '{n}'"),
+        Key::AllFields => "all fields (the whole store)".into(),
+        Key::Resource(n) => format!("resource '{n}'"),
+        Key::Particles => "the particle set (the lattice)".into(),
+    }
 }

@@ -18,7 +18,7 @@ pub enum StageError {
     #[error(transparent)]
     Resource(#[from] ResourceError),
     /// An access the stage did not declare.
-    #[error("access to {0} was not declared in the stage's info()")]
+    #[error("{0} that its info() does not declare")]
     Undeclared(String),
     /// The user's input is unusable (a mesh that cannot be read, an object outside the
     /// domain, ...). Reported with exit code 2.
@@ -119,6 +119,14 @@ pub enum GraphError {
         /// Known outputs.
         known: String,
     },
+    /// A stage failed while it was asked what it declares (a panic in its `info`).
+    #[error("stage '{stage}' failed: {message}")]
+    Stage {
+        /// The stage.
+        stage: String,
+        /// What went wrong.
+        message: String,
+    },
     /// A stage needs a capability that no live stage offers.
     #[error("stage '{stage}' needs '{capability}', which no stage of the plan offers: {hint}")]
     Unprovided {
@@ -203,6 +211,11 @@ impl Error {
     /// Whether this error is the user's input (exit code 2) rather than an internal failure.
     pub fn is_bad_input(&self) -> bool {
         match self {
+            Error::Graph(GraphError::Stage { .. })
+            | Error::SceneGraph {
+                source: GraphError::Stage { .. },
+                ..
+            } => false,
             Error::Scene(_)
             | Error::Graph(_)
             | Error::SceneGraph { .. }

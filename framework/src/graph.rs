@@ -36,10 +36,15 @@ pub struct Planned {
 impl Planned {
     /// The stage's name, with its plugin when it comes from one (for messages).
     pub fn label(&self) -> String {
-        match &self.origin {
-            Origin::Plugin(p) => format!("{} (plugin {p})", self.name),
-            _ => self.name.clone(),
-        }
+        label(&self.name, &self.origin)
+    }
+}
+
+/// A stage's name in messages: with its plugin, if it comes from one.
+fn label(name: &str, origin: &Origin) -> String {
+    match origin {
+        Origin::Plugin(p) => format!("{name} (plugin {p})"),
+        _ => name.to_string(),
     }
 }
 
@@ -133,8 +138,15 @@ pub fn plan(
     let mut kept: Vec<Planned> = Vec::new();
     let n_listed = stages.len();
     for (index, stage) in stages.into_iter().enumerate() {
-        let info = stage.info();
         let name = stage.typetag_name().to_string();
+        let origin = registry
+            .get(&name)
+            .map(|e| e.origin.clone())
+            .unwrap_or(Origin::Builtin);
+        let info = stage.info_caught().map_err(|e| GraphError::Stage {
+            stage: label(&name, &origin),
+            message: e.to_string(),
+        })?;
         if let Some(e) = info.effect.filter(|e| !effects.iter().any(|x| x == e)) {
             dropped.push(Dropped {
                 index,
@@ -148,10 +160,6 @@ pub fn plan(
                 reason: format!("output '{o}' is not requested"),
             });
         } else {
-            let origin = registry
-                .get(&name)
-                .map(|e| e.origin.clone())
-                .unwrap_or(Origin::Builtin);
             kept.push(Planned {
                 index,
                 name,
@@ -172,10 +180,14 @@ pub fn plan(
                 })?;
             added.push(e.name.to_string());
             let stage = (e.make_default)();
+            let info = stage.info_caught().map_err(|err| GraphError::Stage {
+                stage: label(e.name, &e.origin),
+                message: err.to_string(),
+            })?;
             kept.push(Planned {
                 index: n_listed + added.len() - 1,
                 name: e.name.into(),
-                info: stage.info(),
+                info,
                 stage,
                 origin: e.origin.clone(),
             });

@@ -89,7 +89,8 @@ pub struct PluginDeclaration {
     pub register: fn(&mut PluginRegistrar<'_>),
 }
 
-// The declaration is immutable static data.
+// Safety: a declaration is immutable static data (its raw pointers point at `'static` string
+// bytes and nothing writes through them), so sharing it between threads cannot race.
 unsafe impl Sync for PluginDeclaration {}
 
 /// Handed to a plugin's registration function.
@@ -108,6 +109,18 @@ impl PluginRegistrar<'_> {
     }
 }
 
+/// Runs a plugin's registration function with a panic turned into a refusal of the plugin.
+/// [`export_plugin!`] exports this wrapper, not `register` itself: the wrapper is compiled into
+/// the plugin, so the panic is caught by the plugin's runtime, on its side of the boundary.
+pub fn register_caught(r: &mut PluginRegistrar<'_>, register: fn(&mut PluginRegistrar<'_>)) {
+    if let Err(p) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| register(r))) {
+        r.errors.push(RegistryError::Panicked {
+            origin: r.origin.to_string(),
+            message: crate::stage::panic_message(&*p),
+        });
+    }
+}
+
 /// Exports a plugin: `export_plugin!("my-plugin", register)` with
 /// `fn register(r: &mut PluginRegistrar<'_>) { r.register::<MyStage>(); }`.
 #[macro_export]
@@ -122,7 +135,12 @@ macro_rules! export_plugin {
                 rustc_version: $crate::plugin::StrRef::new($crate::plugin::RUSTC_VERSION),
                 framework_version: $crate::plugin::StrRef::new($crate::plugin::FRAMEWORK_VERSION),
                 name: $crate::plugin::StrRef::new($name),
-                register: $register,
+                register: {
+                    fn register_caught(r: &mut $crate::plugin::PluginRegistrar<'_>) {
+                        $crate::plugin::register_caught(r, $register)
+                    }
+                    register_caught
+                },
             };
     };
 }
@@ -309,6 +327,9 @@ pub fn load(path: &Path, registry: &mut Registry) -> Result<String, PluginError>
             .map(|s| s.to_string())
             .unwrap_or_else(|| e.to_string()),
     })?;
+    // Safety: `get` reads the address of the exported symbol; the pointer is only copied out
+    // here, typed as the address of a declaration, and not dereferenced until its header has
+    // been checked below. The library stays loaded (kept in LIBRARIES).
     let decl: *const PluginDeclaration = unsafe {
         match lib.get::<*const PluginDeclaration>(SYMBOL.as_bytes()) {
             Ok(sym) => *sym,
@@ -361,6 +382,8 @@ pub fn load(path: &Path, registry: &mut Registry) -> Result<String, PluginError>
         }
     }
     check_versions(decl, path)?;
+    // Safety: the declaration's strings were checked non-null and bounded above, and point at
+    // static bytes of the library, which is never unloaded.
     let name = unsafe { decl.name.get() };
     let origin = Origin::Plugin(format!("{name} ({})", path.display()));
     // Register into a copy first, so a clash leaves `registry` as it was.

@@ -68,6 +68,14 @@ pub enum RegistryError {
         /// Origin of the second.
         second: String,
     },
+    /// A plugin's registration function panicked.
+    #[error("the registration of {origin} panicked: {message}")]
+    Panicked {
+        /// The plugin.
+        origin: String,
+        /// The panic's message.
+        message: String,
+    },
 }
 
 /// Name -> stage type table.

@@ -1,7 +1,6 @@
 //! Steps a [`Plan`] over the store, frame after frame: substep-rate stages in every substep,
 //! then frame-rate stages, then the outputs; times every stage and counts skips.
 
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -74,13 +73,6 @@ fn stage_error(stage: &str, source: StageError) -> Error {
 
 fn gpu_error(e: crate::gpu::GpuError) -> Error {
     stage_error("residency", StageError::Other(e.to_string()))
-}
-
-fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
-    p.downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| p.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "unknown panic payload".into())
 }
 
 impl Simulation {
@@ -219,13 +211,17 @@ impl Simulation {
     /// The memory the scene will need, estimated from the setup stage's lattice and particle
     /// bound ([`Stage::setup_plan`](crate::Stage::setup_plan)), the fields' bytes per particle
     /// and the stages' bytes per cell, before anything is allocated.
-    pub fn memory_plan(&self) -> MemoryPlan {
+    pub fn memory_plan(&self) -> Result<MemoryPlan, Error> {
         let mut cells = 0u64;
         let mut particles = 0u64;
         let mut scratch = 0u64;
         let mut setup_stage = None;
         for p in &self.plan.stages {
-            if let Some(sp) = p.stage.setup_plan(&self.scene) {
+            let plan = p
+                .stage
+                .setup_plan_caught(&self.scene)
+                .map_err(|e| stage_error(&p.label(), e))?;
+            if let Some(sp) = plan {
                 let laid = sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d));
                 cells = cells.max(laid);
                 particles = particles.saturating_add(sp.particles_max);
@@ -246,29 +242,30 @@ impl Simulation {
             // ids, lattice cell, a copy made when the particle set changes
             + 8;
         // The lattice map (u32 per cell) and the copy the store takes of it.
-        let per_cell = 8 + self
-            .plan
-            .stages
-            .iter()
-            .map(|p| p.stage.bytes_per_cell())
-            .sum::<u64>();
+        let mut per_cell = 8;
+        for p in &self.plan.stages {
+            per_cell += p
+                .stage
+                .bytes_per_cell_caught()
+                .map_err(|e| stage_error(&p.label(), e))?;
+        }
         let bytes = cells
             .saturating_mul(per_cell)
             .saturating_add(particles.saturating_mul(per_particle).saturating_mul(2))
             .saturating_add(scratch);
-        MemoryPlan {
+        Ok(MemoryPlan {
             bytes,
             cells,
             particles,
             setup_stage,
-        }
+        })
     }
 
     fn check_memory(&self) -> Result<(), Error> {
         let Some(limit) = self.max_memory else {
             return Ok(());
         };
-        let m = self.memory_plan();
+        let m = self.memory_plan()?;
         if m.bytes <= limit {
             return Ok(());
         }
@@ -321,23 +318,17 @@ impl Simulation {
                 ledger,
             };
             let t0 = Instant::now();
-            let r = catch_unwind(AssertUnwindSafe(|| p.stage.init_caught(&mut setup)));
+            let r = p.stage.init_caught(&mut setup);
             st.init_ms = t0.elapsed().as_secs_f64() * 1e3;
             match r {
-                Ok(Ok(())) => {}
-                Ok(Err(StageError::Input(msg))) => {
+                Ok(()) => {}
+                Err(StageError::Input(msg)) => {
                     return Err(stage_error(
                         &p.label(),
                         StageError::Input(format!("{scene_file}: {msg}")),
                     ))
                 }
-                Ok(Err(e)) => return Err(stage_error(&p.label(), e)),
-                Err(panic) => {
-                    return Err(stage_error(
-                        &p.label(),
-                        StageError::Other(format!("panicked in init: {}", panic_message(panic))),
-                    ))
-                }
+                Err(e) => return Err(stage_error(&p.label(), e)),
             }
         }
         // The report of the initial state (frame 0): conservation is measured against it.
@@ -442,34 +433,27 @@ impl Simulation {
             time,
         };
         if !finish {
-            if let Activity::Skip(reason) = p.stage.activity(&ctx) {
+            let activity = p
+                .stage
+                .activity_caught(&ctx)
+                .map_err(|e| stage_error(&p.label(), e))?;
+            if let Activity::Skip(reason) = activity {
                 *stats[i].skipped.entry(reason.to_string()).or_insert(0) += 1;
                 return Ok(None);
             }
         }
-        let r = catch_unwind(AssertUnwindSafe(|| {
-            if finish {
-                p.stage.finish_caught(&mut ctx)
-            } else {
-                p.stage.run_caught(&mut ctx)
-            }
-        }));
+        let r = if finish {
+            p.stage.finish_caught(&mut ctx)
+        } else {
+            p.stage.run_caught(&mut ctx)
+        };
         if let (Some(d), Side::Device) = (device, side) {
             d.device_written(store, &p.info);
             // A device stage's time includes its kernels finishing.
             let _ = d.gpu().device.poll(wgpu::PollType::wait_indefinitely());
         }
         let ms = t0.elapsed().as_secs_f64() * 1e3;
-        match r {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(stage_error(&p.label(), e)),
-            Err(panic) => {
-                return Err(stage_error(
-                    &p.label(),
-                    StageError::Other(format!("panicked: {}", panic_message(panic))),
-                ))
-            }
-        }
+        r.map_err(|e| stage_error(&p.label(), e))?;
         if !commands.is_empty() {
             commands
                 .apply(store)
@@ -714,7 +698,7 @@ impl Simulation {
         for p in &self.plan.stages {
             let state = p
                 .stage
-                .save_state()
+                .save_state_caught()
                 .map_err(|e| stage_error(&p.label(), e))?;
             stages.push((p.label(), state));
         }
@@ -819,7 +803,7 @@ impl Simulation {
             .map_err(|m| bad(format!("the particle store does not fit the scene: {m}")))?;
         for (p, (label, state)) in sim.plan.stages.iter_mut().zip(&ckpt.stages) {
             p.stage
-                .load_state(state)
+                .load_state_caught(state)
                 .map_err(|e| bad(format!("stage '{label}': {e}")))?;
         }
         for (st, img) in sim.stats.iter_mut().zip(ckpt.stats) {

@@ -295,38 +295,78 @@ pub trait Stage: Send {
         Ok(())
     }
 
-    /// [`Stage::init`] with a panic turned into an error. Do not override: as a provided
-    /// method it is compiled with the stage's type, so for a stage from a plugin it catches
-    /// the panic inside the plugin, whose runtime is not the host's (a panic unwinding across
-    /// the library boundary would abort the process).
+    // The `*_caught` methods below are how the framework calls every method above: each turns
+    // a panic into an error. Do not override them: as provided methods they are compiled with
+    // the stage's type, so for a stage from a plugin they catch the panic inside the plugin,
+    // whose runtime is not the host's (a panic unwinding across the library boundary would
+    // abort the process). The framework calls each exactly once and catches nothing again.
+
+    /// [`Stage::info`], a panic turned into an error.
+    fn info_caught(&self) -> Result<StageInfo, StageError> {
+        caught("panicked in info", || Ok(self.info()))
+    }
+
+    /// [`Stage::validate`], a panic turned into an error (the outer one).
+    fn validate_caught(&self) -> Result<Result<(), Vec<ParamError>>, StageError> {
+        caught("panicked in validate", || Ok(self.validate()))
+    }
+
+    /// [`Stage::init`], a panic turned into an error.
     fn init_caught(&mut self, setup: &mut SetupCtx<'_>) -> Result<(), StageError> {
         caught("panicked in init", || self.init(setup))
     }
 
-    /// [`Stage::run`] with a panic turned into an error (see [`Stage::init_caught`]).
+    /// [`Stage::setup_plan`], a panic turned into an error.
+    fn setup_plan_caught(
+        &self,
+        scene: &crate::scene::Scene,
+    ) -> Result<Option<SetupPlan>, StageError> {
+        caught("panicked in setup_plan", || Ok(self.setup_plan(scene)))
+    }
+
+    /// [`Stage::bytes_per_cell`], a panic turned into an error.
+    fn bytes_per_cell_caught(&self) -> Result<u64, StageError> {
+        caught("panicked in bytes_per_cell", || Ok(self.bytes_per_cell()))
+    }
+
+    /// [`Stage::activity`], a panic turned into an error.
+    fn activity_caught(&self, ctx: &StageCtx<'_>) -> Result<Activity, StageError> {
+        caught("panicked in activity", || Ok(self.activity(ctx)))
+    }
+
+    /// [`Stage::run`], a panic turned into an error.
     fn run_caught(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         caught("panicked", || self.run(ctx))
     }
 
-    /// [`Stage::finish`] with a panic turned into an error (see [`Stage::init_caught`]).
+    /// [`Stage::finish`], a panic turned into an error.
     fn finish_caught(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         caught("panicked in finish", || self.finish(ctx))
+    }
+
+    /// [`Stage::save_state`], a panic turned into an error.
+    fn save_state_caught(&self) -> Result<Vec<u8>, StageError> {
+        caught("panicked in save_state", || self.save_state())
+    }
+
+    /// [`Stage::load_state`], a panic turned into an error.
+    fn load_state_caught(&mut self, state: &[u8]) -> Result<(), StageError> {
+        caught("panicked in load_state", || self.load_state(state))
     }
 }
 
 /// Runs `f`, turning a panic into `StageError::Other("<what>: <message>")`.
-fn caught(what: &str, f: impl FnOnce() -> Result<(), StageError>) -> Result<(), StageError> {
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
-        Ok(r) => r,
-        Err(p) => {
-            let msg = p
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| p.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "unknown panic".into());
-            Err(StageError::Other(format!("{what}: {msg}")))
-        }
-    }
+fn caught<T>(what: &str, f: impl FnOnce() -> Result<T, StageError>) -> Result<T, StageError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f))
+        .unwrap_or_else(|p| Err(StageError::Other(format!("{what}: {}", panic_message(&*p)))))
+}
+
+/// The message of a caught panic's payload (`&str` or `String`), or "unknown panic".
+pub(crate) fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
 }
 
 /// A parameter value that is out of range.

@@ -301,7 +301,7 @@ impl Metric {
                             .into(),
                     );
                 }
-                use crate::stages::constants::{C_WATER, K_WATER};
+                use crate::stages::support::constants::{C_WATER, K_WATER};
                 let lambda = stefan_lambda(C_WATER * dt / m.latent_heat as f64);
                 let alpha = K_WATER / (m.density as f64 * C_WATER);
                 let front = |t: f64| 2.0 * lambda * (alpha * t.max(0.0)).sqrt();
@@ -329,7 +329,7 @@ impl Metric {
                 Ok(rms(late.into_iter()))
             }
             Metric::DamBreakFront => {
-                use crate::stages::water_probe::{interpolate, MARTIN_MOYCE_225};
+                use crate::stages::measure::water_probe::{interpolate, MARTIN_MOYCE_225};
                 let front: Vec<Option<f64>> = s.iter().map(|r| r.get("water_front_m")).collect();
                 let a = front
                     .first()
@@ -359,7 +359,7 @@ impl Metric {
                 Ok(rms(errs.into_iter()))
             }
             Metric::SurfaceVolume => {
-                let rho_w = crate::stages::constants::RHO_WATER;
+                let rho_w = crate::stages::support::constants::RHO_WATER;
                 let errs: Vec<f64> = s
                     .iter()
                     .filter_map(|r| {
@@ -668,7 +668,7 @@ mod tests {
 
     #[test]
     fn a_front_on_the_experiment_has_no_error_and_one_ahead_its_lead() {
-        use crate::stages::water_probe::{interpolate, MARTIN_MOYCE_225};
+        use crate::stages::measure::water_probe::{interpolate, MARTIN_MOYCE_225};
         let scene = cube_scene(1.0); // gravity 9.81 m/s^2 down (f32: 1e-7 relative)
         let a = 0.05715f64;
         let scale = (2.0 * 9.81 / a).sqrt();

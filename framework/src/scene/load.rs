@@ -150,7 +150,13 @@ fn validate(scene: &Scene, file: &str) -> Result<(), SceneError> {
             });
             continue;
         }
-        if let Err(es) = st.validate() {
+        let checked = st.validate_caught().unwrap_or_else(|e| {
+            Err(vec![crate::ParamError {
+                field: "(validate)".into(),
+                message: e.to_string(),
+            }])
+        });
+        if let Err(es) = checked {
             for e in es {
                 errors.push(SceneError::Value {
                     file: file.into(),

@@ -11,8 +11,8 @@
 //!
 //! with `u` the unit vector from `x` to the nozzle, `A` the face area and `dt` the thermal step.
 //! The heat goes in through the built-ins' sensible-then-latent rule
-//! (`icemelt_stages::heat::deposit`) and is booked in the run ledger
-//! (`icemelt_stages::heat::ENERGY_ABSORBED`), so the report's energy balance still closes.
+//! (`icemelt_stages::heat::latent::deposit`) and is booked in the run ledger
+//! (`icemelt_stages::heat::latent::ENERGY_ABSORBED`), so the report's energy balance still closes.
 //!
 //! To make your own stage: copy this crate, rename the package and the stage, change `info`
 //! (what it reads and writes, its effect and rate) and `run`, keep the `export_plugin!` line,
@@ -26,9 +26,9 @@ use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
     StageType,
 };
-use icemelt_stages::exposure::face_on_plane;
-use icemelt_stages::fields::*;
-use icemelt_stages::heat::{deposit, ENERGY_ABSORBED};
+use icemelt_stages::heat::latent::{deposit, ENERGY_ABSORBED};
+use icemelt_stages::setup::exposure::face_on_plane;
+use icemelt_stages::support::fields::*;
 use serde::{Deserialize, Serialize};
 
 /// A hair-dryer jet of warm air.

@@ -1,0 +1,322 @@
+//! Heat from the surrounding air, IUDN10 style (docs/method.md, Heat): Newton exchange
+//! `Q_a = h_air (T_air - T_a) A_exposed dt` with `A_exposed` = voxel face area x faces open to
+//! air. Integrated exactly over the step (exponential approach to the air temperature, then
+//! latent heat at the melting point), so it is stable at any step size. With a GPU
+//! (`--backend auto|gpu`) it runs on the device mirrors: `shaders/newton_heat.wgsl` computes,
+//! deposits and sums the heat per workgroup (f32, compensated temperatures), and the host
+//! books the sums in f64.
+
+use icemelt_framework::gpu::{groups, Gpu};
+use icemelt_framework::wgpu;
+use icemelt_framework::{
+    Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
+    StageType,
+};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::heat::latent::{deposit, ENERGY_ABSORBED};
+use crate::setup::exposure::StaircaseNormals;
+use crate::support::compensated;
+use crate::support::device_tables::{material_table, numbered, opaque_zero};
+use crate::support::fields::*;
+
+/// Newton heat exchange between the air and the exposed faces of ice particles.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AirHeat {
+    /// Heat-transfer coefficient, W/(m^2 K); `None` takes the scene's `air.coefficient`.
+    pub coefficient: Option<f32>,
+    /// How a particle's exposed area is counted.
+    pub area: AreaModel,
+    /// The lattice's staircase normals, kept up to date between calls.
+    #[serde(skip)]
+    pub normals: StaircaseNormals,
+}
+
+/// The exposed area of an external particle.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum AreaModel {
+    /// Voxel faces open to air x face area (IUDN10): a staircase over-counts a curved or
+    /// slanted surface by up to sqrt(3) (1.5 on a sphere).
+    Faces,
+    /// Faces scaled by the staircase factor of the local surface normal, so a sphere or a
+    /// rounded edge takes the heat of its smooth surface.
+    #[default]
+    Normal,
+}
+
+impl StageType for AirHeat {
+    const NAME: &'static str = "AirHeat";
+    const SUMMARY: &'static str =
+        "warm air: Newton exchange on voxel faces exposed to air (IUDN10; docs/method.md, Heat)";
+    const PARAMS: &'static [ParamDoc] = &[
+        ParamDoc {
+            name: "coefficient",
+            unit: "W/(m^2 K)",
+            doc: "h_air in [0, 1e6]; None = the scene's air.coefficient",
+        },
+        ParamDoc {
+            name: "area",
+            unit: "-",
+            doc: "Normal (faces corrected for the staircase) or Faces (IUDN10's face count)",
+        },
+    ];
+}
+
+/// Heat `Q` (J) a particle at `t` takes from air at `ta` over `dt`, with conductance `g = h A`
+/// (W/K), heat capacity `mc` (J/K) and melting point `tm`, integrated exactly: the temperature
+/// relaxes exponentially towards `ta` and stops at `tm`, where the rest is latent heat.
+pub fn newton_heat(g: f64, mc: f64, t: f64, ta: f64, tm: f64, dt: f64) -> f64 {
+    if g <= 0.0 || dt <= 0.0 {
+        return 0.0;
+    }
+    if t >= tm && ta >= tm {
+        return g * (ta - tm) * dt; // at the melting point: all latent
+    }
+    let tau = mc / g;
+    if ta > tm && t < tm {
+        // Time to reach the melting point.
+        let t_star = tau * ((ta - t) / (ta - tm)).ln();
+        if dt <= t_star {
+            mc * (ta - t) * (1.0 - (-dt / tau).exp())
+        } else {
+            mc * (tm - t) + g * (ta - tm) * (dt - t_star)
+        }
+    } else {
+        // Cooling or warming that stays on one side of the melting point.
+        let target = if t > tm { tm.max(ta) } else { ta };
+        mc * (target - t) * (1.0 - (-dt / tau).exp())
+    }
+}
+
+/// The WGSL kernel of [`AirHeat`]'s device path.
+const AIR_HEAT_WGSL: &str = concat!(
+    include_str!("../support/shaders/common.wgsl"),
+    include_str!("shaders/newton_heat.wgsl")
+);
+
+impl AirHeat {
+    /// The device path: one kernel computes, deposits and sums the heat on the device
+    /// mirrors (f32 with compensated temperatures); the host books the per-workgroup sums in
+    /// f64. Returns the heat taken, J.
+    fn run_device(
+        &self,
+        ctx: &StageCtx<'_>,
+        gpu: &Gpu,
+        hf: f64,
+        ta: f64,
+        dt: f64,
+    ) -> Result<f64, StageError> {
+        let n = ctx.len();
+        let dims = ctx.lattice()?.expect("checked by the caller").dims;
+        let wg = groups(n, 64);
+        let mut params: Vec<u8> = vec![];
+        for v in [ta as f32, dt as f32, hf as f32] {
+            params.extend_from_slice(&v.to_le_bytes());
+        }
+        for v in [
+            n as u32,
+            dims[0],
+            dims[1],
+            dims[2],
+            (self.area == AreaModel::Normal) as u32,
+        ] {
+            params.extend_from_slice(&v.to_le_bytes());
+        }
+        let uniform = ctx.upload("air_heat params", &params, wgpu::BufferUsages::UNIFORM)?;
+        let materials = ctx.upload(
+            "materials",
+            &material_table(ctx.scene()),
+            wgpu::BufferUsages::STORAGE,
+        )?;
+        let (cells, lattice) = ctx.device_structure()?;
+        let partial = gpu.storage("air_heat partial sums", wg as u64 * 4);
+        let opaque = opaque_zero(ctx)?;
+        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
+        let pipeline = gpu
+            .pipeline("air_heat", AIR_HEAT_WGSL, "main")
+            .map_err(fail)?;
+        let group = gpu
+            .bind(
+                "air_heat",
+                &pipeline,
+                &[
+                    numbered(vec![
+                        uniform.as_entire_binding(),
+                        ctx.device_binding(AIR_FACES.name)?,
+                        ctx.device_binding(MASS.name)?,
+                        ctx.device_binding(OBJECT.name)?,
+                        ctx.device_binding(PHASE.name)?,
+                        ctx.device_binding(TEMPERATURE.name)?,
+                        ctx.device_binding(TEMPERATURE_LO.name)?,
+                        ctx.device_binding(LATENT_HEAT.name)?,
+                        materials.as_entire_binding(),
+                        cells.as_entire_binding(),
+                        lattice.as_entire_binding(),
+                        partial.as_entire_binding(),
+                    ]),
+                    vec![(63, opaque.as_entire_binding())],
+                ]
+                .concat(),
+            )
+            .map_err(fail)?;
+        gpu.dispatch("air_heat", &[(&pipeline, &group, wg)])
+            .map_err(fail)?;
+        let sums = ctx.read_back(&[(&partial, wg as u64 * 4)])?;
+        Ok(icemelt_framework::bytemuck::cast_slice::<u8, f32>(&sums[0])
+            .iter()
+            .map(|&q| q as f64)
+            .sum())
+    }
+}
+
+#[typetag::serde]
+impl Stage for AirHeat {
+    fn bytes_per_cell(&self) -> u64 {
+        // The staircase normals' copy of the lattice map and one gradient per cell.
+        16
+    }
+
+    fn info(&self) -> StageInfo {
+        StageInfo::new("heat transfer")
+            .requires(
+                crate::setup::voxelize::LATTICE,
+                crate::setup::voxelize::LATTICE_HINT,
+            )
+            .gpu()
+            .effect("air")
+            .rate(Rate::Substep)
+            .read_key(Key::Particles)
+            .reads(&[AIR_FACES.name, MASS.name, OBJECT.name, PHASE.name])
+            .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
+            .fields(&[
+                AIR_FACES,
+                MASS,
+                OBJECT,
+                PHASE,
+                TEMPERATURE,
+                TEMPERATURE_LO,
+                LATENT_HEAT,
+            ])
+    }
+
+    fn validate(&self) -> Result<(), Vec<ParamError>> {
+        let mut c = Checks::default();
+        if let Some(h) = self.coefficient {
+            c.range("coefficient", h as f64, 0.0, 1e6, "W/(m^2 K)");
+        }
+        c.finish()
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        let h = self.coefficient.unwrap_or(ctx.scene().air.coefficient);
+        if h <= 0.0 || ctx.is_empty() {
+            Activity::Skip("no air exchange (coefficient 0 or no particles)")
+        } else {
+            Activity::Run
+        }
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let scene = ctx.scene();
+        let h = self.coefficient.unwrap_or(scene.air.coefficient) as f64;
+        let ta = scene.air.temperature as f64;
+        let dt = ctx.thermal_dt();
+        let face = {
+            let lat = ctx.lattice()?.ok_or_else(|| {
+                StageError::Other("AirHeat needs the ice lattice (Voxelize)".into())
+            })?;
+            (lat.spacing as f64).powi(2)
+        };
+        if ctx.is_empty() {
+            return Ok(());
+        }
+        if let Some(gpu) = ctx.gpu() {
+            let total = self.run_device(ctx, gpu, h * face, ta, dt)?;
+            ctx.ledger_add(ENERGY_ABSORBED, total);
+            return Ok(());
+        }
+        let objects = &scene.objects;
+        let factor: Vec<f64> = {
+            let lat = ctx.lattice()?.expect("checked above");
+            if self.area == AreaModel::Normal {
+                self.normals.update(lat);
+            }
+            let faces = ctx.read::<u32>(AIR_FACES.name)?;
+            (0..ctx.len())
+                .map(|p| match (self.area, faces[p], ctx.cell_of(p)) {
+                    (AreaModel::Normal, f, Ok(Some(c))) if f > 0 => self.normals.factor(c),
+                    _ => 1.0,
+                })
+                .collect()
+        };
+        let total: f64 = {
+            let (faces_col, mass_col) = (
+                ctx.read::<u32>(AIR_FACES.name)?,
+                ctx.read::<f32>(MASS.name)?,
+            );
+            let (object_col, phase_col) =
+                (ctx.read::<u32>(OBJECT.name)?, ctx.read::<u32>(PHASE.name)?);
+            let (faces, mass, object, phase) = (&*faces_col, &*mass_col, &*object_col, &*phase_col);
+            let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
+            let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
+            let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+            let chunk = 4096;
+            let partial: Vec<f64> = (
+                temp.par_chunks_mut(chunk),
+                temp_lo.par_chunks_mut(chunk),
+                latent.par_chunks_mut(chunk),
+            )
+                .into_par_iter()
+                .enumerate()
+                .map(|(ci, (ts, tls, es))| {
+                    let mut sum = 0.0;
+                    for (k, ((t, tl), e)) in ts
+                        .iter_mut()
+                        .zip(tls.iter_mut())
+                        .zip(es.iter_mut())
+                        .enumerate()
+                    {
+                        let p = ci * chunk + k;
+                        if phase[p] != ICE || faces[p] == 0 {
+                            continue;
+                        }
+                        let mat = &objects[object[p] as usize].material;
+                        let m = mass[p] as f64;
+                        let c = mat.specific_heat as f64;
+                        let tm = mat.melting_point as f64;
+                        let g = h * face * faces[p] as f64 * factor[p];
+                        let q = newton_heat(g, m * c, compensated::value(*t, *tl), ta, tm, dt);
+                        deposit(q, m, c, tm, t, tl, e);
+                        sum += q;
+                    }
+                    sum
+                })
+                .collect();
+            partial.iter().sum()
+        };
+        ctx.ledger_add(ENERGY_ABSORBED, total);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exact_integration_matches_the_exponential_and_stays_bounded() {
+        // Lumped body: T(t) = Ta + (T0 - Ta) exp(-t/tau).
+        let (g, mc, t0, ta, tm) = (0.01, 1.0, 250.0, 260.0, 273.15);
+        let q = newton_heat(g, mc, t0, ta, tm, 50.0);
+        let expect = mc * (ta - t0) * (1.0 - (-50.0f64 * g / mc).exp());
+        assert!((q - expect).abs() < 1e-12);
+        // A huge step never overshoots the air temperature.
+        assert!((newton_heat(g, mc, t0, ta, tm, 1e9) - mc * (ta - t0)).abs() < 1e-9);
+        // Crossing the melting point: sensible part then latent part.
+        let q = newton_heat(g, mc, 263.15, 293.15, tm, 1e4);
+        let t_star = mc / g * ((293.15f64 - 263.15) / (293.15 - tm)).ln();
+        assert!((q - (mc * 10.0 + g * 20.0 * (1e4 - t_star))).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,124 @@
+//! Heat from a warm floor, table or ceiling by contact: a voxel face resting on a plane with a
+//! temperature exchanges `h_c (T_plane - T) A dt` (h_c the plane's `contact_coefficient`, A the
+//! face area), integrated exactly like the air exchange (stable at any step).
+
+use icemelt_framework::lattice::FACES;
+use icemelt_framework::{
+    Activity, Key, ParamDoc, Rate, Stage, StageCtx, StageError, StageInfo, StageType,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::heat::air_heat::newton_heat;
+use crate::heat::latent::{deposit, ENERGY_ABSORBED};
+use crate::setup::exposure::face_on_plane;
+use crate::support::compensated;
+use crate::support::fields::*;
+
+/// Contact heat exchange with planes that have a temperature.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContactHeat {}
+
+impl StageType for ContactHeat {
+    const NAME: &'static str = "ContactHeat";
+    const SUMMARY: &'static str =
+        "warm floor / table / ceiling: Newton exchange on voxel faces resting on a plane";
+    const PARAMS: &'static [ParamDoc] = &[];
+}
+
+#[typetag::serde]
+impl Stage for ContactHeat {
+    fn info(&self) -> StageInfo {
+        StageInfo::new("heat transfer")
+            .requires(
+                crate::setup::voxelize::LATTICE,
+                crate::setup::voxelize::LATTICE_HINT,
+            )
+            .effect("contact")
+            .rate(Rate::Substep)
+            .read_key(Key::Particles)
+            .reads(&[MASS.name, OBJECT.name, PHASE.name, OPEN_FACES.name])
+            .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
+            .fields(&[
+                MASS,
+                OBJECT,
+                PHASE,
+                OPEN_FACES,
+                TEMPERATURE,
+                TEMPERATURE_LO,
+                LATENT_HEAT,
+            ])
+    }
+
+    fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
+        if ctx
+            .scene()
+            .planes
+            .iter()
+            .any(|p| p.temperature.is_some() && p.contact_coefficient > 0.0)
+        {
+            Activity::Run
+        } else {
+            Activity::Skip("no plane with a temperature")
+        }
+    }
+
+    fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let scene = ctx.scene();
+        let dt = ctx.thermal_dt();
+        let lat = ctx
+            .lattice()?
+            .ok_or_else(|| StageError::Other("ContactHeat needs the ice lattice".into()))?;
+        let face = (lat.spacing as f64).powi(2);
+        let mut total = 0.0;
+        {
+            let (mass, object, phase, open) = (
+                ctx.read::<f32>(MASS.name)?,
+                ctx.read::<u32>(OBJECT.name)?,
+                ctx.read::<u32>(PHASE.name)?,
+                ctx.read::<u32>(OPEN_FACES.name)?,
+            );
+            let mut t = ctx.write::<f32>(TEMPERATURE.name)?;
+            let mut tl = ctx.write::<f32>(TEMPERATURE_LO.name)?;
+            let mut e = ctx.write::<f32>(LATENT_HEAT.name)?;
+            for p in 0..mass.len() {
+                if phase[p] != ICE || open[p] == 0 {
+                    continue;
+                }
+                let Some(c) = ctx.cell_of(p)? else { continue };
+                for d in [FACES[2], FACES[3]] {
+                    if lat.occupied(c + d) {
+                        continue;
+                    }
+                    for plane in &scene.planes {
+                        let Some(tp) = plane.temperature else {
+                            continue;
+                        };
+                        if !face_on_plane(lat, c, d, std::slice::from_ref(plane)) {
+                            continue;
+                        }
+                        let mat = &scene.objects[object[p] as usize].material;
+                        let (m, cc, tm) = (
+                            mass[p] as f64,
+                            mat.specific_heat as f64,
+                            mat.melting_point as f64,
+                        );
+                        let g = plane.contact_coefficient as f64 * face;
+                        let q = newton_heat(
+                            g,
+                            m * cc,
+                            compensated::value(t[p], tl[p]),
+                            tp as f64,
+                            tm,
+                            dt,
+                        );
+                        deposit(q, m, cc, tm, &mut t[p], &mut tl[p], &mut e[p]);
+                        total += q;
+                    }
+                }
+            }
+        }
+        ctx.ledger_add(ENERGY_ABSORBED, total);
+        Ok(())
+    }
+}

@@ -1,0 +1,6 @@
+//! The ice surface (paper Eq. 4 and Appendix): the density field of the lattice, the sparse grid
+//! it is sampled on, and the marching-cubes isosurface.
+
+pub mod density_field;
+pub mod marching_cubes;
+pub mod sparse_grid;

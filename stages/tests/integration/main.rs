@@ -1,0 +1,13 @@
+//! The physics tests of the built-in stages, one module per topic, linked as one test binary.
+
+mod conduction;
+mod gpu;
+mod melt_rate;
+mod parsers;
+mod radiation;
+mod render;
+mod settling;
+mod surface;
+mod virtual_water;
+mod voxelize;
+mod water;

@@ -1,0 +1,13 @@
+//! The end-to-end tests of the `icemelt` binary and facade, one module per topic, linked as one
+//! test binary.
+
+mod bad_inputs;
+mod cli;
+mod common;
+mod compare;
+mod faults;
+mod hard;
+mod plugins;
+mod resume;
+mod run;
+mod study;

@@ -1,0 +1,425 @@
+//! `icemelt study`: the runner on small sweeps, shards and their merge, refused input, and
+//! the errors of the reference problems falling as their resolution is refined.
+
+use std::path::Path;
+
+use crate::common::*;
+use icemelt::study::{self, Metric, Study};
+
+fn study_file(dir: &Path, text: &str) -> std::path::PathBuf {
+    let p = dir.join("s.ron");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// The cube-in-air reference at three coarse resolutions, 30 frames.
+fn tiny(dir: &Path) -> std::path::PathBuf {
+    let scene = root().join("configs/studies/references/cube_in_air.ron");
+    study_file(
+        dir,
+        &format!(
+            r#"(name: "tiny", scene: "{}", metric: CubeInAir, frames: Some(30),
+                knobs: [(name: "cell", key: "stages.Voxelize.cell", values: ["Size(0.005)", "Size(0.004)", "Size(0.0025)"])])"#,
+            scene.display()
+        ),
+    )
+}
+
+/// Runs the study file `s` into `out` quietly, with `extra` options, and expects success.
+fn study_into(s: &Path, out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "study",
+        s.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
+
+/// The tiny sweep's file, and the directory of its whole (unsharded) results.
+fn tiny_whole(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let s = tiny(dir);
+    let whole = dir.join("whole");
+    study_into(&s, &whole, &[]);
+    (s, whole)
+}
+
+/// The errors of a study result, in point order.
+fn errors(v: serde_json::Value) -> Vec<f64> {
+    v["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["error"].as_f64().unwrap())
+        .collect()
+}
+
+fn results(dir: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("study.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn a_tiny_sweep_writes_its_table_plot_and_json_with_the_pareto_front() {
+    let d = tempfile::tempdir().unwrap();
+    let s = tiny(d.path());
+    let out = d.path().join("out");
+    study_into(&s, &out, &["--jobs", "2"]);
+    for f in ["study.json", "study.csv", "study.md", "study.png"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let v = results(&out);
+    let r = v["results"].as_array().unwrap();
+    assert_eq!(r.len(), 3);
+    let errors: Vec<f64> = r.iter().map(|p| p["error"].as_f64().unwrap()).collect();
+    assert!(
+        errors.iter().all(|e| e.is_finite() && *e > 0.0),
+        "{errors:?}"
+    );
+    // Each Pareto mark agrees with its definition.
+    for (i, p) in r.iter().enumerate() {
+        let (t, e) = (p["ms_per_frame"].as_f64().unwrap(), errors[i]);
+        let dominated = r.iter().enumerate().any(|(j, q)| {
+            let (tj, ej) = (q["ms_per_frame"].as_f64().unwrap(), errors[j]);
+            j != i && tj <= t && ej <= e && (tj < t || ej < e)
+        });
+        assert_eq!(p["pareto"].as_bool().unwrap(), !dominated, "{p}");
+    }
+    let csv = std::fs::read_to_string(out.join("study.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "{csv}");
+    assert!(csv.starts_with("cell,error,ms_per_frame"), "{csv}");
+}
+
+#[test]
+fn shards_merge_into_the_whole_studys_errors() {
+    let d = tempfile::tempdir().unwrap();
+    let (s, whole) = tiny_whole(d.path());
+    let mut files = vec![];
+    for i in 0..2 {
+        let dir = d.path().join(format!("shard{i}"));
+        let shard = format!("{i}/2");
+        study_into(&s, &dir, &["--shard", &shard]);
+        assert!(!dir.join("study.png").exists(), "a shard draws no plot");
+        files.push(dir.join("study.json"));
+    }
+    // Points 0 and 2 in shard 0, point 1 in shard 1.
+    assert_eq!(
+        results(&d.path().join("shard0"))["results"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    let merged = d.path().join("merged");
+    let o = run(&[
+        "study",
+        "--merge",
+        files[0].to_str().unwrap(),
+        files[1].to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(errors(results(&whole)), errors(results(&merged)));
+    assert!(merged.join("study.png").is_file());
+    // One shard alone is refused, naming the missing point.
+    let o = run(&[
+        "study",
+        "--merge",
+        files[1].to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("[0, 2] are in no shard"),
+        "{}",
+        stderr(&o)
+    );
+    // The same shard twice too.
+    let o = run(&[
+        "study",
+        "--merge",
+        files[0].to_str().unwrap(),
+        files[0].to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("in two shards"), "{}", stderr(&o));
+}
+
+#[test]
+fn the_gnu_parallel_example_shards_and_merges_into_the_whole_study() {
+    if !gnu_parallel_available() {
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let (s, whole) = tiny_whole(d.path());
+    let out = d.path().join("parallel");
+    let o = std::process::Command::new("bash")
+        .arg(root().join("scripts/study_parallel.sh"))
+        .args([
+            s.to_str().unwrap(),
+            "3",
+            out.to_str().unwrap(),
+            "--",
+            "-j",
+            "2",
+        ])
+        .env("ICEMELT", env!("CARGO_BIN_EXE_icemelt"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    for i in 0..3 {
+        assert!(out.join(format!("shard_{i}/study.json")).is_file());
+    }
+    assert_eq!(errors(results(&whole)), errors(results(&out)));
+    assert!(out.join("study.png").is_file() && out.join("study.csv").is_file());
+    // A failing shard fails the script.
+    let o = std::process::Command::new("bash")
+        .arg(root().join("scripts/study_parallel.sh"))
+        .args([
+            "/nonexistent.ron",
+            "2",
+            d.path().join("bad").to_str().unwrap(),
+        ])
+        .env("ICEMELT", env!("CARGO_BIN_EXE_icemelt"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+}
+
+#[test]
+fn bad_studies_are_refused_with_the_file_and_what_is_wrong() {
+    let d = tempfile::tempdir().unwrap();
+    let s = study_file(
+        d.path(),
+        "(name: \"x\", scene: \"a.ron\", metric: Cubic, knobs: [])",
+    );
+    let o = run(&["study", s.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(e.contains("s.ron:1:") && e.contains("Cubic"), "{e}");
+    let s = tiny(d.path());
+    for shard in ["3/2", "x", "1/0"] {
+        let o = run(&["study", s.to_str().unwrap(), "--shard", shard]);
+        assert_eq!(o.status.code(), Some(2), "{shard}");
+        assert!(stderr(&o).contains("--shard"), "{}", stderr(&o));
+    }
+    let s = study_file(
+        d.path(),
+        "(name: \"x\", scene: \"a.ron\", metric: CubeInAir, knobs: [])",
+    );
+    let o = run(&["study", s.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("at least one knob"), "{}", stderr(&o));
+    let s = study_file(
+        d.path(),
+        r#"(name: "x", scene: "a.ron", metric: CubeInAir,
+            knobs: [(name: "k", key: "x", values: ["1", "2"], labels: ["one"])])"#,
+    );
+    let o = run(&["study", s.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("knob 'k': 1 labels for 2 values"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn the_dam_break_study_puts_the_incompressible_front_on_martin_and_moyce() {
+    // Two points of configs/studies/water_front.ron: the weakly compressible law at the
+    // baseline's 1 m/s, and the pressure solver at its default tolerance.
+    let d = tempfile::tempdir().unwrap();
+    let scene = root().join("configs/studies/references/dam_break.ron");
+    let s = study_file(
+        d.path(),
+        &format!(
+            r#"(name: "front", scene: "{}", metric: DamBreakFront,
+                knobs: [(name: "model", key: "set", values: [
+                    "stages.SphFluid.pressure=WeaklyCompressible; stages.SphFluid.sound_speed=1",
+                    "stages.SphFluid.pressure=DivergenceFree(())",
+                ], labels: ["WCSPH 1 m/s", "DFSPH"])])"#,
+            scene.display()
+        ),
+    );
+    let out = d.path().join("out");
+    study_into(&s, &out, &[]);
+    let e = errors(results(&out));
+    // RMS of Z / Z_experiment - 1 over T = 0.83 .. 3.35: measured 0.24 and 0.04.
+    assert!(
+        e[1] < 0.1,
+        "the DFSPH front is off the experiment by {}",
+        e[1]
+    );
+    assert!(e[0] > 2.0 * e[1], "{e:?}");
+    let md = std::fs::read_to_string(out.join("study.md")).unwrap();
+    assert!(
+        md.contains("| WCSPH 1 m/s |") && md.contains("| DFSPH |"),
+        "{md}"
+    );
+}
+
+#[test]
+fn shards_partition_the_points() {
+    let s: Study = ron::from_str(
+        r#"(name: "p", scene: "x.ron", metric: EnergyBalance,
+            knobs: [(name: "a", key: "x", values: ["1", "2", "3"]), (name: "b", key: "y", values: ["u", "v"])])"#,
+    )
+    .unwrap();
+    let all = study::points(&s);
+    assert_eq!(all.len(), 6);
+    assert_eq!(
+        all[1].values,
+        vec![("a".into(), "1".into()), ("b".into(), "v".into())]
+    );
+    for n in 1..=7 {
+        let mut seen: Vec<usize> = (0..n)
+            .flat_map(|i| study::shard(all.clone(), (i, n)))
+            .map(|p| p.index)
+            .collect();
+        seen.sort();
+        assert_eq!(seen, (0..6).collect::<Vec<_>>(), "n = {n}");
+    }
+    assert_eq!(s.metric, Metric::EnergyBalance);
+}
+
+/// Errors of a study file's sweep with its knobs' values replaced (in knob order).
+fn sweep_values(file: &str, frames: Option<u32>, values: &[&[&str]]) -> Vec<f64> {
+    let path = root().join(file);
+    let mut s = study::load(&path).unwrap();
+    s.frames = frames.or(s.frames);
+    for (k, v) in s.knobs.iter_mut().zip(values) {
+        k.values = v.iter().map(|x| x.to_string()).collect();
+    }
+    let points = study::points(&s);
+    let r = study::run(&s, path.parent().unwrap(), &points, 1, 2, &|_, _| {}).unwrap();
+    r.iter().map(|p| p.error).collect()
+}
+
+#[test]
+fn the_cube_in_air_error_falls_as_the_lattice_is_refined() {
+    let e = sweep_values("configs/studies/cube_resolution.ron", None, &[]);
+    assert_eq!(e.len(), 5);
+    assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
+    assert!(e[4] < 0.01, "{e:?}");
+}
+
+#[test]
+fn the_sphere_conduction_error_falls_as_space_and_time_are_refined_together() {
+    // dt ~ dx^2: (2 mm, 1 substep) -> (1 mm, 4 substeps); 30 s of the 60.
+    let e = sweep_values(
+        "configs/studies/sphere_conduction.ron",
+        Some(30),
+        &[&[
+            "stages.Voxelize.cell=Size(0.002); substeps=1",
+            "stages.Voxelize.cell=Size(0.001); substeps=4",
+        ]],
+    );
+    assert!(e[1] < 0.6 * e[0], "{e:?}");
+}
+
+#[test]
+fn the_stefan_front_converges_at_first_order_and_the_default_lattice_is_within_its_tolerance() {
+    // The convergence run (`icemelt study configs/studies/stefan.ron`, README "What accuracy
+    // costs"): 6.42e-2, 3.21e-2, 1.63e-2, 8.19e-3 at 2, 1, 0.5, 0.25 mm, first order
+    // (e = 0.032 dx / 1 mm: the enthalpy method's front lags by a third of a cell, a steady
+    // offset), and the Richardson extrapolation of the last two lies 0.07% from the analytic
+    // front at 3600 s, so the reference itself is right and what remains at 1 mm is the
+    // lattice's. Tolerance at the default 1 mm: the measured 3.21e-2 plus 10%.
+    let e = sweep_values(
+        "configs/studies/stefan.ron",
+        None,
+        &[&["Size(0.002)", "Size(0.001)", "Size(0.0005)"], &["0.9"]],
+    );
+    assert!(e[1] < 0.0353, "1 mm: {e:?}");
+    assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
+    for w in e.windows(2) {
+        let order = (w[0] / w[1]).log2();
+        assert!((order - 1.0).abs() < 0.15, "order {order}: {e:?}");
+    }
+}
+
+#[test]
+fn the_surface_volume_error_falls_as_the_lattice_and_the_surface_grid_are_refined() {
+    // `surface.ron` (README "What accuracy costs"): at 2, 1, 0.5 mm the calibrated f gives
+    // 0.124, 0.052, 0.018 and the exact f 0.167, 0.116, 0.076; here the first two of each.
+    let e = sweep_values(
+        "configs/studies/surface.ron",
+        None,
+        &[&["Exact", "Calibrated"], &["Size(0.002)", "Size(0.001)"]],
+    );
+    let (exact, calibrated) = (&e[..2], &e[2..]);
+    assert!(
+        exact[1] < exact[0] && calibrated[1] < calibrated[0],
+        "{e:?}"
+    );
+    assert!(calibrated[1] < 0.6 * exact[1], "{e:?}");
+    assert!(calibrated[1] < 0.06, "{e:?}");
+    // At 1 mm the surface grid's refinement converges too (0.074, 0.052, 0.039 at 1, 2, 4
+    // cells per voxel).
+    let e = sweep_values(
+        "configs/studies/surface_refine.ron",
+        None,
+        &[&["Calibrated"], &["1", "2", "4"]],
+    );
+    assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
+}
+
+#[test]
+fn the_photon_noise_falls_as_the_photon_count_grows() {
+    // Against 64,000 photons per step, 6 frames: each 4x more photons should halve the
+    // Monte Carlo error (N^-1/2); measured 4.3e-2, 1.4e-2, 5.3e-3 (ratios 3.0, 2.7). The
+    // reference's own noise is 1/4 of the 4,000-photon point's.
+    let e = sweep_values(
+        "configs/studies/photons.ron",
+        Some(6),
+        &[&["250", "1000", "4000", "64000"]],
+    );
+    assert_eq!(e[3], 0.0, "{e:?}");
+    for w in e[..3].windows(2) {
+        assert!(w[1] < w[0] / 1.5, "{e:?}");
+    }
+}
+
+#[test]
+fn the_sphere_in_air_error_falls_as_the_lattice_is_refined() {
+    // 5, 10, 15, 20 voxels across the radius: 3.60e-2, 2.58e-2, 1.64e-2, 1.61e-2.
+    let e = sweep_values("configs/studies/sphere_in_air.ron", None, &[]);
+    assert_eq!(e.len(), 4);
+    assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
+    assert!(e[3] < 0.02, "{e:?}");
+}
+
+#[test]
+fn the_slab_conduction_error_falls_as_space_and_time_are_refined_together() {
+    // The cube with held faces (three slabs): 2 mm with 1 substep, then 1 mm with 4; the
+    // study goes on to 0.5 mm with 16: 0.162, 0.067, 0.031 (first order).
+    let e = sweep_values(
+        "configs/studies/cube_conduction.ron",
+        None,
+        &[&[
+            "stages.Voxelize.cell=Size(0.002); substeps=1",
+            "stages.Voxelize.cell=Size(0.001); substeps=4",
+        ]],
+    );
+    assert!(e[1] < 0.5 * e[0], "{e:?}");
+}
+
+#[test]
+fn mass_and_energy_are_conserved_to_round_off_in_every_method_and_source() {
+    let mass = sweep_values(
+        "configs/studies/conservation.ron",
+        Some(30),
+        &[&["../default.ron", "../cube_iudn10.ron"]],
+    );
+    assert!(mass.iter().all(|&e| e < 1e-12), "{mass:?}");
+    let energy = sweep_values(
+        "configs/studies/energy.ron",
+        Some(30),
+        &[&["references/cube_panel.ron", "references/stefan.ron"]],
+    );
+    assert!(energy.iter().all(|&e| e < 1e-6), "{energy:?}");
+}
