@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use glam::IVec3;
 
 use crate::error::StageError;
-use crate::field::{Element, Value};
+use crate::field::{Element, Field, Value};
 use crate::lattice::Lattice;
 use crate::report::FrameRecord;
 use crate::residency::{DeviceStore, Transfers};
@@ -261,9 +261,22 @@ impl<'a> StageCtx<'a> {
         }
     }
 
-    /// Shared access to a declared field's host copy. On the device side only while the host
-    /// copy is fresh (a column the device wrote is read through [`StageCtx::device_binding`]).
-    pub fn read<T: Element>(&self, field: &str) -> Result<Ref<'_, [T]>, StageError> {
+    /// Shared access to a declared field's host copy, typed by its handle. On the device side
+    /// only while the host copy is fresh (a column the device wrote is read through
+    /// [`StageCtx::device_binding`]).
+    pub fn read<T: Element>(&self, field: &Field<T>) -> Result<Ref<'_, [T]>, StageError> {
+        self.read_named(field.name)
+    }
+
+    /// Exclusive access to a declared written field's host copy, typed by its handle (host
+    /// side only: a device stage writes the device mirror).
+    pub fn write<T: Element>(&self, field: &Field<T>) -> Result<RefMut<'_, [T]>, StageError> {
+        self.write_named(field.name)
+    }
+
+    /// [`StageCtx::read`] by name, for a field whose type is only known at run time (a field
+    /// the scene names); a wrong `T` is an error, not a compile failure.
+    pub fn read_named<T: Element>(&self, field: &str) -> Result<Ref<'_, [T]>, StageError> {
         self.check_read(Key::field(field))?;
         if self.device.is_some() && self.store.freshness(field)?.host_stale() {
             return Err(StageError::Other(format!(
@@ -274,9 +287,8 @@ impl<'a> StageCtx<'a> {
         Ok(self.store.read(field)?)
     }
 
-    /// Exclusive access to a declared written field's host copy (host side only: a device
-    /// stage writes the device mirror).
-    pub fn write<T: Element>(&self, field: &str) -> Result<RefMut<'_, [T]>, StageError> {
+    /// [`StageCtx::write`] by name (see [`StageCtx::read_named`]).
+    pub fn write_named<T: Element>(&self, field: &str) -> Result<RefMut<'_, [T]>, StageError> {
         self.check_write(Key::field(field))?;
         if self.device.is_some() {
             return Err(StageError::Other(format!(

@@ -4,6 +4,8 @@
 //! a [`FieldSpec`]; the store creates each column once, and every later declaration of the
 //! same name must agree on the type.
 
+use std::marker::PhantomData;
+
 use glam::Vec3;
 use serde::{Deserialize, Serialize};
 
@@ -85,6 +87,99 @@ impl FieldSpec {
             doc,
             default: Value::U32(default),
         }
+    }
+}
+
+/// A typed handle on a particle field, declared once as a constant: its [`FieldSpec`] (name,
+/// unit, meaning, default) and, in its type, the element type of its column. Declaring it in a
+/// stage's [`StageInfo`](crate::StageInfo) (`.reads(&[&MASS])`) registers the spec, and
+/// `ctx.read(&MASS)` gives a `[f32]` slice: a mistyped access does not compile.
+pub struct Field<T> {
+    spec: FieldSpec,
+    _element: PhantomData<fn() -> T>,
+}
+
+impl<T> Clone for Field<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Field<T> {}
+
+impl<T> std::fmt::Debug for Field<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.spec.fmt(f)
+    }
+}
+
+impl Field<f32> {
+    /// A scalar `f32` field with a default value.
+    pub const fn f32(
+        name: &'static str,
+        unit: &'static str,
+        doc: &'static str,
+        default: f32,
+    ) -> Self {
+        Field::of(FieldSpec::f32(name, unit, doc, default))
+    }
+}
+
+impl Field<Vec3> {
+    /// A `Vec3` field defaulting to zero.
+    pub const fn vec3(name: &'static str, unit: &'static str, doc: &'static str) -> Self {
+        Field::of(FieldSpec::vec3(name, unit, doc))
+    }
+}
+
+impl Field<u32> {
+    /// A `u32` field with a default value.
+    pub const fn u32(
+        name: &'static str,
+        unit: &'static str,
+        doc: &'static str,
+        default: u32,
+    ) -> Self {
+        Field::of(FieldSpec::u32(name, unit, doc, default))
+    }
+}
+
+impl<T> Field<T> {
+    const fn of(spec: FieldSpec) -> Self {
+        Field {
+            spec,
+            _element: PhantomData,
+        }
+    }
+    /// Its declaration.
+    pub const fn spec(&self) -> FieldSpec {
+        self.spec
+    }
+}
+
+impl<T> std::ops::Deref for Field<T> {
+    type Target = FieldSpec;
+    fn deref(&self) -> &FieldSpec {
+        &self.spec
+    }
+}
+
+/// Anything that declares a field: a typed [`Field`], or a bare [`FieldSpec`] (for fields
+/// whose type is only known at run time). What [`StageInfo::reads`](crate::StageInfo::reads)
+/// and its siblings take.
+pub trait Declares {
+    /// The field's declaration.
+    fn field_spec(&self) -> FieldSpec;
+}
+
+impl<T> Declares for Field<T> {
+    fn field_spec(&self) -> FieldSpec {
+        self.spec
+    }
+}
+
+impl Declares for FieldSpec {
+    fn field_spec(&self) -> FieldSpec {
+        *self
     }
 }
 

@@ -29,7 +29,7 @@ pub mod store;
 
 pub use context::{Paths, SetupCtx, StageCtx, Time};
 pub use error::{Error, GraphError, SceneError, StageError};
-pub use field::{FieldKind, FieldSpec, Value};
+pub use field::{Declares, Field, FieldKind, FieldSpec, Value};
 pub use lattice::Lattice;
 pub use registry::{Origin, Registry};
 pub use scheduler::Simulation;

@@ -361,11 +361,15 @@ pub fn plan_copies(
 mod tests {
     use super::*;
 
+    /// A stage reading and writing the fields named (only the names matter here).
+    fn named(group: &'static str, reads: &[&str], writes: &[&str]) -> StageInfo {
+        let i = StageInfo::new(group).rate(Rate::Substep);
+        let i = reads.iter().fold(i, |i, r| i.read_key(Key::field(r)));
+        writes.iter().fold(i, |i, w| i.write_key(Key::field(w)))
+    }
+
     fn info(reads: &[&str], writes: &[&str]) -> StageInfo {
-        let mut i = StageInfo::new("g")
-            .rate(Rate::Substep)
-            .reads(reads)
-            .writes(writes);
+        let mut i = named("g", reads, writes);
         i.gpu = true;
         i
     }
@@ -374,10 +378,7 @@ mod tests {
     fn copies_only_where_a_side_touches_a_column_last_written_on_the_other() {
         let heat = info(&["t", "m"], &["t"]);
         let cond = info(&["t", "m"], &["t"]);
-        let phase = StageInfo::new("p")
-            .rate(Rate::Substep)
-            .reads(&["t", "v"])
-            .writes(&["v"]);
+        let phase = named("p", &["t", "v"], &["v"]);
         let stages = vec![
             ("Heat".to_string(), &heat, Side::Device),
             ("Cond".to_string(), &cond, Side::Device),
@@ -396,10 +397,7 @@ mod tests {
             }]
         );
         // A host writer of t between the device stages: a download before it, an upload after.
-        let warm = StageInfo::new("w")
-            .rate(Rate::Substep)
-            .reads(&["t"])
-            .writes(&["t"]);
+        let warm = named("w", &["t"], &["t"]);
         let stages = vec![
             ("Heat".to_string(), &heat, Side::Device),
             ("Warm".to_string(), &warm, Side::Host),

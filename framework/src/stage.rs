@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use crate::context::{SetupCtx, StageCtx};
 use crate::error::StageError;
-use crate::field::FieldSpec;
+use crate::field::{Declares, FieldSpec};
 
 /// Something a stage reads or writes. Declarations are the contract: the scheduler orders,
 /// prunes and (later) moves data between host and device from them, and a stage's context
@@ -143,19 +143,32 @@ impl StageInfo {
         self.gpu = true;
         self
     }
-    /// Adds read fields.
-    pub fn reads(mut self, fields: &[&str]) -> Self {
-        self.reads.extend(fields.iter().map(|f| Key::field(f)));
+    /// Adds read fields, registering their specs.
+    pub fn reads(mut self, fields: &[&dyn Declares]) -> Self {
+        for f in fields {
+            let spec = f.field_spec();
+            self.reads.push(Key::field(spec.name));
+            self.declare(spec);
+        }
         self
     }
-    /// Adds written fields.
-    pub fn writes(mut self, fields: &[&str]) -> Self {
-        self.writes.extend(fields.iter().map(|f| Key::field(f)));
+    /// Adds written fields, registering their specs.
+    pub fn writes(mut self, fields: &[&dyn Declares]) -> Self {
+        for f in fields {
+            let spec = f.field_spec();
+            self.writes.push(Key::field(spec.name));
+            self.declare(spec);
+        }
         self
     }
     /// Adds read-modify-write fields (listed in both reads and writes).
-    pub fn updates(self, fields: &[&str]) -> Self {
+    pub fn updates(self, fields: &[&dyn Declares]) -> Self {
         self.reads(fields).writes(fields)
+    }
+    fn declare(&mut self, spec: FieldSpec) {
+        if !self.fields.iter().any(|s| s.name == spec.name) {
+            self.fields.push(spec);
+        }
     }
     /// Adds a read key.
     pub fn read_key(mut self, key: Key) -> Self {
@@ -167,9 +180,12 @@ impl StageInfo {
         self.writes.push(key);
         self
     }
-    /// Declares fields that must exist.
-    pub fn fields(mut self, specs: &[FieldSpec]) -> Self {
-        self.fields.extend_from_slice(specs);
+    /// Declares fields that must exist without reading or writing them (a field only an
+    /// exporter or a later plugin reads by name).
+    pub fn fields(mut self, fields: &[&dyn Declares]) -> Self {
+        for f in fields {
+            self.declare(f.field_spec());
+        }
         self
     }
     /// Sets the effect.

@@ -7,14 +7,14 @@ use std::path::PathBuf;
 use icemelt_framework::registry::{Origin, Registry};
 use icemelt_framework::scene::load_text;
 use icemelt_framework::{
-    FieldSpec, ParamDoc, SetupCtx, Simulation, Stage, StageCtx, StageError, StageInfo, StageType,
+    Field, ParamDoc, SetupCtx, Simulation, Stage, StageCtx, StageError, StageInfo, StageType,
 };
 use serde::{Deserialize, Serialize};
 
-const HEAT: FieldSpec = FieldSpec::f32("heat", "J", "test heat", 0.0);
-const COLD: FieldSpec = FieldSpec::f32("cold", "J", "test cold", 0.0);
+const HEAT: Field<f32> = Field::f32("heat", "J", "test heat", 0.0);
+const COLD: Field<f32> = Field::f32("cold", "J", "test cold", 0.0);
 /// A field of the store that only the report declares.
-const ELSEWHERE: FieldSpec = FieldSpec::f32("elsewhere", "J", "test field of another stage", 0.0);
+const ELSEWHERE: Field<f32> = Field::f32("elsewhere", "J", "test field of another stage", 0.0);
 
 /// Reads `heat`, writes `cold`; in its run it tries the access named by `attempt`.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -31,10 +31,7 @@ impl StageType for Sneaky {
 #[typetag::serde]
 impl Stage for Sneaky {
     fn info(&self) -> StageInfo {
-        StageInfo::new("test")
-            .reads(&[HEAT.name])
-            .writes(&[COLD.name])
-            .fields(&[HEAT, COLD])
+        StageInfo::new("test").reads(&[&HEAT]).writes(&[&COLD])
     }
     fn init(&mut self, setup: &mut SetupCtx<'_>) -> Result<(), StageError> {
         setup
@@ -46,14 +43,14 @@ impl Stage for Sneaky {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         match self.attempt.as_str() {
             "declared" => {
-                let h = ctx.read::<f32>(HEAT.name)?[0];
-                ctx.write::<f32>(COLD.name)?[0] = -h;
+                let h = ctx.read(&HEAT)?[0];
+                ctx.write(&COLD)?[0] = -h;
             }
             "read_undeclared" => {
-                ctx.read::<f32>(ELSEWHERE.name)?;
+                ctx.read(&ELSEWHERE)?;
             }
             "write_read_only" => {
-                ctx.write::<f32>(HEAT.name)?;
+                ctx.write(&HEAT)?;
             }
             "whole_store" => {
                 ctx.store()?;
@@ -82,8 +79,7 @@ impl Stage for Quiet {
     fn info(&self) -> StageInfo {
         StageInfo::new("output")
             .output("report")
-            .reads(&[COLD.name, ELSEWHERE.name])
-            .fields(&[ELSEWHERE])
+            .reads(&[&COLD, &ELSEWHERE])
     }
     fn run(&mut self, _: &mut StageCtx<'_>) -> Result<(), StageError> {
         Ok(())

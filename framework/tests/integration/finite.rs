@@ -6,11 +6,11 @@ use std::path::PathBuf;
 use icemelt_framework::registry::{Origin, Registry};
 use icemelt_framework::scene::load_text;
 use icemelt_framework::{
-    FieldSpec, ParamDoc, SetupCtx, Simulation, Stage, StageCtx, StageError, StageInfo, StageType,
+    Field, ParamDoc, SetupCtx, Simulation, Stage, StageCtx, StageError, StageInfo, StageType,
 };
 use serde::{Deserialize, Serialize};
 
-const HEAT: FieldSpec = FieldSpec::f32("heat", "J", "test heat", 0.0);
+const HEAT: Field<f32> = Field::f32("heat", "J", "test heat", 0.0);
 
 /// Divides by `(poison_at - frame)`: infinite at frame `poison_at`.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -27,7 +27,7 @@ impl StageType for Divider {
 #[typetag::serde]
 impl Stage for Divider {
     fn info(&self) -> StageInfo {
-        StageInfo::new("test").updates(&[HEAT.name]).fields(&[HEAT])
+        StageInfo::new("test").updates(&[&HEAT])
     }
     fn init(&mut self, setup: &mut SetupCtx<'_>) -> Result<(), StageError> {
         for _ in 0..3 {
@@ -40,7 +40,7 @@ impl Stage for Divider {
     }
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let frame = ctx.time().frame;
-        let mut h = ctx.write::<f32>(HEAT.name)?;
+        let mut h = ctx.write(&HEAT)?;
         h[1] = 1.0 / (self.poison_at as f32 - frame as f32);
         Ok(())
     }
@@ -59,9 +59,7 @@ impl StageType for Quiet {
 #[typetag::serde]
 impl Stage for Quiet {
     fn info(&self) -> StageInfo {
-        StageInfo::new("output")
-            .output("report")
-            .reads(&[HEAT.name])
+        StageInfo::new("output").output("report").reads(&[&HEAT])
     }
     fn run(&mut self, _: &mut StageCtx<'_>) -> Result<(), StageError> {
         Ok(())

@@ -124,17 +124,8 @@ impl Stage for HairDryer {
             .effect("air")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
-            .reads(&[PHASE.name, POSITION.name, MASS.name, OBJECT.name])
-            .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
-            .fields(&[
-                PHASE,
-                POSITION,
-                MASS,
-                OBJECT,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                LATENT_HEAT,
-            ])
+            .reads(&[&PHASE, &POSITION, &MASS, &OBJECT])
+            .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -182,10 +173,7 @@ impl Stage for HairDryer {
         let objects = &ctx.scene().objects;
         // Conductance per particle, W/K, from its air faces inside the jet.
         let g: Vec<f64> = {
-            let (phase, pos) = (
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<Vec3>(POSITION.name)?,
-            );
+            let (phase, pos) = (ctx.read(&PHASE)?, ctx.read(&POSITION)?);
             (0..phase.len())
                 .map(|p| {
                     let Ok(Some(c)) = ctx.cell_of(p) else {
@@ -205,10 +193,10 @@ impl Stage for HairDryer {
         let tj = self.temperature as f64;
         let mut total = 0.0;
         {
-            let (mass, object) = (ctx.read::<f32>(MASS.name)?, ctx.read::<u32>(OBJECT.name)?);
-            let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
-            let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-            let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+            let (mass, object) = (ctx.read(&MASS)?, ctx.read(&OBJECT)?);
+            let mut temp = ctx.write(&TEMPERATURE)?;
+            let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
+            let mut latent = ctx.write(&LATENT_HEAT)?;
             for p in 0..g.len() {
                 if g[p] == 0.0 {
                     continue;

@@ -87,37 +87,20 @@ impl Stage for DirectConversion {
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .write_key(Key::Particles)
-            .reads(&[OBJECT.name, PHASE.name, POSITION.name])
+            .reads(&[&OBJECT, &PHASE, &POSITION])
             .updates(&[
-                LATENT_HEAT.name,
-                TEMPERATURE.name,
-                TEMPERATURE_LO.name,
-                ICE_VOLUME.name,
-                ICE_VOLUME_LO.name,
-                MASS.name,
-                VIRTUAL_WATER.name,
-                VIRTUAL_WATER_LO.name,
-                OPEN_FACES.name,
-                AIR_FACES.name,
+                &LATENT_HEAT,
+                &TEMPERATURE,
+                &TEMPERATURE_LO,
+                &ICE_VOLUME,
+                &ICE_VOLUME_LO,
+                &MASS,
+                &VIRTUAL_WATER,
+                &VIRTUAL_WATER_LO,
+                &OPEN_FACES,
+                &AIR_FACES,
             ])
-            .writes(&[VELOCITY.name, AGE.name])
-            .fields(&[
-                OBJECT,
-                PHASE,
-                POSITION,
-                LATENT_HEAT,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                ICE_VOLUME,
-                ICE_VOLUME_LO,
-                MASS,
-                VIRTUAL_WATER,
-                VIRTUAL_WATER_LO,
-                OPEN_FACES,
-                AIR_FACES,
-                VELOCITY,
-                AGE,
-            ])
+            .writes(&[&VELOCITY, &AGE])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -133,7 +116,7 @@ impl Stage for DirectConversion {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        match ctx.read::<f32>(LATENT_HEAT.name) {
+        match ctx.read(&LATENT_HEAT) {
             Ok(e) if !e.iter().any(|&x| x > 0.0) => Activity::Skip("no latent heat absorbed"),
             _ => Activity::Run,
         }
@@ -148,16 +131,16 @@ impl Stage for DirectConversion {
         let mut todo: Vec<Conversion> = vec![];
         {
             let (object, phase, latent, temp, temp_lo, volume, volume_lo, mass, z, z_lo) = (
-                ctx.read::<u32>(OBJECT.name)?,
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<f32>(LATENT_HEAT.name)?,
-                ctx.read::<f32>(TEMPERATURE.name)?,
-                ctx.read::<f32>(TEMPERATURE_LO.name)?,
-                ctx.read::<f32>(ICE_VOLUME.name)?,
-                ctx.read::<f32>(ICE_VOLUME_LO.name)?,
-                ctx.read::<f32>(MASS.name)?,
-                ctx.read::<f32>(VIRTUAL_WATER.name)?,
-                ctx.read::<f32>(VIRTUAL_WATER_LO.name)?,
+                ctx.read(&OBJECT)?,
+                ctx.read(&PHASE)?,
+                ctx.read(&LATENT_HEAT)?,
+                ctx.read(&TEMPERATURE)?,
+                ctx.read(&TEMPERATURE_LO)?,
+                ctx.read(&ICE_VOLUME)?,
+                ctx.read(&ICE_VOLUME_LO)?,
+                ctx.read(&MASS)?,
+                ctx.read(&VIRTUAL_WATER)?,
+                ctx.read(&VIRTUAL_WATER_LO)?,
             );
             for p in 0..phase.len() {
                 if phase[p] != ICE || latent[p] <= 0.0 {
@@ -198,8 +181,8 @@ impl Stage for DirectConversion {
             .filter_map(|&p| ctx.cell_of(p).transpose())
             .collect::<Result<_, _>>()?;
         {
-            let mut open = ctx.write::<u32>(OPEN_FACES.name)?;
-            let mut air = ctx.write::<u32>(AIR_FACES.name)?;
+            let mut open = ctx.write(&OPEN_FACES)?;
+            let mut air = ctx.write(&AIR_FACES)?;
             reclassify_around(lat, &cells, &planes, is_gone, &mut open, &mut air);
         }
         let spacing = lat.spacing;

@@ -89,7 +89,7 @@ impl IceWaterAttraction {
             .lattice()?
             .ok_or_else(|| StageError::Other("IceWaterAttraction needs the ice lattice".into()))?;
         let (k_ice, k_water, r, floor_d2) = self.constants(ctx, lat.spacing);
-        let water = water_indices(&ctx.read::<u32>(PHASE.name)?);
+        let water = water_indices(&ctx.read(&PHASE)?);
         let nw = water.len();
         let mut p: Vec<u8> = vec![];
         for v in [lat.origin.x, lat.origin.y, lat.origin.z, lat.spacing] {
@@ -160,9 +160,8 @@ impl Stage for IceWaterAttraction {
             .effect("drops")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
-            .reads(&[PHASE.name, POSITION.name])
-            .writes(&[EXTERNAL_ACCEL.name])
-            .fields(&[PHASE, POSITION, EXTERNAL_ACCEL])
+            .reads(&[&PHASE, &POSITION])
+            .writes(&[&EXTERNAL_ACCEL])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -189,7 +188,7 @@ impl Stage for IceWaterAttraction {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        match ctx.read::<u32>(PHASE.name) {
+        match ctx.read(&PHASE) {
             Ok(ph) if !ph.contains(&WATER) => Activity::Skip("no water particles"),
             _ => Activity::Run,
         }
@@ -206,10 +205,7 @@ impl Stage for IceWaterAttraction {
         let dx = lat.spacing;
         let (k_ice, k_water, r, floor_d2) = self.constants(ctx, dx);
         let reach = self.radius.ceil() as i32;
-        let (phase_col, pos_col) = (
-            ctx.read::<u32>(PHASE.name)?,
-            ctx.read::<Vec3>(POSITION.name)?,
-        );
+        let (phase_col, pos_col) = (ctx.read(&PHASE)?, ctx.read(&POSITION)?);
         let (phase, pos): (&[u32], &[Vec3]) = (&phase_col, &pos_col);
         let water: Vec<usize> = (0..phase.len()).filter(|&i| phase[i] == WATER).collect();
         let wx: Vec<Vec3> = water.iter().map(|&i| pos[i]).collect();
@@ -298,7 +294,7 @@ impl Stage for IceWaterAttraction {
             .collect();
         drop((phase_col, pos_col));
 
-        let mut ext = ctx.write::<Vec3>(EXTERNAL_ACCEL.name)?;
+        let mut ext = ctx.write(&EXTERNAL_ACCEL)?;
         for (&k, a) in grid.sorted.iter().zip(acc) {
             ext[water[k as usize]] = a;
         }

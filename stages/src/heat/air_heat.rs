@@ -188,17 +188,8 @@ impl Stage for AirHeat {
             .effect("air")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
-            .reads(&[AIR_FACES.name, MASS.name, OBJECT.name, PHASE.name])
-            .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
-            .fields(&[
-                AIR_FACES,
-                MASS,
-                OBJECT,
-                PHASE,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                LATENT_HEAT,
-            ])
+            .reads(&[&AIR_FACES, &MASS, &OBJECT, &PHASE])
+            .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -243,7 +234,7 @@ impl Stage for AirHeat {
             if self.area == AreaModel::Normal {
                 self.normals.update(lat);
             }
-            let faces = ctx.read::<u32>(AIR_FACES.name)?;
+            let faces = ctx.read(&AIR_FACES)?;
             (0..ctx.len())
                 .map(|p| match (self.area, faces[p], ctx.cell_of(p)) {
                     (AreaModel::Normal, f, Ok(Some(c))) if f > 0 => self.normals.factor(c),
@@ -252,16 +243,12 @@ impl Stage for AirHeat {
                 .collect()
         };
         let total: f64 = {
-            let (faces_col, mass_col) = (
-                ctx.read::<u32>(AIR_FACES.name)?,
-                ctx.read::<f32>(MASS.name)?,
-            );
-            let (object_col, phase_col) =
-                (ctx.read::<u32>(OBJECT.name)?, ctx.read::<u32>(PHASE.name)?);
+            let (faces_col, mass_col) = (ctx.read(&AIR_FACES)?, ctx.read(&MASS)?);
+            let (object_col, phase_col) = (ctx.read(&OBJECT)?, ctx.read(&PHASE)?);
             let (faces, mass, object, phase) = (&*faces_col, &*mass_col, &*object_col, &*phase_col);
-            let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
-            let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-            let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+            let mut temp = ctx.write(&TEMPERATURE)?;
+            let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
+            let mut latent = ctx.write(&LATENT_HEAT)?;
             let chunk = 4096;
             let partial: Vec<f64> = (
                 temp.par_chunks_mut(chunk),

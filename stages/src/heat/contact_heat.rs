@@ -37,17 +37,8 @@ impl Stage for ContactHeat {
             .effect("contact")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
-            .reads(&[MASS.name, OBJECT.name, PHASE.name, OPEN_FACES.name])
-            .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
-            .fields(&[
-                MASS,
-                OBJECT,
-                PHASE,
-                OPEN_FACES,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                LATENT_HEAT,
-            ])
+            .reads(&[&MASS, &OBJECT, &PHASE, &OPEN_FACES])
+            .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT])
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
@@ -73,14 +64,14 @@ impl Stage for ContactHeat {
         let mut total = 0.0;
         {
             let (mass, object, phase, open) = (
-                ctx.read::<f32>(MASS.name)?,
-                ctx.read::<u32>(OBJECT.name)?,
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<u32>(OPEN_FACES.name)?,
+                ctx.read(&MASS)?,
+                ctx.read(&OBJECT)?,
+                ctx.read(&PHASE)?,
+                ctx.read(&OPEN_FACES)?,
             );
-            let mut t = ctx.write::<f32>(TEMPERATURE.name)?;
-            let mut tl = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-            let mut e = ctx.write::<f32>(LATENT_HEAT.name)?;
+            let mut t = ctx.write(&TEMPERATURE)?;
+            let mut tl = ctx.write(&TEMPERATURE_LO)?;
+            let mut e = ctx.write(&LATENT_HEAT)?;
             for p in 0..mass.len() {
                 if phase[p] != ICE || open[p] == 0 {
                     continue;

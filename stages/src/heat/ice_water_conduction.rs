@@ -104,17 +104,8 @@ impl Stage for IceWaterConduction {
             .effect("conduction")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
-            .reads(&[PHASE.name, POSITION.name, MASS.name, OBJECT.name])
-            .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
-            .fields(&[
-                PHASE,
-                POSITION,
-                MASS,
-                OBJECT,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                LATENT_HEAT,
-            ])
+            .reads(&[&PHASE, &POSITION, &MASS, &OBJECT])
+            .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -124,7 +115,7 @@ impl Stage for IceWaterConduction {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        match ctx.read::<u32>(PHASE.name) {
+        match ctx.read(&PHASE) {
             Ok(ph) if !ph.contains(&WATER) => Activity::Skip("no water particles"),
             _ => Activity::Run,
         }
@@ -139,16 +130,13 @@ impl Stage for IceWaterConduction {
         let r2 = (self.radius * dx) * (self.radius * dx);
         let dt = ctx.thermal_dt();
         let reach = self.radius.ceil() as i32;
-        let (phase_col, pos_col) = (
-            ctx.read::<u32>(PHASE.name)?,
-            ctx.read::<Vec3>(POSITION.name)?,
-        );
-        let (mass_col, object_col) = (ctx.read::<f32>(MASS.name)?, ctx.read::<u32>(OBJECT.name)?);
+        let (phase_col, pos_col) = (ctx.read(&PHASE)?, ctx.read(&POSITION)?);
+        let (mass_col, object_col) = (ctx.read(&MASS)?, ctx.read(&OBJECT)?);
         let (phase, pos, mass, object): (&[u32], &[Vec3], &[f32], &[u32]) =
             (&phase_col, &pos_col, &mass_col, &object_col);
-        let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
-        let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-        let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+        let mut temp = ctx.write(&TEMPERATURE)?;
+        let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
+        let mut latent = ctx.write(&LATENT_HEAT)?;
         let t: Vec<f64> = (0..phase.len())
             .map(|p| compensated::value(temp[p], temp_lo[p]))
             .collect();

@@ -73,16 +73,8 @@ macro_rules! radiation_stage {
                     .effect("radiation")
                     .rate(Rate::Substep)
                     .read_key(Key::Particles)
-                    .reads(&[MASS.name, OBJECT.name, PHASE.name])
-                    .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
-                    .fields(&[
-                        MASS,
-                        OBJECT,
-                        PHASE,
-                        TEMPERATURE,
-                        TEMPERATURE_LO,
-                        LATENT_HEAT,
-                    ])
+                    .reads(&[&MASS, &OBJECT, &PHASE])
+                    .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT])
             }
 
             fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -332,14 +324,10 @@ fn radiate(
     let objects = &ctx.scene().objects;
     let mut absorbed = 0.0;
     {
-        let (mass, object, phase) = (
-            ctx.read::<f32>(MASS.name)?,
-            ctx.read::<u32>(OBJECT.name)?,
-            ctx.read::<u32>(PHASE.name)?,
-        );
-        let mut t = ctx.write::<f32>(TEMPERATURE.name)?;
-        let mut tl = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-        let mut e = ctx.write::<f32>(LATENT_HEAT.name)?;
+        let (mass, object, phase) = (ctx.read(&MASS)?, ctx.read(&OBJECT)?, ctx.read(&PHASE)?);
+        let mut t = ctx.write(&TEMPERATURE)?;
+        let mut tl = ctx.write(&TEMPERATURE_LO)?;
+        let mut e = ctx.write(&LATENT_HEAT)?;
         for (p, &q) in tally.absorbed.iter().enumerate() {
             if q > 0.0 && phase[p] == ICE {
                 let mat = &objects[object[p] as usize].material;

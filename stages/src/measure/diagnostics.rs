@@ -2,7 +2,6 @@
 //! `rho_ice sum V + rho_water (sum Z + water particles)` and the energy balance
 //! (heat absorbed = sensible + latent heat stored), accumulated in f64 every frame.
 
-use icemelt_framework::glam::Vec3;
 use icemelt_framework::report::OUTPUT_GROUP;
 use icemelt_framework::{Key, ParamDoc, Stage, StageCtx, StageError, StageInfo, StageType};
 use serde::{Deserialize, Serialize};
@@ -62,17 +61,17 @@ impl Diagnostics {
     /// Computes the totals of the current state.
     pub fn totals(ctx: &StageCtx<'_>) -> Result<Totals, StageError> {
         let objects = &ctx.scene().objects;
-        let phase = ctx.read::<u32>(PHASE.name)?;
-        let volume = ctx.read::<f32>(ICE_VOLUME.name)?;
-        let volume_lo = ctx.read::<f32>(ICE_VOLUME_LO.name)?;
-        let water = ctx.read::<f32>(VIRTUAL_WATER.name)?;
-        let water_lo = ctx.read::<f32>(VIRTUAL_WATER_LO.name)?;
-        let mass = ctx.read::<f32>(MASS.name)?;
-        let temp = ctx.read::<f32>(TEMPERATURE.name)?;
-        let temp_lo = ctx.read::<f32>(TEMPERATURE_LO.name)?;
-        let latent = ctx.read::<f32>(LATENT_HEAT.name)?;
-        let object = ctx.read::<u32>(OBJECT.name)?;
-        let position = ctx.read::<Vec3>(POSITION.name)?;
+        let phase = ctx.read(&PHASE)?;
+        let volume = ctx.read(&ICE_VOLUME)?;
+        let volume_lo = ctx.read(&ICE_VOLUME_LO)?;
+        let water = ctx.read(&VIRTUAL_WATER)?;
+        let water_lo = ctx.read(&VIRTUAL_WATER_LO)?;
+        let mass = ctx.read(&MASS)?;
+        let temp = ctx.read(&TEMPERATURE)?;
+        let temp_lo = ctx.read(&TEMPERATURE_LO)?;
+        let latent = ctx.read(&LATENT_HEAT)?;
+        let object = ctx.read(&OBJECT)?;
+        let position = ctx.read(&POSITION)?;
         let mut t = Totals {
             t_range: (f64::INFINITY, f64::NEG_INFINITY),
             ..Default::default()
@@ -133,30 +132,17 @@ impl Stage for Diagnostics {
             .output("report")
             .read_key(Key::Particles)
             .reads(&[
-                PHASE.name,
-                ICE_VOLUME.name,
-                ICE_VOLUME_LO.name,
-                VIRTUAL_WATER.name,
-                VIRTUAL_WATER_LO.name,
-                MASS.name,
-                TEMPERATURE.name,
-                TEMPERATURE_LO.name,
-                LATENT_HEAT.name,
-                OBJECT.name,
-                POSITION.name,
-            ])
-            .fields(&[
-                POSITION,
-                PHASE,
-                ICE_VOLUME,
-                ICE_VOLUME_LO,
-                VIRTUAL_WATER,
-                VIRTUAL_WATER_LO,
-                MASS,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                LATENT_HEAT,
-                OBJECT,
+                &PHASE,
+                &ICE_VOLUME,
+                &ICE_VOLUME_LO,
+                &VIRTUAL_WATER,
+                &VIRTUAL_WATER_LO,
+                &MASS,
+                &TEMPERATURE,
+                &TEMPERATURE_LO,
+                &LATENT_HEAT,
+                &OBJECT,
+                &POSITION,
             ])
     }
 

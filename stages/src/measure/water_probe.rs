@@ -152,24 +152,17 @@ impl Stage for WaterProbe {
         StageInfo::new(OUTPUT_GROUP)
             .output("report")
             .read_key(Key::Particles)
-            .reads(&[
-                PHASE.name,
-                POSITION.name,
-                MASS.name,
-                DENSITY.name,
-                PRESSURE.name,
-            ])
-            .fields(&[PHASE, POSITION, MASS, DENSITY, PRESSURE])
+            .reads(&[&PHASE, &POSITION, &MASS, &DENSITY, &PRESSURE])
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let g = {
-            let phase = ctx.read::<u32>(PHASE.name)?;
+            let phase = ctx.read(&PHASE)?;
             let (pos, mass, rho, p) = (
-                ctx.read::<Vec3>(POSITION.name)?,
-                ctx.read::<f32>(MASS.name)?,
-                ctx.read::<f32>(DENSITY.name)?,
-                ctx.read::<f32>(PRESSURE.name)?,
+                ctx.read(&POSITION)?,
+                ctx.read(&MASS)?,
+                ctx.read(&DENSITY)?,
+                ctx.read(&PRESSURE)?,
             );
             let w = water_indices(&phase);
             let pick = |c: &[f32]| w.iter().map(|&i| c[i as usize]).collect::<Vec<f32>>();

@@ -8,7 +8,7 @@
 
 use std::collections::HashMap;
 
-use icemelt_framework::glam::{IVec3, Vec3};
+use icemelt_framework::glam::IVec3;
 use icemelt_framework::lattice::FACES;
 use icemelt_framework::scene::Plane;
 use icemelt_framework::{
@@ -204,8 +204,7 @@ impl Stage for IceSettling {
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .write_key(Key::Particles)
-            .updates(&[POSITION.name, OPEN_FACES.name, AIR_FACES.name])
-            .fields(&[POSITION, OPEN_FACES, AIR_FACES])
+            .updates(&[&POSITION, &OPEN_FACES, &AIR_FACES])
     }
 
     fn save_state(&self) -> Result<Vec<u8>, StageError> {
@@ -321,13 +320,13 @@ impl Stage for IceSettling {
         touched.sort_by_key(|t| t.0);
         touched.dedup();
         {
-            let mut open = ctx.write::<u32>(OPEN_FACES.name)?;
-            let mut air = ctx.write::<u32>(AIR_FACES.name)?;
+            let mut open = ctx.write(&OPEN_FACES)?;
+            let mut air = ctx.write(&AIR_FACES)?;
             for &(q, c) in &touched {
                 (open[q], air[q]) = classify_with(lat, c, &planes, filled);
             }
             let spacing = lat.spacing;
-            let mut pos = ctx.write::<Vec3>(POSITION.name)?;
+            let mut pos = ctx.write(&POSITION)?;
             for &(p, _, d) in &moves {
                 pos[p].y -= d as f32 * spacing;
             }
@@ -350,7 +349,7 @@ impl Stage for IceSettling {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use icemelt_framework::glam::Vec2;
+    use icemelt_framework::glam::{Vec2, Vec3};
     use icemelt_framework::scene::Facing;
     use proptest::prelude::*;
     use std::collections::HashSet;

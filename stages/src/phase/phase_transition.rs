@@ -80,41 +80,25 @@ impl Stage for PhaseTransition {
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .write_key(Key::Particles)
-            .reads(&[OBJECT.name, PHASE.name])
+            .reads(&[&OBJECT, &PHASE])
             .updates(&[
-                LATENT_HEAT.name,
-                TEMPERATURE.name,
-                TEMPERATURE_LO.name,
-                ICE_VOLUME.name,
-                ICE_VOLUME_LO.name,
-                MASS.name,
-                VIRTUAL_WATER.name,
-                VIRTUAL_WATER_LO.name,
-                OPEN_FACES.name,
-                AIR_FACES.name,
+                &LATENT_HEAT,
+                &TEMPERATURE,
+                &TEMPERATURE_LO,
+                &ICE_VOLUME,
+                &ICE_VOLUME_LO,
+                &MASS,
+                &VIRTUAL_WATER,
+                &VIRTUAL_WATER_LO,
+                &OPEN_FACES,
+                &AIR_FACES,
             ])
-            .fields(&[
-                POSITION,
-                VELOCITY,
-                AGE,
-                OBJECT,
-                PHASE,
-                LATENT_HEAT,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                ICE_VOLUME,
-                ICE_VOLUME_LO,
-                MASS,
-                VIRTUAL_WATER,
-                VIRTUAL_WATER_LO,
-                OPEN_FACES,
-                AIR_FACES,
-            ])
+            .fields(&[&POSITION, &VELOCITY, &AGE])
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
         let any = ctx
-            .read::<f32>(LATENT_HEAT.name)
+            .read(&LATENT_HEAT)
             .map(|e| e.iter().any(|&x| x > 0.0))
             .unwrap_or(true);
         // Retained melt also goes once its water has left.
@@ -130,17 +114,16 @@ impl Stage for PhaseTransition {
         let planes = ctx.scene().planes.clone();
         let retain = self.retain_melt;
         let (converted, orphans, gone) = {
-            let (object_col, phase_col) =
-                (ctx.read::<u32>(OBJECT.name)?, ctx.read::<u32>(PHASE.name)?);
+            let (object_col, phase_col) = (ctx.read(&OBJECT)?, ctx.read(&PHASE)?);
             let (object, phase) = (&*object_col, &*phase_col);
-            let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
-            let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
-            let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-            let mut volume = ctx.write::<f32>(ICE_VOLUME.name)?;
-            let mut volume_lo = ctx.write::<f32>(ICE_VOLUME_LO.name)?;
-            let mut mass = ctx.write::<f32>(MASS.name)?;
-            let mut water = ctx.write::<f32>(VIRTUAL_WATER.name)?;
-            let mut water_lo = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
+            let mut latent = ctx.write(&LATENT_HEAT)?;
+            let mut temp = ctx.write(&TEMPERATURE)?;
+            let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
+            let mut volume = ctx.write(&ICE_VOLUME)?;
+            let mut volume_lo = ctx.write(&ICE_VOLUME_LO)?;
+            let mut mass = ctx.write(&MASS)?;
+            let mut water = ctx.write(&VIRTUAL_WATER)?;
+            let mut water_lo = ctx.write(&VIRTUAL_WATER_LO)?;
             let melt_one = |p: usize,
                             e: &mut f32,
                             v: &mut f32,
@@ -287,8 +270,8 @@ impl Stage for PhaseTransition {
                     .iter()
                     .filter_map(|&p| ctx.cell_of(p).transpose())
                     .collect::<Result<_, _>>()?;
-                let mut open = ctx.write::<u32>(OPEN_FACES.name)?;
-                let mut air = ctx.write::<u32>(AIR_FACES.name)?;
+                let mut open = ctx.write(&OPEN_FACES)?;
+                let mut air = ctx.write(&AIR_FACES)?;
                 reclassify_around(lat, &cells, &planes, is_gone, &mut open, &mut air);
             }
             (converted, orphans, gone)

@@ -226,9 +226,8 @@ impl Stage for VirtualWaterTransfer {
             .effect("surface_water")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
-            .reads(&[PHASE.name, OPEN_FACES.name])
-            .updates(&[VIRTUAL_WATER.name, VIRTUAL_WATER_LO.name])
-            .fields(&[PHASE, OPEN_FACES, VIRTUAL_WATER, VIRTUAL_WATER_LO])
+            .reads(&[&PHASE, &OPEN_FACES])
+            .updates(&[&VIRTUAL_WATER, &VIRTUAL_WATER_LO])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -240,7 +239,7 @@ impl Stage for VirtualWaterTransfer {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        match ctx.read::<f32>(VIRTUAL_WATER.name) {
+        match ctx.read(&VIRTUAL_WATER) {
             Ok(z) if z.iter().all(|&x| x <= 0.0) => Activity::Skip("no virtual water"),
             _ => Activity::Run,
         }
@@ -252,13 +251,10 @@ impl Stage for VirtualWaterTransfer {
         })?;
         let n = ctx.len();
         let cells = ctx.cell_indices()?;
-        let (phase_col, open_col) = (
-            ctx.read::<u32>(PHASE.name)?,
-            ctx.read::<u32>(OPEN_FACES.name)?,
-        );
+        let (phase_col, open_col) = (ctx.read(&PHASE)?, ctx.read(&OPEN_FACES)?);
         let (phase, open): (&[u32], &[u32]) = (&phase_col, &open_col);
-        let mut zh = ctx.write::<f32>(VIRTUAL_WATER.name)?;
-        let mut zl = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
+        let mut zh = ctx.write(&VIRTUAL_WATER)?;
+        let mut zl = ctx.write(&VIRTUAL_WATER_LO)?;
         let holds = |q: usize| phase[q] == ICE && open[q] > 0;
         let none = icemelt_framework::lattice::NONE;
         let flows = {

@@ -5,7 +5,7 @@
 //! liquid water at the melting point (sensible, and the latent deficit of water that has
 //! frozen) goes to the same ice particles.
 
-use icemelt_framework::glam::{IVec3, Vec3};
+use icemelt_framework::glam::IVec3;
 use icemelt_framework::lattice::FACES;
 use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
@@ -65,34 +65,20 @@ impl Stage for WaterAbsorption {
             .read_key(Key::Particles)
             .write_key(Key::Particles)
             .reads(&[
-                PHASE.name,
-                POSITION.name,
-                VELOCITY.name,
-                AGE.name,
-                MASS.name,
-                OPEN_FACES.name,
-                OBJECT.name,
+                &PHASE,
+                &POSITION,
+                &VELOCITY,
+                &AGE,
+                &MASS,
+                &OPEN_FACES,
+                &OBJECT,
             ])
             .updates(&[
-                VIRTUAL_WATER.name,
-                VIRTUAL_WATER_LO.name,
-                TEMPERATURE.name,
-                TEMPERATURE_LO.name,
-                LATENT_HEAT.name,
-            ])
-            .fields(&[
-                PHASE,
-                POSITION,
-                VELOCITY,
-                AGE,
-                MASS,
-                OPEN_FACES,
-                OBJECT,
-                VIRTUAL_WATER,
-                VIRTUAL_WATER_LO,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                LATENT_HEAT,
+                &VIRTUAL_WATER,
+                &VIRTUAL_WATER_LO,
+                &TEMPERATURE,
+                &TEMPERATURE_LO,
+                &LATENT_HEAT,
             ])
     }
 
@@ -104,7 +90,7 @@ impl Stage for WaterAbsorption {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        match ctx.read::<u32>(PHASE.name) {
+        match ctx.read(&PHASE) {
             Ok(ph) if !ph.contains(&WATER) => Activity::Skip("no water particles"),
             _ => Activity::Run,
         }
@@ -117,22 +103,18 @@ impl Stage for WaterAbsorption {
         let mut gone = vec![];
         {
             let (phase, pos, vel) = (
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<Vec3>(POSITION.name)?,
-                ctx.read::<Vec3>(VELOCITY.name)?,
+                ctx.read(&PHASE)?,
+                ctx.read(&POSITION)?,
+                ctx.read(&VELOCITY)?,
             );
-            let (age, mass, open) = (
-                ctx.read::<f32>(AGE.name)?,
-                ctx.read::<f32>(MASS.name)?,
-                ctx.read::<u32>(OPEN_FACES.name)?,
-            );
-            let object = ctx.read::<u32>(OBJECT.name)?;
+            let (age, mass, open) = (ctx.read(&AGE)?, ctx.read(&MASS)?, ctx.read(&OPEN_FACES)?);
+            let object = ctx.read(&OBJECT)?;
             let objects = &ctx.scene().objects;
-            let mut zh = ctx.write::<f32>(VIRTUAL_WATER.name)?;
-            let mut zl = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
-            let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
-            let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-            let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+            let mut zh = ctx.write(&VIRTUAL_WATER)?;
+            let mut zl = ctx.write(&VIRTUAL_WATER_LO)?;
+            let mut temp = ctx.write(&TEMPERATURE)?;
+            let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
+            let mut latent = ctx.write(&LATENT_HEAT)?;
             for i in 0..phase.len() {
                 if phase[i] != WATER || age[i] < self.min_age || vel[i].length() >= self.rest_speed
                 {

@@ -97,20 +97,9 @@ impl Stage for WaterEmission {
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .write_key(Key::Particles)
-            .reads(&[PHASE.name, OPEN_FACES.name, POSITION.name])
-            .updates(&[VIRTUAL_WATER.name, VIRTUAL_WATER_LO.name])
-            .writes(&[VELOCITY.name, MASS.name, TEMPERATURE.name, AGE.name])
-            .fields(&[
-                PHASE,
-                OPEN_FACES,
-                POSITION,
-                VIRTUAL_WATER,
-                VIRTUAL_WATER_LO,
-                VELOCITY,
-                MASS,
-                TEMPERATURE,
-                AGE,
-            ])
+            .reads(&[&PHASE, &OPEN_FACES, &POSITION])
+            .updates(&[&VIRTUAL_WATER, &VIRTUAL_WATER_LO])
+            .writes(&[&VELOCITY, &MASS, &TEMPERATURE, &AGE])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -132,7 +121,7 @@ impl Stage for WaterEmission {
             return Activity::Skip("no ice lattice");
         };
         let vwp = water_particle_volume(self.volume_fraction, lat.cell_volume()) as f32;
-        match ctx.read::<f32>(VIRTUAL_WATER.name) {
+        match ctx.read(&VIRTUAL_WATER) {
             Ok(z) if z.iter().all(|&x| x <= vwp) => Activity::Skip("no virtual water above V_wp"),
             _ => Activity::Run,
         }
@@ -150,12 +139,12 @@ impl Stage for WaterEmission {
         let mut births: Vec<(Vec3, Vec3)> = vec![];
         {
             let (phase, open, pos) = (
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<u32>(OPEN_FACES.name)?,
-                ctx.read::<Vec3>(POSITION.name)?,
+                ctx.read(&PHASE)?,
+                ctx.read(&OPEN_FACES)?,
+                ctx.read(&POSITION)?,
             );
-            let mut zh = ctx.write::<f32>(VIRTUAL_WATER.name)?;
-            let mut zl = ctx.write::<f32>(VIRTUAL_WATER_LO.name)?;
+            let mut zh = ctx.write(&VIRTUAL_WATER)?;
+            let mut zl = ctx.write(&VIRTUAL_WATER_LO)?;
             for p in 0..n {
                 // Most exterior particles hold less than V_wp: skip them before the cell lookup.
                 if phase[p] != ICE || open[p] == 0 || compensated::value(zh[p], zl[p]) <= vwp {

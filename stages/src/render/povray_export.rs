@@ -146,8 +146,7 @@ impl Stage for PovrayExport {
         StageInfo::new(OUTPUT_GROUP)
             .output("povray")
             .read_key(Key::Particles)
-            .reads(&[PHASE.name, POSITION.name, MASS.name])
-            .fields(&[PHASE, POSITION, MASS])
+            .reads(&[&PHASE, &POSITION, &MASS])
             .read_key(Key::resource(SURFACE_MESH))
     }
 
@@ -158,11 +157,7 @@ impl Stage for PovrayExport {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
-        let drops = water_drops(
-            &ctx.read::<u32>(PHASE.name)?,
-            &ctx.read::<Vec3>(POSITION.name)?,
-            &ctx.read::<f32>(MASS.name)?,
-        );
+        let drops = water_drops(&ctx.read(&PHASE)?, &ctx.read(&POSITION)?, &ctx.read(&MASS)?);
         let text = if ctx.has_resource(SURFACE_MESH) {
             let mesh = ctx.resource::<TriangleMesh>(SURFACE_MESH)?;
             scene_text(ctx, Some(&mesh), &drops, self.threshold)

@@ -498,11 +498,7 @@ impl Projection {
 
 /// The water particles as metaballs: centres and support radii.
 fn water_balls(ctx: &StageCtx<'_>, threshold: f32) -> Result<(Vec<Vec3>, Vec<f32>), StageError> {
-    let drops = water_drops(
-        &ctx.read::<u32>(PHASE.name)?,
-        &ctx.read::<Vec3>(POSITION.name)?,
-        &ctx.read::<f32>(MASS.name)?,
-    );
+    let drops = water_drops(&ctx.read(&PHASE)?, &ctx.read(&POSITION)?, &ctx.read(&MASS)?);
     Ok(drops
         .into_iter()
         .map(|(c, r)| (c, support_radius(r, threshold)))
@@ -515,8 +511,7 @@ impl Stage for RayTracer {
         StageInfo::new(OUTPUT_GROUP)
             .output("images")
             .read_key(Key::Particles)
-            .reads(&[PHASE.name, POSITION.name, MASS.name])
-            .fields(&[PHASE, POSITION, MASS])
+            .reads(&[&PHASE, &POSITION, &MASS])
             .read_key(Key::resource(SURFACE_MESH))
     }
 

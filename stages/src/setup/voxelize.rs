@@ -78,31 +78,31 @@ impl Stage for Voxelize {
             .provides(LATTICE)
             .rate(Rate::Setup)
             .fields(&[
-                POSITION,
-                VELOCITY,
-                MASS,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                LATENT_HEAT,
-                ICE_VOLUME,
-                ICE_VOLUME_LO,
-                VIRTUAL_WATER,
-                VIRTUAL_WATER_LO,
-                PHASE,
-                OBJECT,
-                OPEN_FACES,
-                AIR_FACES,
+                &POSITION,
+                &VELOCITY,
+                &MASS,
+                &TEMPERATURE,
+                &TEMPERATURE_LO,
+                &LATENT_HEAT,
+                &ICE_VOLUME,
+                &ICE_VOLUME_LO,
+                &VIRTUAL_WATER,
+                &VIRTUAL_WATER_LO,
+                &PHASE,
+                &OBJECT,
+                &OPEN_FACES,
+                &AIR_FACES,
             ])
             .write_key(Key::Particles)
             .writes(&[
-                POSITION.name,
-                MASS.name,
-                TEMPERATURE.name,
-                ICE_VOLUME.name,
-                PHASE.name,
-                OBJECT.name,
-                OPEN_FACES.name,
-                AIR_FACES.name,
+                &POSITION,
+                &MASS,
+                &TEMPERATURE,
+                &ICE_VOLUME,
+                &PHASE,
+                &OBJECT,
+                &OPEN_FACES,
+                &AIR_FACES,
             ])
     }
 

@@ -102,16 +102,9 @@ impl Stage for WaterBlock {
         StageInfo::new("setup")
             .effect("drops")
             .rate(Rate::Setup)
-            .fields(&[POSITION, VELOCITY, MASS, PHASE, TEMPERATURE, AGE])
+            .fields(&[&POSITION, &VELOCITY, &MASS, &PHASE, &TEMPERATURE, &AGE])
             .write_key(Key::Particles)
-            .writes(&[
-                POSITION.name,
-                VELOCITY.name,
-                MASS.name,
-                PHASE.name,
-                TEMPERATURE.name,
-                AGE.name,
-            ])
+            .writes(&[&POSITION, &VELOCITY, &MASS, &PHASE, &TEMPERATURE, &AGE])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {

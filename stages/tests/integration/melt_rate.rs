@@ -130,7 +130,7 @@ fn staircase_normals_kept_up_to_date_equal_the_direct_factor() {
     use icemelt_stages::support::fields::PHASE;
     let lattice_of = |keep: &dyn Fn(IVec3) -> bool| {
         let mut s = Store::new();
-        s.register(PHASE).unwrap();
+        s.register(PHASE.spec()).unwrap();
         s.set_lattice(Lattice::new([12, 12, 12], Vec3::ZERO, 0.01));
         for k in 0..12 {
             for j in 0..12 {

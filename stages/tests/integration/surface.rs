@@ -95,7 +95,13 @@ const SPACING: f32 = 0.01;
 /// A store with the fields the density field reads and an n^3 lattice of 1 cm cells.
 fn store_of(n: u32) -> Store {
     let mut s = Store::new();
-    for f in [PHASE, POSITION, ICE_VOLUME, VIRTUAL_WATER, OPEN_FACES] {
+    for f in [
+        PHASE.spec(),
+        POSITION.spec(),
+        ICE_VOLUME.spec(),
+        VIRTUAL_WATER.spec(),
+        OPEN_FACES.spec(),
+    ] {
         s.register(f).unwrap();
     }
     s.set_lattice(Lattice::new([n, n, n], Vec3::ZERO, SPACING));

@@ -14,8 +14,7 @@ impl Conduction {
     /// A retained melt cell (an ice-phase particle with no ice mass left) needs the melt-layer
     /// model: ice conduction would give it no heat capacity.
     pub(super) fn refuse_retained_melt(&self, ctx: &StageCtx<'_>) -> Result<(), StageError> {
-        let (Ok(mass), Ok(phase)) = (ctx.read::<f32>(MASS.name), ctx.read::<u32>(PHASE.name))
-        else {
+        let (Ok(mass), Ok(phase)) = (ctx.read(&MASS), ctx.read(&PHASE)) else {
             return Ok(());
         };
         match (0..mass.len()).find(|&p| phase[p] == ICE && mass[p] == 0.0) {
@@ -43,15 +42,8 @@ impl Conduction {
             }
         };
         let (cells, links, k_ice) = {
-            let (mass, object, phase) = (
-                ctx.read::<f32>(MASS.name)?,
-                ctx.read::<u32>(OBJECT.name)?,
-                ctx.read::<u32>(PHASE.name)?,
-            );
-            let (zh, zl) = (
-                ctx.read::<f32>(VIRTUAL_WATER.name)?,
-                ctx.read::<f32>(VIRTUAL_WATER_LO.name)?,
-            );
+            let (mass, object, phase) = (ctx.read(&MASS)?, ctx.read(&OBJECT)?, ctx.read(&PHASE)?);
+            let (zh, zl) = (ctx.read(&VIRTUAL_WATER)?, ctx.read(&VIRTUAL_WATER_LO)?);
             let cells: Vec<Option<MeltCell>> = (0..n)
                 .map(|p| {
                     (phase[p] == ICE).then(|| {
@@ -108,9 +100,9 @@ impl Conduction {
         let dt = ctx.thermal_dt();
         let steps = self.substeps(dt, min_ratio);
         let h = dt / steps as f64;
-        let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
-        let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-        let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+        let mut temp = ctx.write(&TEMPERATURE)?;
+        let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
+        let mut latent = ctx.write(&LATENT_HEAT)?;
         // The step's heat is summed apart from the starting enthalpy, which can be large for
         // a reservoir far below its melting point: conserved to rounding of the sums.
         let start: Vec<f64> = (0..n)

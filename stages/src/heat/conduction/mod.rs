@@ -99,27 +99,10 @@ impl Stage for Conduction {
             .effect("conduction")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
-            .reads(&[
-                MASS.name,
-                OBJECT.name,
-                PHASE.name,
-                ICE_VOLUME.name,
-                ICE_VOLUME_LO.name,
-            ])
-            .updates(&[TEMPERATURE.name, TEMPERATURE_LO.name, LATENT_HEAT.name])
-            .fields(&[
-                MASS,
-                OBJECT,
-                PHASE,
-                ICE_VOLUME,
-                ICE_VOLUME_LO,
-                TEMPERATURE,
-                TEMPERATURE_LO,
-                LATENT_HEAT,
-            ]);
+            .reads(&[&MASS, &OBJECT, &PHASE, &ICE_VOLUME, &ICE_VOLUME_LO])
+            .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT]);
         if self.melt_layer {
-            info.reads(&[VIRTUAL_WATER.name, VIRTUAL_WATER_LO.name])
-                .fields(&[VIRTUAL_WATER, VIRTUAL_WATER_LO])
+            info.reads(&[&VIRTUAL_WATER, &VIRTUAL_WATER_LO])
                 .provides(MELT_LAYER)
         } else {
             info.gpu()
@@ -138,10 +121,7 @@ impl Stage for Conduction {
             return Activity::Skip("fewer than two particles");
         }
         // Only the ice conducts here (water particles exchange heat in IceWaterConduction).
-        let (Ok(t), Ok(phase)) = (
-            ctx.read::<f32>(TEMPERATURE.name),
-            ctx.read::<u32>(PHASE.name),
-        ) else {
+        let (Ok(t), Ok(phase)) = (ctx.read(&TEMPERATURE), ctx.read(&PHASE)) else {
             return Activity::Run;
         };
         let mut ice = t.iter().zip(phase.iter()).filter(|(_, &ph)| ph == ICE);
@@ -173,15 +153,11 @@ impl Stage for Conduction {
         let v_init = lat.cell_volume() as f64;
         let n = ctx.len();
         let (links, cap, min_ratio) = {
-            let (mass_col, object_col) =
-                (ctx.read::<f32>(MASS.name)?, ctx.read::<u32>(OBJECT.name)?);
-            let phase_col = ctx.read::<u32>(PHASE.name)?;
+            let (mass_col, object_col) = (ctx.read(&MASS)?, ctx.read(&OBJECT)?);
+            let phase_col = ctx.read(&PHASE)?;
             let (mass, object, phase): (&[f32], &[u32], &[u32]) =
                 (&mass_col, &object_col, &phase_col);
-            let (vh, vl) = (
-                ctx.read::<f32>(ICE_VOLUME.name)?,
-                ctx.read::<f32>(ICE_VOLUME_LO.name)?,
-            );
+            let (vh, vl) = (ctx.read(&ICE_VOLUME)?, ctx.read(&ICE_VOLUME_LO)?);
             let area: Vec<f64> = (0..n)
                 .map(|p| {
                     (compensated::value(vh[p], vl[p]) / v_init)
@@ -234,11 +210,11 @@ impl Stage for Conduction {
         let dt = ctx.thermal_dt();
         let steps = self.substeps(dt, min_ratio);
         let h = dt / steps as f64;
-        let (object_col, mass_col) = (ctx.read::<u32>(OBJECT.name)?, ctx.read::<f32>(MASS.name)?);
+        let (object_col, mass_col) = (ctx.read(&OBJECT)?, ctx.read(&MASS)?);
         let (object, mass): (&[u32], &[f32]) = (&object_col, &mass_col);
-        let mut temp = ctx.write::<f32>(TEMPERATURE.name)?;
-        let mut temp_lo = ctx.write::<f32>(TEMPERATURE_LO.name)?;
-        let mut latent = ctx.write::<f32>(LATENT_HEAT.name)?;
+        let mut temp = ctx.write(&TEMPERATURE)?;
+        let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
+        let mut latent = ctx.write(&LATENT_HEAT)?;
         // f64 working state over the internal substeps, stored back once.
         let mut tf: Vec<f64> = (0..n)
             .map(|p| compensated::value(temp[p], temp_lo[p]))

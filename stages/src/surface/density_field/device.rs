@@ -28,10 +28,10 @@ impl DensityField {
     ) -> Result<SparseGrid, StageError> {
         let band = {
             let (phase, vol, z, open) = (
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<f32>(ICE_VOLUME.name)?,
-                ctx.read::<f32>(VIRTUAL_WATER.name)?,
-                ctx.read::<u32>(OPEN_FACES.name)?,
+                ctx.read(&PHASE)?,
+                ctx.read(&ICE_VOLUME)?,
+                ctx.read(&VIRTUAL_WATER)?,
+                ctx.read(&OPEN_FACES)?,
             );
             // Positions of ice particles never change on the device (only water moves there),
             // but the band needs them on the host: the lattice gives every ice centre.

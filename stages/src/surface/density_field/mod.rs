@@ -325,14 +325,7 @@ impl Stage for DensityField {
             .effect("surface")
             .rate(Rate::OutputFrames)
             .read_key(Key::Particles)
-            .reads(&[
-                PHASE.name,
-                POSITION.name,
-                ICE_VOLUME.name,
-                VIRTUAL_WATER.name,
-                OPEN_FACES.name,
-            ])
-            .fields(&[PHASE, POSITION, ICE_VOLUME, VIRTUAL_WATER, OPEN_FACES])
+            .reads(&[&PHASE, &POSITION, &ICE_VOLUME, &VIRTUAL_WATER, &OPEN_FACES])
             .write_key(Key::resource(DENSITY_FIELD))
     }
 
@@ -363,11 +356,11 @@ impl Stage for DensityField {
         }
         let grid = {
             let (phase, pos, vol, z, open) = (
-                ctx.read::<u32>(PHASE.name)?,
-                ctx.read::<Vec3>(POSITION.name)?,
-                ctx.read::<f32>(ICE_VOLUME.name)?,
-                ctx.read::<f32>(VIRTUAL_WATER.name)?,
-                ctx.read::<u32>(OPEN_FACES.name)?,
+                ctx.read(&PHASE)?,
+                ctx.read(&POSITION)?,
+                ctx.read(&ICE_VOLUME)?,
+                ctx.read(&VIRTUAL_WATER)?,
+                ctx.read(&OPEN_FACES)?,
             );
             self.sample(lat, &phase, &pos, &vol, &z, &open)
         };

@@ -88,9 +88,9 @@ pub(crate) fn run(
     ice: &mut IceBoundary,
     ctx: &mut StageCtx<'_>,
 ) -> Result<(), StageError> {
-    let water = water_indices(&ctx.read::<u32>(PHASE.name)?);
+    let water = water_indices(&ctx.read(&PHASE)?);
     let mass: Vec<f32> = {
-        let m = ctx.read::<f32>(MASS.name)?;
+        let m = ctx.read(&MASS)?;
         water.iter().map(|&i| m[i as usize]).collect()
     };
     if water.is_empty() {

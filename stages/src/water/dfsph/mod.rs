@@ -125,18 +125,18 @@ pub fn run(
     let lat = ctx
         .lattice()?
         .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
-    let water: Vec<usize> = water_indices(&ctx.read::<u32>(PHASE.name)?)
+    let water: Vec<usize> = water_indices(&ctx.read(&PHASE)?)
         .into_iter()
         .map(|i| i as usize)
         .collect();
     let spacing = {
-        let m = ctx.read::<f32>(MASS.name)?;
+        let m = ctx.read(&MASS)?;
         water_spacing(water.iter().map(|&i| m[i]))
     };
     // The water in the order of a grid of cells of a few spacings (neighbours close in
     // memory); the order follows from the positions alone, so a resumed run takes the same.
     let water: Vec<usize> = {
-        let p = ctx.read::<Vec3>(POSITION.name)?;
+        let p = ctx.read(&POSITION)?;
         let pts: Vec<Vec3> = water.iter().map(|&i| p[i]).collect();
         let cell = 2.0 * spacing;
         let grid = Grid::build(&pts, scene.domain.min, scene.domain.max, cell.max(1e-6));
@@ -144,10 +144,10 @@ pub fn run(
     };
     let (mut x, mut v, mass, accel) = {
         let (p, u, m, e) = (
-            ctx.read::<Vec3>(POSITION.name)?,
-            ctx.read::<Vec3>(VELOCITY.name)?,
-            ctx.read::<f32>(MASS.name)?,
-            ctx.read::<Vec3>(EXTERNAL_ACCEL.name)?,
+            ctx.read(&POSITION)?,
+            ctx.read(&VELOCITY)?,
+            ctx.read(&MASS)?,
+            ctx.read(&EXTERNAL_ACCEL)?,
         );
         (
             water.iter().map(|&i| p[i]).collect::<Vec<Vec3>>(),
@@ -238,11 +238,11 @@ pub fn run(
     // start).
     let rho = densities(&x, &mass, boundary, kernel, lo, hi);
     {
-        let mut p = ctx.write::<Vec3>(POSITION.name)?;
-        let mut u = ctx.write::<Vec3>(VELOCITY.name)?;
-        let mut r = ctx.write::<f32>(DENSITY.name)?;
-        let mut pr = ctx.write::<f32>(PRESSURE.name)?;
-        let mut age = ctx.write::<f32>(AGE.name)?;
+        let mut p = ctx.write(&POSITION)?;
+        let mut u = ctx.write(&VELOCITY)?;
+        let mut r = ctx.write(&DENSITY)?;
+        let mut pr = ctx.write(&PRESSURE)?;
+        let mut age = ctx.write(&AGE)?;
         // The pressure of the last constant-density solve (kappa is per unit rest density
         // and dt^2 of its substep).
         let to_pa = if last_dt > 0.0 {

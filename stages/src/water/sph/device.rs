@@ -38,10 +38,10 @@ impl SphFluid {
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
-        let water = water_indices(&ctx.read::<u32>(PHASE.name)?);
+        let water = water_indices(&ctx.read(&PHASE)?);
         let nw = water.len();
         let spacing = {
-            let m = ctx.read::<f32>(MASS.name)?;
+            let m = ctx.read(&MASS)?;
             water_spacing(water.iter().map(|&i| m[i as usize]))
         };
         let h = self.support * spacing;

@@ -201,19 +201,9 @@ impl Stage for SphFluid {
             .effect("drops")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
-            .reads(&[PHASE.name, MASS.name, EXTERNAL_ACCEL.name])
-            .updates(&[POSITION.name, VELOCITY.name, AGE.name, DENSITY.name])
-            .writes(&[PRESSURE.name])
-            .fields(&[
-                PHASE,
-                MASS,
-                EXTERNAL_ACCEL,
-                POSITION,
-                VELOCITY,
-                AGE,
-                DENSITY,
-                PRESSURE,
-            ])
+            .reads(&[&PHASE, &MASS, &EXTERNAL_ACCEL])
+            .updates(&[&POSITION, &VELOCITY, &AGE, &DENSITY])
+            .writes(&[&PRESSURE])
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -273,7 +263,7 @@ impl Stage for SphFluid {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        match ctx.read::<u32>(PHASE.name) {
+        match ctx.read(&PHASE) {
             Ok(ph) if !ph.contains(&WATER) => Activity::Skip("no water particles"),
             _ => Activity::Run,
         }
@@ -301,7 +291,7 @@ impl Stage for SphFluid {
             .lattice()?
             .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
         let (lo, hi) = (scene.domain.min, scene.domain.max);
-        let water: Vec<usize> = water_indices(&ctx.read::<u32>(PHASE.name)?)
+        let water: Vec<usize> = water_indices(&ctx.read(&PHASE)?)
             .into_iter()
             .map(|i| i as usize)
             .collect();
@@ -310,10 +300,10 @@ impl Stage for SphFluid {
         // re-sorted by grid cell every substep so that neighbour queries read contiguous memory).
         let mut slots = {
             let (p, u, m, e) = (
-                ctx.read::<Vec3>(POSITION.name)?,
-                ctx.read::<Vec3>(VELOCITY.name)?,
-                ctx.read::<f32>(MASS.name)?,
-                ctx.read::<Vec3>(EXTERNAL_ACCEL.name)?,
+                ctx.read(&POSITION)?,
+                ctx.read(&VELOCITY)?,
+                ctx.read(&MASS)?,
+                ctx.read(&EXTERNAL_ACCEL)?,
             );
             Slots {
                 x: water.iter().map(|&i| p[i]).collect(),
@@ -413,11 +403,11 @@ impl Stage for SphFluid {
         }
         let Slots { x, v, ids, .. } = slots;
         {
-            let mut p = ctx.write::<Vec3>(POSITION.name)?;
-            let mut u = ctx.write::<Vec3>(VELOCITY.name)?;
-            let mut r = ctx.write::<f32>(DENSITY.name)?;
-            let mut pr = ctx.write::<f32>(PRESSURE.name)?;
-            let mut age = ctx.write::<f32>(AGE.name)?;
+            let mut p = ctx.write(&POSITION)?;
+            let mut u = ctx.write(&VELOCITY)?;
+            let mut r = ctx.write(&DENSITY)?;
+            let mut pr = ctx.write(&PRESSURE)?;
+            let mut age = ctx.write(&AGE)?;
             for (k, &id) in ids.iter().enumerate() {
                 let i = water[id as usize];
                 p[i] = x[k];
