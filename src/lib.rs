@@ -331,7 +331,15 @@ pub fn describe_stages(registry: &Registry) -> String {
         let _ = writeln!(s, "{} ({}; {}; {})", e.name, e.origin, what, e.info.rate);
         let _ = writeln!(s, "    {}", e.summary);
         for (p, d) in params_with_defaults(e) {
-            let _ = writeln!(s, "    - {} = {}  [{}]  {}", p.name, d, p.unit, p.doc);
+            let range = match accepts(p) {
+                a if a.is_empty() => String::new(),
+                a => format!("; accepts {a}"),
+            };
+            let _ = writeln!(
+                s,
+                "    - {} = {}  [{}]  {}{range}",
+                p.name, d, p.unit, p.doc
+            );
         }
     }
     let _ = writeln!(s, "\neffects: {}", registry.effects().join(", "));
@@ -387,16 +395,17 @@ pub fn describe_stages_markdown(registry: &Registry) -> String {
         }
         let _ = writeln!(
             s,
-            "\n| parameter | default | unit | meaning |\n|---|---|---|---|"
+            "\n| parameter | default | unit | accepts | meaning |\n|---|---|---|---|---|"
         );
         let cell = |t: &str| t.replace('|', "\\|");
         for (p, d) in params_with_defaults(e) {
             let _ = writeln!(
                 s,
-                "| `{}` | `{}` | {} | {} |",
+                "| `{}` | `{}` | {} | {} | {} |",
                 p.name,
                 cell(&d),
                 cell(p.unit),
+                cell(&accepts(p)),
                 cell(p.doc)
             );
         }
@@ -410,22 +419,49 @@ pub fn describe_stages_markdown(registry: &Registry) -> String {
     s
 }
 
-/// A registered stage's parameter docs, each with its default as RON text (`?` where the
-/// defaults do not name it).
+/// A registered stage's parameter docs, each with its default as RON text (`-` where the
+/// default does not hold it: a field of a variant other than the default one).
 fn params_with_defaults(
     e: &framework::registry::Entry,
 ) -> Vec<(&'static framework::ParamDoc, String)> {
-    let defaults = default_values(&e.defaults);
     e.params
         .iter()
         .map(|p| {
-            let d = defaults
-                .iter()
-                .find(|(k, _)| k == p.name)
-                .map_or("?".to_string(), |(_, v)| v.clone());
-            (p, d)
+            (
+                p,
+                default_at(&e.defaults, p.name).unwrap_or_else(|| "-".into()),
+            )
         })
         .collect()
+}
+
+/// The default at a parameter path (`a`, `a.b`, `a.Variant.b`) of a parameter struct's RON.
+fn default_at(ron_text: &str, path: &str) -> Option<String> {
+    let mut text = ron_text.to_string();
+    let mut segments = path.split('.').peekable();
+    while let Some(segment) = segments.next() {
+        text = default_values(&text)
+            .into_iter()
+            .find(|(k, _)| k == segment)?
+            .1;
+        if let Some(variant) = segments.next_if(|s| s.starts_with(char::is_uppercase)) {
+            text = text
+                .strip_prefix(variant)?
+                .strip_prefix('(')?
+                .strip_suffix(')')?
+                .to_string();
+        }
+    }
+    Some(text)
+}
+
+/// The values a parameter accepts, as `icemelt stages` shows them (empty: any of its type).
+fn accepts(p: &framework::ParamDoc) -> String {
+    match p.accepts {
+        framework::Accepts::Any => String::new(),
+        framework::Accepts::Range(lo, hi) => format!("[{lo}, {hi}]"),
+        framework::Accepts::Above(lo) => format!("> {lo}"),
+    }
 }
 
 /// Splits the RON of a default parameter struct `(a: 1, b: Some(2))` into (name, value) pairs.

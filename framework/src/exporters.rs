@@ -159,11 +159,11 @@ impl StageType for VtkParticles {
     const NAME: &'static str = "VtkParticles";
     const SUMMARY: &'static str =
         "VTK PolyData of all particles with every field as point data, plus a .pvd time series";
-    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
-        name: "position_field",
-        unit: "-",
-        doc: "Vec3 field used as point coordinates",
-    }];
+    const PARAMS: &'static [ParamDoc] = &[ParamDoc::new(
+        "position_field",
+        "-",
+        "Vec3 field used as point coordinates",
+    )];
 }
 
 #[typetag::serde]

@@ -34,8 +34,8 @@ pub use lattice::Lattice;
 pub use registry::{Origin, Registry};
 pub use scheduler::Simulation;
 pub use stage::{
-    Activity, Checks, Key, MemoryPlan, ParamDoc, ParamError, Rate, SetupPlan, Stage, StageInfo,
-    StageType,
+    Accepts, Activity, Checks, Key, MemoryPlan, ParamDoc, ParamError, Rate, SetupPlan, Stage,
+    StageInfo, StageType,
 };
 pub use store::Store;
 

@@ -425,6 +425,21 @@ impl Checks {
         }
         self
     }
+    /// Checks `v` against the entry `name` of a stage's parameter table (its
+    /// [`StageType::PARAMS`]): the range there is the one `icemelt stages` shows.
+    pub fn param(&mut self, table: &[ParamDoc], name: &str, v: f64) -> &mut Self {
+        match table.iter().find(|p| p.name == name) {
+            Some(p) => match p.accepts {
+                Accepts::Any => self,
+                Accepts::Range(lo, hi) => self.range(name, v, lo, hi, p.unit),
+                Accepts::Above(lo) => self.above(name, v, lo, p.unit),
+            },
+            None => self.fail(
+                name,
+                "is not in the stage's parameter table (a defect of the stage: add it to PARAMS)",
+            ),
+        }
+    }
     /// Adds an arbitrary failed check.
     pub fn fail(&mut self, field: &str, message: impl Into<String>) -> &mut Self {
         self.0.push(ParamError {
@@ -443,16 +458,53 @@ impl Checks {
     }
 }
 
-/// Documentation of one parameter, shown by `icemelt stages`. The default value is taken from
-/// the type's `Default`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Documentation of one parameter, shown by `icemelt stages`, and the values it accepts,
+/// checked by [`Checks::param`]: one table per stage drives both. The default value is taken
+/// from the type's `Default`.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ParamDoc {
-    /// Field name as written in a scene.
+    /// Field name as written in a scene (`a.b` for a field `b` inside `a`, `a.V.b` inside the
+    /// variant `V` of `a`).
     pub name: &'static str,
     /// SI unit, or `"-"`.
     pub unit: &'static str,
-    /// Meaning and accepted range.
+    /// Meaning (the accepted values are in `accepts`).
     pub doc: &'static str,
+    /// The numbers accepted.
+    pub accepts: Accepts,
+}
+
+/// The numbers a parameter accepts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Accepts {
+    /// Anything its type holds (or a rule `validate` states in words).
+    Any,
+    /// A finite number in `[lo, hi]`.
+    Range(f64, f64),
+    /// A finite number greater than `lo`.
+    Above(f64),
+}
+
+impl ParamDoc {
+    /// A parameter that accepts anything its type holds.
+    pub const fn new(name: &'static str, unit: &'static str, doc: &'static str) -> Self {
+        ParamDoc {
+            name,
+            unit,
+            doc,
+            accepts: Accepts::Any,
+        }
+    }
+    /// Accepts a finite number in `[lo, hi]`.
+    pub const fn range(mut self, lo: f64, hi: f64) -> Self {
+        self.accepts = Accepts::Range(lo, hi);
+        self
+    }
+    /// Accepts a finite number greater than `lo`.
+    pub const fn above(mut self, lo: f64) -> Self {
+        self.accepts = Accepts::Above(lo);
+        self
+    }
 }
 
 /// A stage type that can be registered: it has a name, a summary, parameter docs and defaults.

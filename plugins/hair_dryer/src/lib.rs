@@ -67,36 +67,22 @@ impl StageType for HairDryer {
     const SUMMARY: &'static str =
         "plugin example: a cone of warm air from a nozzle, h = h0 exp(-r / falloff) on the faces facing it";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "nozzle",
-            unit: "m",
-            doc: "nozzle position",
-        },
-        ParamDoc {
-            name: "direction",
-            unit: "-",
-            doc: "jet direction, non-zero",
-        },
-        ParamDoc {
-            name: "temperature",
-            unit: "K",
-            doc: "jet air temperature, [200, 1000]",
-        },
-        ParamDoc {
-            name: "coefficient",
-            unit: "W/(m^2 K)",
-            doc: "heat-transfer coefficient at the nozzle, [0, 10000]",
-        },
-        ParamDoc {
-            name: "falloff",
-            unit: "m",
-            doc: "1/e distance of the coefficient, (0, 100]",
-        },
-        ParamDoc {
-            name: "half_angle_deg",
-            unit: "degrees",
-            doc: "half opening angle of the cone, (0, 90]",
-        },
+        ParamDoc::new("nozzle", "m", "nozzle position"),
+        ParamDoc::new("direction", "-", "jet direction, non-zero"),
+        ParamDoc::new("temperature", "K", "jet air temperature").range(200.0, 1000.0),
+        ParamDoc::new(
+            "coefficient",
+            "W/(m^2 K)",
+            "heat-transfer coefficient at the nozzle",
+        )
+        .range(0.0, 1e4),
+        ParamDoc::new("falloff", "m", "1/e distance of the coefficient").range(1e-6, 100.0),
+        ParamDoc::new(
+            "half_angle_deg",
+            "degrees",
+            "half opening angle of the cone",
+        )
+        .range(1e-3, 90.0),
     ];
 }
 
@@ -136,22 +122,10 @@ impl Stage for HairDryer {
         if !self.direction.is_finite() || self.direction.length() < 1e-9 {
             c.fail("direction", "must be a finite, non-zero vector");
         }
-        c.range("temperature", self.temperature as f64, 200.0, 1000.0, "K");
-        c.range(
-            "coefficient",
-            self.coefficient as f64,
-            0.0,
-            1e4,
-            "W/(m^2 K)",
-        );
-        c.range("falloff", self.falloff as f64, 1e-6, 100.0, "m");
-        c.range(
-            "half_angle_deg",
-            self.half_angle_deg as f64,
-            1e-3,
-            90.0,
-            "degrees",
-        );
+        c.param(Self::PARAMS, "temperature", self.temperature as f64);
+        c.param(Self::PARAMS, "coefficient", self.coefficient as f64);
+        c.param(Self::PARAMS, "falloff", self.falloff as f64);
+        c.param(Self::PARAMS, "half_angle_deg", self.half_angle_deg as f64);
         c.finish()
     }
 

@@ -41,11 +41,12 @@ impl StageType for DirectConversion {
     const NAME: &'static str = "DirectConversion";
     const SUMMARY: &'static str =
         "[IUDN10] baseline: a fully melted ice particle becomes n_w water particles in place, no virtual water";
-    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
-        name: "particles_per_voxel",
-        unit: "-",
-        doc: "n_w water particles per melted ice particle, 1..=27",
-    }];
+    const PARAMS: &'static [ParamDoc] = &[ParamDoc::new(
+        "particles_per_voxel",
+        "-",
+        "n_w water particles per melted ice particle",
+    )
+    .range(1.0, 27.0)];
 }
 
 /// Offsets (in voxel spacings, from the voxel centre) of `n` particles: the first `n` centres
@@ -105,12 +106,10 @@ impl Stage for DirectConversion {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range(
+        c.param(
+            Self::PARAMS,
             "particles_per_voxel",
             self.particles_per_voxel as f64,
-            1.0,
-            27.0,
-            "-",
         );
         c.finish()
     }

@@ -46,21 +46,15 @@ impl StageType for IceWaterAttraction {
     const SUMMARY: &'static str =
         "water is pulled to ice (k_ice) and to water (k_water < k_ice), IUDN10 springs";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "ice_strength",
-            unit: "g",
-            doc: "pull of one ice particle at one voxel, [0, 100]",
-        },
-        ParamDoc {
-            name: "water_strength",
-            unit: "g",
-            doc: "pull of one water particle at one voxel, [0, 100]",
-        },
-        ParamDoc {
-            name: "radius",
-            unit: "voxels",
-            doc: "interaction radius, [0.5, 3]",
-        },
+        ParamDoc::new("ice_strength", "g", "pull of one ice particle at one voxel")
+            .range(0.0, 100.0),
+        ParamDoc::new(
+            "water_strength",
+            "g",
+            "pull of one water particle at one voxel",
+        )
+        .range(0.0, 100.0),
+        ParamDoc::new("radius", "voxels", "interaction radius").range(0.5, 3.0),
     ];
 }
 
@@ -166,15 +160,9 @@ impl Stage for IceWaterAttraction {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("ice_strength", self.ice_strength as f64, 0.0, 100.0, "g");
-        c.range(
-            "water_strength",
-            self.water_strength as f64,
-            0.0,
-            100.0,
-            "g",
-        );
-        c.range("radius", self.radius as f64, 0.5, 3.0, "voxels");
+        c.param(Self::PARAMS, "ice_strength", self.ice_strength as f64);
+        c.param(Self::PARAMS, "water_strength", self.water_strength as f64);
+        c.param(Self::PARAMS, "radius", self.radius as f64);
         if self.water_strength > self.ice_strength {
             c.fail(
                 "water_strength",

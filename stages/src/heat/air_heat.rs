@@ -51,16 +51,17 @@ impl StageType for AirHeat {
     const SUMMARY: &'static str =
         "warm air: Newton exchange on voxel faces exposed to air (IUDN10; docs/method.md, Heat)";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "coefficient",
-            unit: "W/(m^2 K)",
-            doc: "h_air in [0, 1e6]; None = the scene's air.coefficient",
-        },
-        ParamDoc {
-            name: "area",
-            unit: "-",
-            doc: "Normal (faces corrected for the staircase) or Faces (IUDN10's face count)",
-        },
+        ParamDoc::new(
+            "coefficient",
+            "W/(m^2 K)",
+            "h_air; None = the scene's air.coefficient",
+        )
+        .range(0.0, 1e6),
+        ParamDoc::new(
+            "area",
+            "-",
+            "Normal (faces corrected for the staircase) or Faces (IUDN10's face count)",
+        ),
     ];
 }
 
@@ -195,7 +196,7 @@ impl Stage for AirHeat {
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
         if let Some(h) = self.coefficient {
-            c.range("coefficient", h as f64, 0.0, 1e6, "W/(m^2 K)");
+            c.param(Self::PARAMS, "coefficient", h as f64);
         }
         c.finish()
     }

@@ -38,11 +38,8 @@ impl StageType for IceWaterConduction {
     const NAME: &'static str = "IceWaterConduction";
     const SUMMARY: &'static str =
         "heat between water particles and touching ice, harmonic-mean conductivity; water freezes below 273.15 K";
-    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
-        name: "radius",
-        unit: "voxels",
-        doc: "contact distance, [0.5, 2]",
-    }];
+    const PARAMS: &'static [ParamDoc] =
+        &[ParamDoc::new("radius", "voxels", "contact distance").range(0.5, 2.0)];
 }
 
 /// Water's latent heat of fusion, J/kg.
@@ -110,7 +107,7 @@ impl Stage for IceWaterConduction {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("radius", self.radius as f64, 0.5, 2.0, "voxels");
+        c.param(Self::PARAMS, "radius", self.radius as f64);
         c.finish()
     }
 

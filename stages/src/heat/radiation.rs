@@ -52,16 +52,9 @@ macro_rules! radiation_stage {
             const NAME: &'static str = $label;
             const SUMMARY: &'static str = $summary;
             const PARAMS: &'static [ParamDoc] = &[
-                ParamDoc {
-                    name: "photons",
-                    unit: "-",
-                    doc: "photons per source per step, 1..=1e8",
-                },
-                ParamDoc {
-                    name: "absorptivity",
-                    unit: "-",
-                    doc: "absorbed share of a landing photon, (0, 1]",
-                },
+                ParamDoc::new("photons", "-", "photons per source per step").range(1.0, 1e8),
+                ParamDoc::new("absorptivity", "-", "absorbed share of a landing photon")
+                    .range(1e-6, 1.0),
             ];
         }
 
@@ -79,8 +72,8 @@ macro_rules! radiation_stage {
 
             fn validate(&self) -> Result<(), Vec<ParamError>> {
                 let mut c = Checks::default();
-                c.range("photons", self.photons as f64, 1.0, 1e8, "-");
-                c.range("absorptivity", self.absorptivity as f64, 1e-6, 1.0, "-");
+                c.param(Self::PARAMS, "photons", self.photons as f64);
+                c.param(Self::PARAMS, "absorptivity", self.absorptivity as f64);
                 c.finish()
             }
 

@@ -56,11 +56,7 @@ impl StageType for WaterProbe {
     const NAME: &'static str = "WaterProbe";
     const SUMMARY: &'static str =
         "water density percentiles, flow front and (column: true) hydrostatic pressure error per frame, for the report";
-    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
-        name: "column",
-        unit: "-",
-        doc: "true: the water is a resting column over the whole domain floor; record water_hydrostatic_error",
-    }];
+    const PARAMS: &'static [ParamDoc] = &[ParamDoc::new("column", "-", "true: the water is a resting column over the whole domain floor; record water_hydrostatic_error")];
 }
 
 /// One frame's measurements.

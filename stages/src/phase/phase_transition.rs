@@ -47,11 +47,7 @@ impl StageType for PhaseTransition {
     const NAME: &'static str = "PhaseTransition";
     const SUMMARY: &'static str =
         "latent heat -> virtual water, gamma = rho_ice/rho_water, mass follows ice volume (Eq. 2-3, Sec. 5.2)";
-    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
-        name: "retain_melt",
-        unit: "-",
-        doc: "a melted particle keeps its water in its voxel (the melt layer, with Conduction.melt_layer)",
-    }];
+    const PARAMS: &'static [ParamDoc] = &[ParamDoc::new("retain_melt", "-", "a melted particle keeps its water in its voxel (the melt layer, with Conduction.melt_layer)")];
 }
 
 /// Per-particle result of the conversion.

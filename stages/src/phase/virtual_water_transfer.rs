@@ -68,26 +68,19 @@ impl StageType for VirtualWaterTransfer {
     const SUMMARY: &'static str =
         "virtual water flows over external ice: Types I/II/III, conserving, order-independent (Sec. 5)";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "lambda_i",
-            unit: "1/s",
-            doc: "Type I rate, same level towards less water, >= 0",
-        },
-        ParamDoc {
-            name: "lambda_ii",
-            unit: "1/s",
-            doc: "Type II rate, diagonal one level down, >= 0",
-        },
-        ParamDoc {
-            name: "lambda_iii",
-            unit: "1/s",
-            doc: "Type III rate, straight down, >= 0",
-        },
-        ParamDoc {
-            name: "type_iii",
-            unit: "-",
-            doc: "AnySideOpen (film runs down walls) or AllSidesOpen (paper's literal rule)",
-        },
+        ParamDoc::new(
+            "lambda_i",
+            "1/s",
+            "Type I rate, same level towards less water",
+        )
+        .range(0.0, 1e6),
+        ParamDoc::new("lambda_ii", "1/s", "Type II rate, diagonal one level down").range(0.0, 1e6),
+        ParamDoc::new("lambda_iii", "1/s", "Type III rate, straight down").range(0.0, 1e6),
+        ParamDoc::new(
+            "type_iii",
+            "-",
+            "AnySideOpen (film runs down walls) or AllSidesOpen (paper's literal rule)",
+        ),
     ];
 }
 
@@ -232,9 +225,9 @@ impl Stage for VirtualWaterTransfer {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("lambda_i", self.lambda_i as f64, 0.0, 1e6, "1/s");
-        c.range("lambda_ii", self.lambda_ii as f64, 0.0, 1e6, "1/s");
-        c.range("lambda_iii", self.lambda_iii as f64, 0.0, 1e6, "1/s");
+        c.param(Self::PARAMS, "lambda_i", self.lambda_i as f64);
+        c.param(Self::PARAMS, "lambda_ii", self.lambda_ii as f64);
+        c.param(Self::PARAMS, "lambda_iii", self.lambda_iii as f64);
         c.finish()
     }
 

@@ -43,16 +43,8 @@ impl StageType for WaterAbsorption {
     const SUMMARY: &'static str =
         "water particles resting on ice -> virtual water of the nearby external ice (Sec. 5.2)";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "rest_speed",
-            unit: "m/s",
-            doc: "speed below which a particle rests, [0, 10]",
-        },
-        ParamDoc {
-            name: "min_age",
-            unit: "s",
-            doc: "age before a particle can be absorbed, [0, 1e6]",
-        },
+        ParamDoc::new("rest_speed", "m/s", "speed below which a particle rests").range(0.0, 10.0),
+        ParamDoc::new("min_age", "s", "age before a particle can be absorbed").range(0.0, 1e6),
     ];
 }
 
@@ -84,8 +76,8 @@ impl Stage for WaterAbsorption {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("rest_speed", self.rest_speed as f64, 0.0, 10.0, "m/s");
-        c.range("min_age", self.min_age as f64, 0.0, 1e6, "s");
+        c.param(Self::PARAMS, "rest_speed", self.rest_speed as f64);
+        c.param(Self::PARAMS, "min_age", self.min_age as f64);
         c.finish()
     }
 

@@ -57,26 +57,19 @@ impl StageType for WaterEmission {
     const SUMMARY: &'static str =
         "virtual water above V_wp -> a water particle at the ice centre, moving outward (Sec. 5.1)";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "volume_fraction",
-            unit: "-",
-            doc: "V_wp / V_init, in [1e-6, 1e3]",
-        },
-        ParamDoc {
-            name: "speed",
-            unit: "m/s",
-            doc: "initial speed along the outward normal, [0, 100]",
-        },
-        ParamDoc {
-            name: "max_per_step",
-            unit: "-",
-            doc: "most particles per ice particle per step, 1..=64",
-        },
-        ParamDoc {
-            name: "outlets",
-            unit: "-",
-            doc: "Drip (bottom face open or on a floor) or Anywhere",
-        },
+        ParamDoc::new("volume_fraction", "-", "V_wp / V_init").range(1e-6, 1e3),
+        ParamDoc::new("speed", "m/s", "initial speed along the outward normal").range(0.0, 100.0),
+        ParamDoc::new(
+            "max_per_step",
+            "-",
+            "most particles per ice particle per step",
+        )
+        .range(1.0, 64.0),
+        ParamDoc::new(
+            "outlets",
+            "-",
+            "Drip (bottom face open or on a floor) or Anywhere",
+        ),
     ];
 }
 
@@ -104,15 +97,9 @@ impl Stage for WaterEmission {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range(
-            "volume_fraction",
-            self.volume_fraction as f64,
-            1e-6,
-            1e3,
-            "-",
-        );
-        c.range("speed", self.speed as f64, 0.0, 100.0, "m/s");
-        c.range("max_per_step", self.max_per_step as f64, 1.0, 64.0, "-");
+        c.param(Self::PARAMS, "volume_fraction", self.volume_fraction as f64);
+        c.param(Self::PARAMS, "speed", self.speed as f64);
+        c.param(Self::PARAMS, "max_per_step", self.max_per_step as f64);
         c.finish()
     }
 

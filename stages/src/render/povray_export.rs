@@ -42,11 +42,11 @@ impl StageType for PovrayExport {
     const NAME: &'static str = "PovrayExport";
     const SUMMARY: &'static str =
         "a .pov per output frame: the ice surface as mesh2, water particles as a blob (Sec. 6)";
-    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
-        name: "threshold",
-        unit: "-",
-        doc: "blob threshold of the water metaballs, (0, 1)",
-    }];
+    const PARAMS: &'static [ParamDoc] =
+        &[
+            ParamDoc::new("threshold", "-", "blob threshold of the water metaballs")
+                .range(0.01, 0.99),
+        ];
 }
 
 /// A POV-Ray vector for a point or direction of the scene (z mirrored).
@@ -152,7 +152,7 @@ impl Stage for PovrayExport {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("threshold", self.threshold as f64, 0.01, 0.99, "-");
+        c.param(Self::PARAMS, "threshold", self.threshold as f64);
         c.finish()
     }
 

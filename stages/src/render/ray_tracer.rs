@@ -58,31 +58,20 @@ impl StageType for RayTracer {
     const SUMMARY: &'static str =
         "ray-traced PNG frames: LBVH mesh, metaball water, Fresnel reflection/refraction, shadows (Sec. 6)";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "preview",
-            unit: "-",
-            doc: "true: primary rays only, opaque, no shadows",
-        },
-        ParamDoc {
-            name: "max_depth",
-            unit: "-",
-            doc: "most secondary bounces, 0..=16",
-        },
-        ParamDoc {
-            name: "min_weight",
-            unit: "-",
-            doc: "smallest share of a pixel a branch must carry to be traced, [0, 0.5]",
-        },
-        ParamDoc {
-            name: "supersample",
-            unit: "-",
-            doc: "samples per pixel per axis, 1..=4",
-        },
-        ParamDoc {
-            name: "threshold",
-            unit: "-",
-            doc: "metaball iso-level, (0, 1)",
-        },
+        ParamDoc::new(
+            "preview",
+            "-",
+            "true: primary rays only, opaque, no shadows",
+        ),
+        ParamDoc::new("max_depth", "-", "most secondary bounces").range(0.0, 16.0),
+        ParamDoc::new(
+            "min_weight",
+            "-",
+            "smallest share of a pixel a branch must carry to be traced",
+        )
+        .range(0.0, 0.5),
+        ParamDoc::new("supersample", "-", "samples per pixel per axis").range(1.0, 4.0),
+        ParamDoc::new("threshold", "-", "metaball iso-level").range(0.01, 0.99),
     ];
 }
 
@@ -517,10 +506,10 @@ impl Stage for RayTracer {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("max_depth", self.max_depth as f64, 0.0, 16.0, "-");
-        c.range("min_weight", self.min_weight as f64, 0.0, 0.5, "-");
-        c.range("supersample", self.supersample as f64, 1.0, 4.0, "-");
-        c.range("threshold", self.threshold as f64, 0.01, 0.99, "-");
+        c.param(Self::PARAMS, "max_depth", self.max_depth as f64);
+        c.param(Self::PARAMS, "min_weight", self.min_weight as f64);
+        c.param(Self::PARAMS, "supersample", self.supersample as f64);
+        c.param(Self::PARAMS, "threshold", self.threshold as f64);
         c.finish()
     }
 

@@ -44,11 +44,20 @@ impl StageType for Voxelize {
     const NAME: &'static str = "Voxelize";
     const SUMMARY: &'static str =
         "mesh or shape -> one ice particle per inside voxel centre, ray parity with a majority vote [NT03] (Sec. 3)";
-    const PARAMS: &'static [ParamDoc] = &[ParamDoc {
-        name: "cell",
-        unit: "m | cells",
-        doc: "Size(edge in m) or Cells(n along the domain's longest side), 2..=1024 cells",
-    }];
+    const PARAMS: &'static [ParamDoc] = &[
+        ParamDoc::new(
+            "cell",
+            "-",
+            "Size(edge in m) or Cells(n along the domain's longest side)",
+        ),
+        ParamDoc::new("cell.Size", "m", "the cells' edge").above(0.0),
+        ParamDoc::new(
+            "cell.Cells",
+            "cells",
+            "cells along the domain's longest side",
+        )
+        .range(2.0, MAX_CELLS),
+    ];
 }
 
 /// The capability Voxelize offers: the ice lattice. Stages that need the lattice require it,
@@ -109,8 +118,8 @@ impl Stage for Voxelize {
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
         match self.cell {
-            CellSize::Size(s) => c.above("cell.Size", s as f64, 0.0, "m"),
-            CellSize::Cells(n) => c.range("cell.Cells", n as f64, 2.0, MAX_CELLS, "cells"),
+            CellSize::Size(s) => c.param(Self::PARAMS, "cell.Size", s as f64),
+            CellSize::Cells(n) => c.param(Self::PARAMS, "cell.Cells", n as f64),
         };
         c.finish()
     }

@@ -50,26 +50,19 @@ impl StageType for WaterBlock {
     const SUMMARY: &'static str =
         "water particles at rest on a cubic lattice filling a box (water-only validation scenes)";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "min",
-            unit: "m",
-            doc: "lower corner of the box, inside the domain",
-        },
-        ParamDoc {
-            name: "max",
-            unit: "m",
-            doc: "upper corner, above min on every axis, inside the domain",
-        },
-        ParamDoc {
-            name: "spacing",
-            unit: "m",
-            doc: "particle spacing, > 0, at least one particle along every axis",
-        },
-        ParamDoc {
-            name: "temperature",
-            unit: "K",
-            doc: "water temperature, [273, 373.15]",
-        },
+        ParamDoc::new("min", "m", "lower corner of the box, inside the domain"),
+        ParamDoc::new(
+            "max",
+            "m",
+            "upper corner, above min on every axis, inside the domain",
+        ),
+        ParamDoc::new(
+            "spacing",
+            "m",
+            "particle spacing, at least one particle along every axis",
+        )
+        .above(0.0),
+        ParamDoc::new("temperature", "K", "water temperature").range(273.0, 373.15),
     ];
 }
 
@@ -109,8 +102,8 @@ impl Stage for WaterBlock {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.above("spacing", self.spacing as f64, 0.0, "m");
-        c.range("temperature", self.temperature as f64, 273.0, 373.15, "K");
+        c.param(Self::PARAMS, "spacing", self.spacing as f64);
+        c.param(Self::PARAMS, "temperature", self.temperature as f64);
         for (axis, lo, hi) in [
             ("x", self.min.x, self.max.x),
             ("y", self.min.y, self.max.y),

@@ -62,21 +62,9 @@ impl StageType for Conduction {
     const SUMMARY: &'static str =
         "heat equation on the ice lattice, harmonic-mean conductivities, stable at any step (docs/method.md, Beyond the paper)";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "safety",
-            unit: "-",
-            doc: "fraction of the explicit stability limit per internal substep, (0, 1]",
-        },
-        ParamDoc {
-            name: "max_substeps",
-            unit: "-",
-            doc: "most internal substeps per step, 1..=1e6",
-        },
-        ParamDoc {
-            name: "melt_layer",
-            unit: "-",
-            doc: "melt stays in its voxel and conducts as water (with PhaseTransition.retain_melt; CPU only)",
-        },
+        ParamDoc::new("safety", "-", "fraction of the explicit stability limit per internal substep").range(1e-6, 1.0),
+        ParamDoc::new("max_substeps", "-", "most internal substeps per step").range(1.0, 1e6),
+        ParamDoc::new("melt_layer", "-", "melt stays in its voxel and conducts as water (with PhaseTransition.retain_melt; CPU only)"),
     ];
 }
 
@@ -111,8 +99,8 @@ impl Stage for Conduction {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("safety", self.safety as f64, 1e-6, 1.0, "-");
-        c.range("max_substeps", self.max_substeps as f64, 1.0, 1e6, "-");
+        c.param(Self::PARAMS, "safety", self.safety as f64);
+        c.param(Self::PARAMS, "max_substeps", self.max_substeps as f64);
         c.finish()
     }
 

@@ -90,26 +90,10 @@ impl StageType for DensityField {
     const SUMMARY: &'static str =
         "Eq. 4 density field of ice + virtual water, sampled in a narrow band near the surface";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "radius",
-            unit: "voxels",
-            doc: "h in voxel spacings, [0.5, 4]",
-        },
-        ParamDoc {
-            name: "iso",
-            unit: "-",
-            doc: "iso-level theta, (0, 1)",
-        },
-        ParamDoc {
-            name: "refine",
-            unit: "-",
-            doc: "grid cells per voxel, 1..=8 (need not be whole)",
-        },
-        ParamDoc {
-            name: "volume_function",
-            unit: "-",
-            doc: "Exact (volume-preserving for a lone particle, Eq. 7), CubeRoot (the paper's Eq. 4) or Calibrated (volume-preserving in a face, on an edge and at a corner of a voxel solid, Exact elsewhere)",
-        },
+        ParamDoc::new("radius", "voxels", "h in voxel spacings").range(0.5, 4.0),
+        ParamDoc::new("iso", "-", "iso-level theta").range(1e-3, 0.999),
+        ParamDoc::new("refine", "-", "grid cells per voxel (need not be whole)").range(1.0, 8.0),
+        ParamDoc::new("volume_function", "-", "Exact (volume-preserving for a lone particle, Eq. 7), CubeRoot (the paper's Eq. 4) or Calibrated (volume-preserving in a face, on an edge and at a corner of a voxel solid, Exact elsewhere)"),
     ];
 }
 
@@ -331,9 +315,9 @@ impl Stage for DensityField {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("radius", self.radius as f64, 0.5, 4.0, "voxels");
-        c.range("iso", self.iso as f64, 1e-3, 0.999, "-");
-        c.range("refine", self.refine as f64, 1.0, 8.0, "-");
+        c.param(Self::PARAMS, "radius", self.radius as f64);
+        c.param(Self::PARAMS, "iso", self.iso as f64);
+        c.param(Self::PARAMS, "refine", self.refine as f64);
         c.finish()
     }
 

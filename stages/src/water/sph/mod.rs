@@ -118,41 +118,20 @@ impl StageType for SphFluid {
     const SUMMARY: &'static str =
         "SPH water (poly6 density, spiky pressure, viscosity), gravity, wall/plane/ice collisions, CFL substeps";
     const PARAMS: &'static [ParamDoc] = &[
-        ParamDoc {
-            name: "support",
-            unit: "-",
-            doc: "support radius / particle spacing, [1, 4]",
-        },
-        ParamDoc {
-            name: "sound_speed",
-            unit: "m/s",
-            doc: "c_s of the pressure law, (0, 100]",
-        },
-        ParamDoc {
-            name: "viscosity",
-            unit: "Pa s",
-            doc: "viscosity coefficient, [0, 10]",
-        },
-        ParamDoc {
-            name: "cfl",
-            unit: "-",
-            doc: "CFL number, (0, 1]",
-        },
-        ParamDoc {
-            name: "max_substeps",
-            unit: "-",
-            doc: "most substeps per call, 1..=1e6",
-        },
-        ParamDoc {
-            name: "restitution",
-            unit: "-",
-            doc: "normal velocity kept at a collision, [0, 1]",
-        },
-        ParamDoc {
-            name: "pressure",
-            unit: "-",
-            doc: "WeaklyCompressible, or DivergenceFree((density_tolerance: 1e-3, divergence_tolerance: 1e-2, max_iterations: 100, kinematic_viscosity: 1e-4 m^2/s, surface_tension: 0.1, adhesion: 0.01, xsph: 0)) (incompressible)",
-        },
+        ParamDoc::new("support", "-", "support radius / particle spacing").range(1.0, 4.0),
+        ParamDoc::new("sound_speed", "m/s", "c_s of the pressure law").range(1e-6, 100.0),
+        ParamDoc::new("viscosity", "Pa s", "viscosity coefficient").range(0.0, 10.0),
+        ParamDoc::new("cfl", "-", "CFL number").range(1e-6, 1.0),
+        ParamDoc::new("max_substeps", "-", "most substeps per call").range(1.0, 1e6),
+        ParamDoc::new("restitution", "-", "normal velocity kept at a collision").range(0.0, 1.0),
+        ParamDoc::new("pressure", "-", "WeaklyCompressible (p = c_s^2 (rho - rho_0)), or DivergenceFree((...)): incompressible, its fields below"),
+        ParamDoc::new("pressure.DivergenceFree.density_tolerance", "-", "mean relative density error the constant-density solve stops at (0.001 = 0.1%)").range(1e-6, 0.1),
+        ParamDoc::new("pressure.DivergenceFree.divergence_tolerance", "-", "mean relative density change per substep the divergence solve stops at").range(1e-6, 1.0),
+        ParamDoc::new("pressure.DivergenceFree.max_iterations", "-", "most iterations of either solve per substep; beyond, the step fails naming this").range(2.0, 1e5),
+        ParamDoc::new("pressure.DivergenceFree.kinematic_viscosity", "m^2/s", "kinematic viscosity of the Monaghan term").range(0.0, 1.0),
+        ParamDoc::new("pressure.DivergenceFree.surface_tension", "m^4/(kg s^2)", "surface tension gamma of Akinci et al. (2013), cohesion and curvature; 0 = off (docs/water.md: 0.1 is water's at 5-6 mm spacing only)").range(0.0, 10.0),
+        ParamDoc::new("pressure.DivergenceFree.adhesion", "m^4/(kg s^2)", "adhesion beta of Akinci et al. (2013), towards the ice and the walls; 0 = off").range(0.0, 10.0),
+        ParamDoc::new("pressure.DivergenceFree.xsph", "-", "XSPH velocity smoothing c: the share each velocity moves towards its neighbours' average per substep; 0 = off").range(0.0, 1.0),
     ];
 }
 
@@ -208,55 +187,43 @@ impl Stage for SphFluid {
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
-        c.range("support", self.support as f64, 1.0, 4.0, "-");
-        c.range("sound_speed", self.sound_speed as f64, 1e-6, 100.0, "m/s");
-        c.range("viscosity", self.viscosity as f64, 0.0, 10.0, "Pa s");
-        c.range("cfl", self.cfl as f64, 1e-6, 1.0, "-");
-        c.range("max_substeps", self.max_substeps as f64, 1.0, 1e6, "-");
-        c.range("restitution", self.restitution as f64, 0.0, 1.0, "-");
+        c.param(Self::PARAMS, "support", self.support as f64);
+        c.param(Self::PARAMS, "sound_speed", self.sound_speed as f64);
+        c.param(Self::PARAMS, "viscosity", self.viscosity as f64);
+        c.param(Self::PARAMS, "cfl", self.cfl as f64);
+        c.param(Self::PARAMS, "max_substeps", self.max_substeps as f64);
+        c.param(Self::PARAMS, "restitution", self.restitution as f64);
         if let Pressure::DivergenceFree(d) = &self.pressure {
-            c.range(
+            c.param(
+                Self::PARAMS,
                 "pressure.DivergenceFree.density_tolerance",
                 d.density_tolerance as f64,
-                1e-6,
-                0.1,
-                "-",
             );
-            c.range(
+            c.param(
+                Self::PARAMS,
                 "pressure.DivergenceFree.divergence_tolerance",
                 d.divergence_tolerance as f64,
-                1e-6,
-                1.0,
-                "-",
             );
-            c.range(
+            c.param(
+                Self::PARAMS,
                 "pressure.DivergenceFree.max_iterations",
                 d.max_iterations as f64,
-                2.0,
-                1e5,
-                "-",
             );
-            c.range(
+            c.param(
+                Self::PARAMS,
                 "pressure.DivergenceFree.kinematic_viscosity",
                 d.kinematic_viscosity as f64,
-                0.0,
-                1.0,
-                "m^2/s",
             );
-            c.range(
+            c.param(
+                Self::PARAMS,
                 "pressure.DivergenceFree.surface_tension",
                 d.surface_tension as f64,
-                0.0,
-                10.0,
-                "m^4/(kg s^2)",
             );
-            c.range("pressure.DivergenceFree.xsph", d.xsph as f64, 0.0, 1.0, "-");
-            c.range(
+            c.param(Self::PARAMS, "pressure.DivergenceFree.xsph", d.xsph as f64);
+            c.param(
+                Self::PARAMS,
                 "pressure.DivergenceFree.adhesion",
                 d.adhesion as f64,
-                0.0,
-                10.0,
-                "m^4/(kg s^2)",
             );
         }
         c.finish()
