@@ -8,13 +8,13 @@ use glam::IVec3;
 
 use crate::error::StageError;
 use crate::field::{Element, Field, Value};
+use crate::info::{Key, StageInfo};
 use crate::lattice::Lattice;
 use crate::report::FrameRecord;
 use crate::residency::{DeviceStore, Transfers};
 use crate::resources::{Ledger, Resources};
-use crate::scene::Scene;
-use crate::stage::{Key, StageInfo};
 use crate::store::Store;
+use crate::world::World;
 
 /// Simulation time of a step.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -139,8 +139,8 @@ pub struct SetupCtx<'a> {
     pub store: &'a mut Store,
     /// Resource slots.
     pub resources: &'a Resources,
-    /// The scene.
-    pub scene: &'a Scene,
+    /// The world the scene sets up (domain, objects, planes, sources, air, view).
+    pub world: &'a World,
     /// Input and output locations.
     pub paths: &'a Paths,
     /// Run-long totals.
@@ -154,7 +154,9 @@ pub struct StageCtx<'a> {
     pub(crate) info: &'a StageInfo,
     pub(crate) store: &'a Store,
     pub(crate) resources: &'a Resources,
-    pub(crate) scene: &'a Scene,
+    pub(crate) world: &'a World,
+    pub(crate) seed: u64,
+    pub(crate) thermal_speedup: f64,
     pub(crate) paths: &'a Paths,
     pub(crate) ledger: &'a mut Ledger,
     pub(crate) record: &'a mut FrameRecord,
@@ -436,9 +438,9 @@ impl<'a> StageCtx<'a> {
         self.record.set(key, value, true);
     }
 
-    /// The scene (world description and run settings).
-    pub fn scene(&self) -> &Scene {
-        self.scene
+    /// The world the scene sets up (domain, objects, planes, sources, air, view).
+    pub fn world(&self) -> &World {
+        self.world
     }
 
     /// Input and output locations.
@@ -458,14 +460,14 @@ impl<'a> StageCtx<'a> {
 
     /// Step length in thermal time (`dt * thermal_speedup`), s: what heat stages integrate over.
     pub fn thermal_dt(&self) -> f64 {
-        self.time.dt * self.scene.thermal_speedup
+        self.time.dt * self.thermal_speedup
     }
 
     /// A seed for this stage and step, derived from the scene seed, the stage name, the frame
     /// and the substep: the same on every run and every thread count. `stream` separates
     /// independent random streams of one stage.
     pub fn seed(&self, stream: u64) -> u64 {
-        let mut h = splitmix(self.scene.seed ^ 0x1ce_3e17);
+        let mut h = splitmix(self.seed ^ 0x1ce_3e17);
         for b in self.name.bytes() {
             h = splitmix(h ^ b as u64);
         }

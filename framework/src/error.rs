@@ -150,7 +150,7 @@ pub enum Error {
     Scene(#[from] SceneError),
     /// A plugin was refused.
     #[error(transparent)]
-    Plugin(#[from] crate::plugin::PluginError),
+    Plugin(#[from] PluginError),
     /// The GPU backend asked for is not available.
     #[error(transparent)]
     Gpu(#[from] crate::gpu::GpuError),
@@ -228,6 +228,106 @@ impl Error {
             Error::Io { .. } => false,
         }
     }
+}
+
+/// Why a plugin was refused.
+#[derive(Debug, Error, PartialEq)]
+pub enum PluginError {
+    /// No file at the path.
+    #[error("plugin {path}: no such file")]
+    Missing {
+        /// The path tried.
+        path: PathBuf,
+    },
+    /// A bare plugin name not found on the search path.
+    #[error("plugin '{name}': not found as {tried}; give a path or add its directory to ICEMELT_PLUGIN_PATH")]
+    NotFound {
+        /// The name.
+        name: String,
+        /// The paths tried.
+        tried: String,
+    },
+    /// The dynamic loader refused the file.
+    #[error("plugin {path}: cannot be loaded: {reason}")]
+    Load {
+        /// The path.
+        path: PathBuf,
+        /// The loader's reason.
+        reason: String,
+    },
+    /// The library exports no declaration.
+    #[error("{path} is not an icemelt plugin: it exports no {symbol} (a plugin calls icemelt_framework::export_plugin!)")]
+    NotAPlugin {
+        /// The path.
+        path: PathBuf,
+        /// The symbol looked for.
+        symbol: &'static str,
+    },
+    /// The symbol is not a plugin declaration (no magic number, or the wrong size).
+    #[error("{path}: its {symbol} is not an icemelt plugin declaration ({what}); a plugin exports it with icemelt_framework::export_plugin!")]
+    BadDeclaration {
+        /// The path.
+        path: PathBuf,
+        /// The symbol.
+        symbol: &'static str,
+        /// What did not match.
+        what: String,
+    },
+    /// Built for another plugin interface.
+    #[error("plugin {path} was built for plugin interface {found}, this icemelt has interface {expected}; rebuild it against icemelt-framework {framework}")]
+    Interface {
+        /// The path.
+        path: PathBuf,
+        /// Its interface version.
+        found: u32,
+        /// Ours.
+        expected: u32,
+        /// Our framework version.
+        framework: &'static str,
+    },
+    /// Built by another compiler or against another framework.
+    #[error("plugin {path} was built with {what} '{found}', this icemelt with '{expected}'; rebuild it with the same toolchain and framework")]
+    Version {
+        /// The path.
+        path: PathBuf,
+        /// "rustc" or "icemelt-framework".
+        what: &'static str,
+        /// Its version.
+        found: String,
+        /// Ours.
+        expected: String,
+    },
+    /// Its stages clash with registered ones.
+    #[error("plugin {path}: {source}")]
+    Registry {
+        /// The path.
+        path: PathBuf,
+        /// The clash.
+        source: RegistryError,
+    },
+}
+
+/// Errors of registration.
+#[derive(Debug, Error, PartialEq)]
+pub enum RegistryError {
+    /// A name registered twice.
+    #[error("two stages are named '{name}': one from {first}, one from {second}")]
+    Duplicate {
+        /// The name.
+        name: String,
+        /// Origin of the first.
+        first: String,
+        /// Origin of the second.
+        second: String,
+    },
+    /// A plugin's registration function panicked.
+    #[error("the registration of {origin} panicked: {message}")]
+    Panicked {
+        /// The plugin.
+        origin: String,
+        /// The panic's message.
+        message: String,
+    },
 }
 
 #[cfg(test)]

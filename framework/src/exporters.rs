@@ -19,6 +19,15 @@ use crate::registry::{Origin, Registry, RegistryError};
 use crate::report::OUTPUT_GROUP;
 use crate::stage::{Activity, Key, ParamDoc, Stage, StageInfo, StageType};
 
+impl Registry {
+    /// A registry holding the framework's own stages (these exporters).
+    pub fn with_framework_stages() -> Self {
+        let mut r = Registry::new();
+        register(&mut r).expect("framework stage names are unique");
+        r
+    }
+}
+
 /// Registers the framework's stages.
 pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<VtkParticles>(Origin::Framework)?;

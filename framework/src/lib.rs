@@ -14,8 +14,10 @@ pub mod exporters;
 pub mod field;
 pub mod gpu;
 pub mod graph;
+pub mod info;
 pub mod lattice;
 pub mod mesh;
+pub mod params;
 pub mod plugin;
 pub mod registry;
 pub mod report;
@@ -26,6 +28,7 @@ pub mod scene;
 pub mod scheduler;
 pub mod stage;
 pub mod store;
+pub mod world;
 
 pub use context::{Paths, SetupCtx, StageCtx, Time};
 pub use error::{Error, GraphError, SceneError, StageError};

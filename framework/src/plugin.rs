@@ -19,9 +19,10 @@
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use thiserror::Error;
-
-use crate::registry::{Origin, Registry, RegistryError};
+pub use crate::error::PluginError;
+use crate::error::RegistryError;
+use crate::registry::{Origin, Registry};
+pub use crate::report::PluginRecord;
 use crate::stage::StageType;
 
 /// Version of the plugin interface ([`PluginDeclaration`] and [`PluginRegistrar`]).
@@ -145,99 +146,11 @@ macro_rules! export_plugin {
     };
 }
 
-/// Why a plugin was refused.
-#[derive(Debug, Error, PartialEq)]
-pub enum PluginError {
-    /// No file at the path.
-    #[error("plugin {path}: no such file")]
-    Missing {
-        /// The path tried.
-        path: PathBuf,
-    },
-    /// A bare plugin name not found on the search path.
-    #[error("plugin '{name}': not found as {tried}; give a path or add its directory to ICEMELT_PLUGIN_PATH")]
-    NotFound {
-        /// The name.
-        name: String,
-        /// The paths tried.
-        tried: String,
-    },
-    /// The dynamic loader refused the file.
-    #[error("plugin {path}: cannot be loaded: {reason}")]
-    Load {
-        /// The path.
-        path: PathBuf,
-        /// The loader's reason.
-        reason: String,
-    },
-    /// The library exports no declaration.
-    #[error("{path} is not an icemelt plugin: it exports no {symbol} (a plugin calls icemelt_framework::export_plugin!)")]
-    NotAPlugin {
-        /// The path.
-        path: PathBuf,
-        /// The symbol looked for.
-        symbol: &'static str,
-    },
-    /// The symbol is not a plugin declaration (no magic number, or the wrong size).
-    #[error("{path}: its {symbol} is not an icemelt plugin declaration ({what}); a plugin exports it with icemelt_framework::export_plugin!")]
-    BadDeclaration {
-        /// The path.
-        path: PathBuf,
-        /// The symbol.
-        symbol: &'static str,
-        /// What did not match.
-        what: String,
-    },
-    /// Built for another plugin interface.
-    #[error("plugin {path} was built for plugin interface {found}, this icemelt has interface {expected}; rebuild it against icemelt-framework {framework}")]
-    Interface {
-        /// The path.
-        path: PathBuf,
-        /// Its interface version.
-        found: u32,
-        /// Ours.
-        expected: u32,
-        /// Our framework version.
-        framework: &'static str,
-    },
-    /// Built by another compiler or against another framework.
-    #[error("plugin {path} was built with {what} '{found}', this icemelt with '{expected}'; rebuild it with the same toolchain and framework")]
-    Version {
-        /// The path.
-        path: PathBuf,
-        /// "rustc" or "icemelt-framework".
-        what: &'static str,
-        /// Its version.
-        found: String,
-        /// Ours.
-        expected: String,
-    },
-    /// Its stages clash with registered ones.
-    #[error("plugin {path}: {source}")]
-    Registry {
-        /// The path.
-        path: PathBuf,
-        /// The clash.
-        source: RegistryError,
-    },
-}
-
 /// A plugin that passed the checks.
 struct Loaded {
     origin: Origin,
     declaration: &'static PluginDeclaration,
     record: PluginRecord,
-}
-
-/// A loaded plugin as a run's manifest and checkpoint record it.
-#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct PluginRecord {
-    /// The plugin's name.
-    pub name: String,
-    /// The library's path as given.
-    pub path: PathBuf,
-    /// SHA-256 of the library file when it was loaded.
-    pub sha256: String,
 }
 
 /// The plugins loaded in this process, in load order.

@@ -5,8 +5,7 @@
 use std::cell::RefCell;
 use std::collections::BTreeMap;
 
-use thiserror::Error;
-
+pub use crate::error::RegistryError;
 use crate::stage::{ParamDoc, Stage, StageInfo, StageType};
 
 /// Builds a stage from its deserialised parameters.
@@ -55,29 +54,6 @@ pub struct Entry {
     pub make_default: fn() -> Box<dyn Stage>,
 }
 
-/// Errors of registration.
-#[derive(Debug, Error, PartialEq)]
-pub enum RegistryError {
-    /// A name registered twice.
-    #[error("two stages are named '{name}': one from {first}, one from {second}")]
-    Duplicate {
-        /// The name.
-        name: String,
-        /// Origin of the first.
-        first: String,
-        /// Origin of the second.
-        second: String,
-    },
-    /// A plugin's registration function panicked.
-    #[error("the registration of {origin} panicked: {message}")]
-    Panicked {
-        /// The plugin.
-        origin: String,
-        /// The panic's message.
-        message: String,
-    },
-}
-
 /// Name -> stage type table.
 #[derive(Clone, Default)]
 pub struct Registry {
@@ -98,13 +74,6 @@ impl Registry {
     /// An empty registry.
     pub fn new() -> Self {
         Self::default()
-    }
-
-    /// A registry holding the framework's own stages (exporters).
-    pub fn with_framework_stages() -> Self {
-        let mut r = Registry::new();
-        crate::exporters::register(&mut r).expect("framework stage names are unique");
-        r
     }
 
     /// Registers a stage type.

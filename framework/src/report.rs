@@ -18,7 +18,7 @@ use crate::run_dir::RunDir;
 fn hex(d: &[u8]) -> String {
     d.iter().map(|b| format!("{b:02x}")).collect()
 }
-use crate::stage::Rate;
+use crate::info::Rate;
 
 /// One frame's row of diagnostics, in the order values were recorded.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -458,7 +458,7 @@ pub struct Manifest {
     pub gpu_adapter: Option<String>,
     /// Plugins loaded for the run (`--plugin`): name, path and SHA-256 of each library.
     #[serde(default)]
-    pub plugins: Vec<crate::plugin::PluginRecord>,
+    pub plugins: Vec<PluginRecord>,
 }
 
 impl Manifest {
@@ -477,4 +477,15 @@ pub fn sha256_hex(text: &str) -> String {
 pub fn write_json(path: &Path, value: &impl Serialize) -> std::io::Result<()> {
     let text = serde_json::to_string_pretty(value).expect("serialisable");
     write_atomic(path, text.as_bytes())
+}
+
+/// A loaded plugin as a run's manifest and checkpoint record it.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PluginRecord {
+    /// The plugin's name.
+    pub name: String,
+    /// The library's path as given.
+    pub path: std::path::PathBuf,
+    /// SHA-256 of the library file when it was loaded.
+    pub sha256: String,
 }

@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use crate::field::Freshness;
 use crate::gpu::{Gpu, GpuError};
-use crate::stage::{Key, Rate, StageInfo};
+use crate::info::{Key, Rate, StageInfo};
 use crate::store::Store;
 
 /// Where a stage runs.

@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::checkpoint::{self, Checkpoint, StatsImage};
 use crate::context::{Commands, Paths, SetupCtx, StageCtx, Time};
 use crate::error::{Error, GraphError, StageError};
 use crate::graph::{plan, Plan, REPORT};
@@ -16,12 +15,15 @@ use crate::run_dir::RunDir;
 use crate::scene::{resolved_ron, LoadedScene, Scene};
 use crate::stage::{Activity, Key, MemoryPlan, Rate};
 use crate::store::Store;
+use crate::world::World;
 use std::sync::Arc;
 
 /// A scene ready to run: planned, with its store, resources and statistics.
 pub struct Simulation {
     /// The scene.
     pub scene: Scene,
+    /// What the stages see of the scene.
+    pub(crate) world: World,
     /// Scene file as shown in messages.
     pub scene_file: String,
     /// The plan (ordered stages, dropped stages, edges).
@@ -34,22 +36,22 @@ pub struct Simulation {
     pub ledger: Ledger,
     /// Input/output locations.
     pub paths: Paths,
-    stats: Vec<StageStats>,
-    record: FrameRecord,
-    commands: Commands,
-    frame: u32,
-    t: f64,
-    csv: Option<DiagnosticsCsv>,
-    started: Option<Instant>,
-    count_values: Vec<(String, Vec<f64>)>,
-    resolved: String,
-    gpu: Option<std::sync::Arc<crate::gpu::Gpu>>,
-    sides: Vec<Side>,
-    device: Option<DeviceStore>,
-    checkpoint_every: u32,
-    wall_before: f64,
-    max_memory: Option<u64>,
-    max_memory_source: &'static str,
+    pub(crate) stats: Vec<StageStats>,
+    pub(crate) record: FrameRecord,
+    pub(crate) commands: Commands,
+    pub(crate) frame: u32,
+    pub(crate) t: f64,
+    pub(crate) csv: Option<DiagnosticsCsv>,
+    pub(crate) started: Option<Instant>,
+    pub(crate) count_values: Vec<(String, Vec<f64>)>,
+    pub(crate) resolved: String,
+    pub(crate) gpu: Option<std::sync::Arc<crate::gpu::Gpu>>,
+    pub(crate) sides: Vec<Side>,
+    pub(crate) device: Option<DeviceStore>,
+    pub(crate) checkpoint_every: u32,
+    pub(crate) wall_before: f64,
+    pub(crate) max_memory: Option<u64>,
+    pub(crate) max_memory_source: &'static str,
 }
 
 /// What the progress callback sees after each frame.
@@ -64,7 +66,7 @@ pub struct Progress<'a> {
     pub record: &'a FrameRecord,
 }
 
-fn stage_error(stage: &str, source: StageError) -> Error {
+pub(crate) fn stage_error(stage: &str, source: StageError) -> Error {
     Error::Stage {
         stage: stage.to_string(),
         source,
@@ -116,6 +118,7 @@ impl Simulation {
             .collect();
         let stats_len = stats.len();
         Ok(Simulation {
+            world: scene.world(),
             scene,
             scene_file: file,
             plan,
@@ -219,7 +222,7 @@ impl Simulation {
         for p in &self.plan.stages {
             let plan = p
                 .stage
-                .setup_plan_caught(&self.scene)
+                .setup_plan_caught(&self.world)
                 .map_err(|e| stage_error(&p.label(), e))?;
             if let Some(sp) = plan {
                 let laid = sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d));
@@ -302,7 +305,7 @@ impl Simulation {
             plan,
             store,
             resources,
-            scene,
+            world,
             paths,
             ledger,
             stats,
@@ -313,7 +316,7 @@ impl Simulation {
             let mut setup = SetupCtx {
                 store,
                 resources,
-                scene,
+                world,
                 paths,
                 ledger,
             };
@@ -401,6 +404,7 @@ impl Simulation {
             store,
             resources,
             scene,
+            world,
             paths,
             ledger,
             record,
@@ -425,7 +429,9 @@ impl Simulation {
             info: &p.info,
             store,
             resources,
-            scene,
+            world,
+            seed: scene.seed,
+            thermal_speedup: scene.thermal_speedup,
             paths,
             ledger,
             record,
@@ -670,166 +676,11 @@ impl Simulation {
                 .write_output(&path, summary.to_json().as_bytes())
                 .map_err(|e| stage_error("report", e))?;
             // A complete run leaves nothing to resume.
-            let ckpt = self.paths.out_dir.join(checkpoint::FILE);
-            if let (true, Some(run)) = (complete, &self.paths.run) {
-                run.remove(&ckpt)
-                    .map_err(|source| Error::Io { path: ckpt, source })?;
+            if complete {
+                self.remove_checkpoint()?;
             }
         }
         Ok(summary)
-    }
-
-    /// Writes a checkpoint every `every` frames (0: never) into the run directory; see
-    /// [`crate::checkpoint`]. The last frame writes none: the run is then complete.
-    pub fn set_checkpoint_every(&mut self, every: u32) {
-        self.checkpoint_every = every;
-    }
-
-    /// The checkpoint interval, frames (0: none).
-    pub fn checkpoint_every(&self) -> u32 {
-        self.checkpoint_every
-    }
-
-    /// Writes the whole state of the run into `checkpoint.bin` of the run directory,
-    /// atomically (a GPU run first brings every device-written column back).
-    pub fn write_checkpoint(&mut self) -> Result<(), Error> {
-        self.sync_host()?;
-        let mut stages = Vec::with_capacity(self.plan.stages.len());
-        for p in &self.plan.stages {
-            let state = p
-                .stage
-                .save_state_caught()
-                .map_err(|e| stage_error(&p.label(), e))?;
-            stages.push((p.label(), state));
-        }
-        let (csv_columns, csv_rows) = self
-            .csv
-            .as_ref()
-            .map(DiagnosticsCsv::snapshot)
-            .unwrap_or_default();
-        let ckpt = Checkpoint {
-            icemelt_version: env!("CARGO_PKG_VERSION").into(),
-            scene_file: self.scene_file.clone(),
-            scene_dir: self.paths.scene_dir.clone(),
-            model_dir: self.paths.model_dir.clone(),
-            resolved_scene: self.resolved.clone(),
-            scene_sha256: crate::report::sha256_hex(&self.resolved),
-            plugins: crate::plugin::loaded(),
-            frame: self.frame,
-            t: self.t,
-            every: self.checkpoint_every,
-            ledger: self.ledger.clone(),
-            store: self.store.image(),
-            stats: self
-                .stats
-                .iter()
-                .map(|s| StatsImage {
-                    name: s.name.clone(),
-                    frame_ms: s.frame_ms.clone(),
-                    init_ms: s.init_ms,
-                    runs: s.runs,
-                    skipped: s.skipped.iter().map(|(k, v)| (k.clone(), *v)).collect(),
-                })
-                .collect(),
-            count_values: self.count_values.clone(),
-            csv_columns,
-            csv_rows,
-            stages,
-            wall_s: self.summary().wall_s,
-        };
-        let run = self.paths.run.as_ref().ok_or_else(|| Error::Output {
-            path: self.paths.out_dir.clone(),
-            message: "a checkpoint needs a started run".into(),
-        })?;
-        ckpt.write(run)
-    }
-
-    /// Continues the run in `dir` from its checkpoint: the scene comes from the checkpoint
-    /// (it must resolve to the same text with this build), the state replaces what `init`
-    /// would build, `diagnostics.csv` is rewritten with the checkpoint's rows, and the next
-    /// [`step`](Simulation::step) simulates the frame after the checkpoint. Call
-    /// [`set_gpu`](Simulation::set_gpu) on the result before stepping, as for a new run.
-    pub fn resume(
-        dir: &Path,
-        registry: &Registry,
-        gpu: Option<std::sync::Arc<crate::gpu::Gpu>>,
-    ) -> Result<Simulation, Error> {
-        let path = dir.join(checkpoint::FILE);
-        let bad = |message: String| Error::Checkpoint {
-            path: path.clone(),
-            message,
-        };
-        // The checkpoint is checked whole (checksum) before anything else; then the lock, so
-        // a second resume of the same run is refused before it restores or writes anything.
-        let ckpt = Checkpoint::read(dir)?;
-        let run = RunDir::reopen(dir)?;
-        let version = env!("CARGO_PKG_VERSION");
-        if ckpt.icemelt_version != version {
-            return Err(bad(format!(
-                "written by icemelt {}, this is {version}; resume it with the build that started it",
-                ckpt.icemelt_version
-            )));
-        }
-        check_run_files(dir, &ckpt)?;
-        let loaded = crate::scene::load_text(
-            &ckpt.resolved_scene,
-            &ckpt.scene_file,
-            ckpt.scene_dir.clone(),
-            &[],
-            registry,
-        )?;
-        let mut sim = Simulation::new(loaded, registry, ckpt.model_dir.clone())?;
-        if sim.resolved != ckpt.resolved_scene {
-            return Err(bad(
-                "its scene resolves differently with this build (changed defaults or stages); resume it with the build that started it".into(),
-            ));
-        }
-        sim.set_gpu(gpu);
-        let labels: Vec<String> = sim.plan.stages.iter().map(|p| p.label()).collect();
-        let saved: Vec<&String> = ckpt.stages.iter().map(|(l, _)| l).collect();
-        if labels.iter().collect::<Vec<_>>() != saved || ckpt.stats.len() != labels.len() {
-            return Err(bad(format!(
-                "its stages [{}] differ from this plan's [{}]",
-                saved
-                    .iter()
-                    .map(|s| s.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", "),
-                labels.join(", ")
-            )));
-        }
-        sim.store
-            .restore(ckpt.store)
-            .map_err(|m| bad(format!("the particle store does not fit the scene: {m}")))?;
-        for (p, (label, state)) in sim.plan.stages.iter_mut().zip(&ckpt.stages) {
-            p.stage
-                .load_state_caught(state)
-                .map_err(|e| bad(format!("stage '{label}': {e}")))?;
-        }
-        for (st, img) in sim.stats.iter_mut().zip(ckpt.stats) {
-            st.frame_ms = img.frame_ms;
-            st.init_ms = img.init_ms;
-            st.runs = img.runs;
-            st.skipped = img.skipped.into_iter().collect();
-        }
-        sim.ledger = ckpt.ledger;
-        sim.count_values = ckpt.count_values;
-        sim.frame = ckpt.frame;
-        sim.t = ckpt.t;
-        sim.checkpoint_every = ckpt.every;
-        sim.wall_before = ckpt.wall_s;
-        sim.paths.out_dir = dir.to_path_buf();
-        sim.paths.run = Some(run.clone());
-        let csv_path = dir.join("diagnostics.csv");
-        sim.csv = Some(
-            DiagnosticsCsv::restore(csv_path.clone(), Some(run), ckpt.csv_columns, ckpt.csv_rows)
-                .map_err(|source| Error::Io {
-                path: csv_path,
-                source,
-            })?,
-        );
-        sim.started = Some(Instant::now());
-        Ok(sim)
     }
 
     /// Statistics so far.
@@ -855,88 +706,6 @@ impl Simulation {
             .map(|(k, v)| (k.clone(), mean(v)))
             .collect()
     }
-}
-
-/// Before a resume trusts its checkpoint: the run's `scene.ron` and `manifest.json` must be
-/// the ones it wrote (same SHA-256), and every plugin it used must be loaded again, from a
-/// library with the same SHA-256.
-fn check_run_files(dir: &Path, ckpt: &Checkpoint) -> Result<(), Error> {
-    let out = |file: &str, message: String| Error::Output {
-        path: dir.join(file),
-        message,
-    };
-    let scene_path = dir.join("scene.ron");
-    let scene = std::fs::read(&scene_path)
-        .map_err(|e| out("scene.ron", format!("cannot read the run's scene: {e}")))?;
-    let ours = crate::run_dir::sha256_bytes(&scene);
-    if ours != ckpt.scene_sha256 || crate::report::sha256_hex(&ckpt.resolved_scene) != ours {
-        return Err(out(
-            "scene.ron",
-            format!(
-                "changed after the checkpoint was written (SHA-256 {ours}, the checkpoint's {}); a resume continues the run's own scene: restore the file, or start a new run with the edited scene",
-                ckpt.scene_sha256
-            ),
-        ));
-    }
-    let manifest_text = std::fs::read_to_string(dir.join("manifest.json")).map_err(|e| {
-        out(
-            "manifest.json",
-            format!("cannot read the run's manifest: {e}"),
-        )
-    })?;
-    let manifest: crate::report::Manifest = serde_json::from_str(&manifest_text).map_err(|e| {
-        out(
-            "manifest.json",
-            format!("changed or damaged after the run wrote it: {e}"),
-        )
-    })?;
-    if manifest.scene_sha256 != ckpt.scene_sha256 {
-        return Err(out(
-            "manifest.json",
-            format!(
-                "records scene SHA-256 {}, the checkpoint {}: the file changed after the run wrote it",
-                manifest.scene_sha256, ckpt.scene_sha256
-            ),
-        ));
-    }
-    if manifest.plugins != ckpt.plugins {
-        return Err(out(
-            "manifest.json",
-            "records other plugins than the checkpoint: the file changed after the run wrote it"
-                .into(),
-        ));
-    }
-    let loaded = crate::plugin::loaded();
-    for p in &ckpt.plugins {
-        match loaded.iter().find(|l| l.name == p.name) {
-            None => {
-                return Err(out(
-                    "manifest.json",
-                    format!(
-                        "the run used plugin '{}' ({}); load it again: icemelt run --resume {} --plugin {}",
-                        p.name,
-                        p.path.display(),
-                        dir.display(),
-                        p.path.display()
-                    ),
-                ))
-            }
-            Some(l) if l.sha256 != p.sha256 => {
-                return Err(out(
-                    "manifest.json",
-                    format!(
-                        "the run used plugin '{}' from a library with SHA-256 {}, the one loaded now ({}) has {}; resume with the library the run started with",
-                        p.name,
-                        p.sha256,
-                        l.path.display(),
-                        l.sha256
-                    ),
-                ))
-            }
-            Some(_) => {}
-        }
-    }
-    Ok(())
 }
 
 /// The memory available to a new process (`MemAvailable` of `/proc/meminfo`), bytes; `None`

@@ -2,20 +2,34 @@
 
 mod load;
 mod stage_list;
-pub mod view;
-pub mod world;
 
 use glam::Vec3;
 use serde::{Deserialize, Serialize};
 
+pub use crate::world::{
+    Air, Camera, Domain, Facing, Fit, HeatSource, Light, Material, Object, Plane, Shape,
+    SourceShape, View, World,
+};
 pub use load::{apply_override, load_scene, load_text, parse_scene, resolved_ron, LoadedScene};
 pub use stage_list::StageList;
-pub use view::{Camera, Light, View};
-pub use world::{
-    Air, Domain, Facing, Fit, HeatSource, Material, Object, Plane, Shape, SourceShape,
-};
 
-use crate::stage::Checks;
+use crate::params::Checks;
+
+impl Scene {
+    /// What the stages see of the scene: its world, without the run settings and stages.
+    pub fn world(&self) -> World {
+        World {
+            name: self.name.clone(),
+            domain: self.domain.clone(),
+            gravity: self.gravity,
+            objects: self.objects.clone(),
+            planes: self.planes.clone(),
+            sources: self.sources.clone(),
+            air: self.air.clone(),
+            view: self.view.clone(),
+        }
+    }
+}
 
 /// A whole experiment. Every field has a documented default except `effects` and `stages`,
 /// which a scene must state. Unknown keys are errors.

@@ -143,8 +143,8 @@ impl Stage for HairDryer {
             .lattice()?
             .ok_or_else(|| StageError::Other("HairDryer needs the ice lattice".into()))?;
         let area = (lat.spacing as f64).powi(2);
-        let planes = ctx.scene().planes.clone();
-        let objects = &ctx.scene().objects;
+        let planes = ctx.world().planes.clone();
+        let objects = &ctx.world().objects;
         // Conductance per particle, W/K, from its air faces inside the jet.
         let g: Vec<f64> = {
             let (phase, pos) = (ctx.read(&PHASE)?, ctx.read(&POSITION)?);

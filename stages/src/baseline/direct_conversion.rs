@@ -125,8 +125,8 @@ impl Stage for DirectConversion {
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("DirectConversion needs the ice lattice".into()))?;
-        let objects = &ctx.scene().objects;
-        let planes = ctx.scene().planes.clone();
+        let objects = &ctx.world().objects;
+        let planes = ctx.world().planes.clone();
         let mut todo: Vec<Conversion> = vec![];
         {
             let (object, phase, latent, temp, temp_lo, volume, volume_lo, mass, z, z_lo) = (

@@ -68,7 +68,7 @@ const ATTRACTION_WGSL: &str = concat!(
 impl IceWaterAttraction {
     /// Pull strengths (k_ice, k_water, m^2/s^2), reach r (m) and the distance floor (m^2).
     fn constants(&self, ctx: &StageCtx<'_>, dx: f32) -> (f32, f32, f32, f32) {
-        let gmag = ctx.scene().gravity.length().max(1e-6);
+        let gmag = ctx.world().gravity.length().max(1e-6);
         (
             self.ice_strength * gmag * dx,
             self.water_strength * gmag * dx,
@@ -106,7 +106,7 @@ impl IceWaterAttraction {
             storage,
         )?;
         let wx = gpu.storage("attraction points", nw as u64 * 16);
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let grid = DeviceGrid::new(ctx, gpu, scene.domain.min, scene.domain.max, r, nw)?;
         let (_, lattice) = ctx.device_structure()?;
         let mut all = vec![
@@ -186,7 +186,7 @@ impl Stage for IceWaterAttraction {
         if let Some(gpu) = ctx.gpu() {
             return self.run_device(ctx, gpu);
         }
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("IceWaterAttraction needs the ice lattice".into()))?;

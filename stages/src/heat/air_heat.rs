@@ -128,7 +128,7 @@ impl AirHeat {
         let uniform = ctx.upload("air_heat params", &params, wgpu::BufferUsages::UNIFORM)?;
         let materials = ctx.upload(
             "materials",
-            &material_table(ctx.scene()),
+            &material_table(ctx.world()),
             wgpu::BufferUsages::STORAGE,
         )?;
         let (cells, lattice) = ctx.device_structure()?;
@@ -202,7 +202,7 @@ impl Stage for AirHeat {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        let h = self.coefficient.unwrap_or(ctx.scene().air.coefficient);
+        let h = self.coefficient.unwrap_or(ctx.world().air.coefficient);
         if h <= 0.0 || ctx.is_empty() {
             Activity::Skip("no air exchange (coefficient 0 or no particles)")
         } else {
@@ -211,7 +211,7 @@ impl Stage for AirHeat {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let h = self.coefficient.unwrap_or(scene.air.coefficient) as f64;
         let ta = scene.air.temperature as f64;
         let dt = ctx.thermal_dt();

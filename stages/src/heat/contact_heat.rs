@@ -43,7 +43,7 @@ impl Stage for ContactHeat {
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
         if ctx
-            .scene()
+            .world()
             .planes
             .iter()
             .any(|p| p.temperature.is_some() && p.contact_coefficient > 0.0)
@@ -55,7 +55,7 @@ impl Stage for ContactHeat {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let dt = ctx.thermal_dt();
         let lat = ctx
             .lattice()?

@@ -119,7 +119,7 @@ impl Stage for IceWaterConduction {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("IceWaterConduction needs the ice lattice".into()))?;

@@ -79,7 +79,7 @@ macro_rules! radiation_stage {
 
             fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
                 if !ctx
-                    .scene()
+                    .world()
                     .sources
                     .iter()
                     .any(|s| matches!(s.shape, $matches))
@@ -94,7 +94,7 @@ macro_rules! radiation_stage {
 
             fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
                 let sources: Vec<(usize, HeatSource)> = ctx
-                    .scene()
+                    .world()
                     .sources
                     .iter()
                     .cloned()
@@ -214,7 +214,7 @@ fn radiate_device(
     let params = ctx.upload("photon params", &p, wgpu::BufferUsages::UNIFORM)?;
     let materials = ctx.upload(
         "materials",
-        &material_table(ctx.scene()),
+        &material_table(ctx.world()),
         wgpu::BufferUsages::STORAGE,
     )?;
     let hits = gpu.storage("photon hits", ctx.len() as u64 * 4);
@@ -314,7 +314,7 @@ fn radiate(
             },
         )
     };
-    let objects = &ctx.scene().objects;
+    let objects = &ctx.world().objects;
     let mut absorbed = 0.0;
     {
         let (mass, object, phase) = (ctx.read(&MASS)?, ctx.read(&OBJECT)?, ctx.read(&PHASE)?);

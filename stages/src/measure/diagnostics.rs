@@ -60,7 +60,7 @@ pub struct Totals {
 impl Diagnostics {
     /// Computes the totals of the current state.
     pub fn totals(ctx: &StageCtx<'_>) -> Result<Totals, StageError> {
-        let objects = &ctx.scene().objects;
+        let objects = &ctx.world().objects;
         let phase = ctx.read(&PHASE)?;
         let volume = ctx.read(&ICE_VOLUME)?;
         let volume_lo = ctx.read(&ICE_VOLUME_LO)?;

@@ -163,7 +163,7 @@ impl Stage for WaterProbe {
             let w = water_indices(&phase);
             let pick = |c: &[f32]| w.iter().map(|&i| c[i as usize]).collect::<Vec<f32>>();
             let x: Vec<Vec3> = w.iter().map(|&i| pos[i as usize]).collect();
-            let scene = ctx.scene();
+            let scene = ctx.world();
             gauges(
                 &x,
                 &pick(&mass),

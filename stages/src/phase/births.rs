@@ -35,7 +35,7 @@ pub fn record(ctx: &mut StageCtx<'_>, spacing: f32, positions: impl IntoIterator
     let (mut all, mut low) = (0u64, 0u64);
     for x in positions {
         all += 1;
-        if at_floor(&ctx.scene().planes, x, spacing) {
+        if at_floor(&ctx.world().planes, x, spacing) {
             low += 1;
         }
     }

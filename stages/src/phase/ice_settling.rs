@@ -229,7 +229,7 @@ impl Stage for IceSettling {
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("IceSettling needs the ice lattice".into()))?;
-        let planes = ctx.scene().planes.clone();
+        let planes = ctx.world().planes.clone();
         let none = icemelt_framework::lattice::NONE;
         let map = lat.map();
         self.checked = Some(lat.occupied_count());

@@ -106,8 +106,8 @@ impl Stage for PhaseTransition {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
-        let objects = &ctx.scene().objects;
-        let planes = ctx.scene().planes.clone();
+        let objects = &ctx.world().objects;
+        let planes = ctx.world().planes.clone();
         let retain = self.retain_melt;
         let (converted, orphans, gone) = {
             let (object_col, phase_col) = (ctx.read(&OBJECT)?, ctx.read(&PHASE)?);

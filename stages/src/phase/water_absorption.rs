@@ -101,7 +101,7 @@ impl Stage for WaterAbsorption {
             );
             let (age, mass, open) = (ctx.read(&AGE)?, ctx.read(&MASS)?, ctx.read(&OPEN_FACES)?);
             let object = ctx.read(&OBJECT)?;
-            let objects = &ctx.scene().objects;
+            let objects = &ctx.world().objects;
             let mut zh = ctx.write(&VIRTUAL_WATER)?;
             let mut zl = ctx.write(&VIRTUAL_WATER_LO)?;
             let mut temp = ctx.write(&TEMPERATURE)?;

@@ -61,7 +61,7 @@ pub fn scene_text(
     drops: &[(Vec3, f32)],
     threshold: f32,
 ) -> String {
-    let scene = ctx.scene();
+    let scene = ctx.world();
     let (w, h) = scene.view.size();
     let cam = scene.view.camera_for(&scene.domain);
     let mut s = String::new();

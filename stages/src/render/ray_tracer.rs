@@ -522,7 +522,7 @@ impl Stage for RayTracer {
             None
         };
         let mesh: &TriangleMesh = mesh_ref.as_deref().unwrap_or(&empty);
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let lights = scene
             .view
             .lights_for(&scene.domain)

@@ -124,7 +124,7 @@ impl Stage for Voxelize {
         c.finish()
     }
 
-    fn setup_plan(&self, scene: &icemelt_framework::scene::Scene) -> Option<SetupPlan> {
+    fn setup_plan(&self, scene: &icemelt_framework::world::World) -> Option<SetupPlan> {
         use icemelt_framework::scene::Fit;
         let extent = scene.domain.max - scene.domain.min;
         let h = self.spacing(extent);
@@ -173,7 +173,7 @@ impl Stage for Voxelize {
     }
 
     fn init(&mut self, setup: &mut SetupCtx<'_>) -> Result<(), StageError> {
-        let scene = setup.scene;
+        let scene = setup.world;
         let domain = &scene.domain;
         let extent = domain.max - domain.min;
         let h = self.spacing(extent);

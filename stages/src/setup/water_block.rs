@@ -133,7 +133,7 @@ impl Stage for WaterBlock {
         c.finish()
     }
 
-    fn setup_plan(&self, _scene: &icemelt_framework::scene::Scene) -> Option<SetupPlan> {
+    fn setup_plan(&self, _scene: &icemelt_framework::world::World) -> Option<SetupPlan> {
         Some(SetupPlan {
             lattice: [0; 3],
             particles_max: self.counts().iter().product(),
@@ -142,7 +142,7 @@ impl Stage for WaterBlock {
     }
 
     fn init(&mut self, setup: &mut SetupCtx<'_>) -> Result<(), StageError> {
-        let domain = &setup.scene.domain;
+        let domain = &setup.world.domain;
         if self.min.cmplt(domain.min).any() || self.max.cmpgt(domain.max).any() {
             return Err(StageError::input(format!(
                 "WaterBlock.min/max: the box {} .. {} m is not inside the domain {} .. {} m",

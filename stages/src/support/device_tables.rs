@@ -1,12 +1,12 @@
 //! Tables the device paths of the stages upload next to the store's mirrors.
 
 use icemelt_framework::bytemuck;
-use icemelt_framework::scene::Scene;
 use icemelt_framework::wgpu::BindingResource;
+use icemelt_framework::world::World;
 
 /// One `vec4<f32>` per scene object: specific heat (J/(kg K)), melting point (K),
 /// conductivity (W/(m K)), 0. Kernels index it with the `object` column.
-pub fn material_table(scene: &Scene) -> Vec<u8> {
+pub fn material_table(scene: &World) -> Vec<u8> {
     let rows: Vec<[f32; 4]> = scene
         .objects
         .iter()
@@ -26,7 +26,7 @@ pub fn material_table(scene: &Scene) -> Vec<u8> {
 /// Two `vec4<f32>` per scene plane, then one of zeros (never empty): `(height, facing (1 up,
 /// -1 down), has a rectangle (1 or 0), 0)` and the rectangle `(x min, z min, x max, z max)`
 /// (m). The collision kernels read it with the plane count.
-pub fn plane_table(scene: &Scene) -> Vec<[f32; 4]> {
+pub fn plane_table(scene: &World) -> Vec<[f32; 4]> {
     use icemelt_framework::scene::Facing;
     let mut planes: Vec<[f32; 4]> = vec![];
     for p in &scene.planes {

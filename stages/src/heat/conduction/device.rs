@@ -45,7 +45,7 @@ impl Conduction {
         let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
         let uniform = wgpu::BufferUsages::UNIFORM;
         let storage = wgpu::BufferUsages::STORAGE;
-        let materials = ctx.upload("materials", &material_table(ctx.scene()), storage)?;
+        let materials = ctx.upload("materials", &material_table(ctx.world()), storage)?;
         let (cells, lattice) = ctx.device_structure()?;
         let wg = groups(n, 64);
         // Links and the stability limit.

@@ -28,7 +28,7 @@ impl Conduction {
 
     /// The melt-layer model on the CPU (see [`Conduction::melt_layer`]).
     pub(super) fn run_melt_layer(&self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
-        let objects = &ctx.scene().objects;
+        let objects = &ctx.world().objects;
         let lat = ctx.lattice()?.ok_or_else(|| {
             StageError::Other("Conduction needs the ice lattice (Voxelize)".into())
         })?;

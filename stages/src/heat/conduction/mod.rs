@@ -132,7 +132,7 @@ impl Stage for Conduction {
             }
             return Ok(());
         }
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let objects = &scene.objects;
         let lat = ctx.lattice()?.ok_or_else(|| {
             StageError::Other("Conduction needs the ice lattice (Voxelize)".into())

@@ -116,7 +116,7 @@ fn substeps(
     water: &[u32],
     mass: &[f32],
 ) -> Result<Totals, StageError> {
-    let scene = ctx.scene();
+    let scene = ctx.world();
     let lat = ctx
         .lattice()?
         .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;

@@ -85,7 +85,7 @@ pub struct SolveStats {
 
 /// The flat walls of a scene: its floors, tables and ceilings (tables over their rectangle)
 /// and the six sides of the domain.
-pub fn scene_walls(scene: &icemelt_framework::scene::Scene) -> Vec<Wall> {
+pub fn scene_walls(scene: &icemelt_framework::world::World) -> Vec<Wall> {
     let (lo, hi) = (scene.domain.min, scene.domain.max);
     let mut walls: Vec<Wall> = scene
         .planes
@@ -121,7 +121,7 @@ pub fn run(
     ice: &mut IceBoundary,
     ctx: &mut StageCtx<'_>,
 ) -> Result<(), StageError> {
-    let scene = ctx.scene();
+    let scene = ctx.world();
     let lat = ctx
         .lattice()?
         .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;
@@ -299,7 +299,7 @@ pub(crate) fn record(ctx: &mut StageCtx<'_>, t: &Totals, mass: &[f32]) {
     ctx.record_max("sph_boundary_samples", t.samples as f64);
     // Who carries the water's weight over the step: the solid's pressure (1 for water at
     // rest on a floor) or the collision guard (0 when the pressure holds it by itself).
-    let gravity = ctx.scene().gravity;
+    let gravity = ctx.world().gravity;
     let g = gravity.length();
     let weight: f64 = mass.iter().map(|&m| (m * g) as f64).sum();
     if weight > 0.0 && t.time > 0.0 {

@@ -34,7 +34,7 @@ impl SphFluid {
         ctx: &StageCtx<'_>,
         gpu: &Gpu,
     ) -> Result<(u32, f32), StageError> {
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;

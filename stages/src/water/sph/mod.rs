@@ -253,7 +253,7 @@ impl Stage for SphFluid {
             record_substeps(ctx, steps, fastest);
             return Ok(());
         }
-        let scene = ctx.scene();
+        let scene = ctx.world();
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("SphFluid needs the ice lattice".into()))?;

@@ -4,7 +4,7 @@
 use glam::{Vec2, Vec3};
 use serde::{Deserialize, Serialize};
 
-use crate::stage::Checks;
+use crate::params::Checks;
 
 /// The simulation box. Particles live inside it; walls are at its faces.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -11,6 +11,8 @@
 //! record holds the SHA-256 of the run's `scene.ron` and the plugins it used; a resume
 //! compares them with the files on disk and the plugins loaded.
 
+mod resume;
+
 use std::path::{Path, PathBuf};
 
 use serde::de::DeserializeOwned;
@@ -68,7 +70,7 @@ pub struct Checkpoint {
     /// SHA-256 of `scene.ron` as the run wrote it.
     pub scene_sha256: String,
     /// The plugins the run used.
-    pub plugins: Vec<crate::plugin::PluginRecord>,
+    pub plugins: Vec<crate::report::PluginRecord>,
     /// Frames simulated.
     pub frame: u32,
     /// Simulated time, s.

@@ -4,8 +4,8 @@
 use glam::Vec3;
 use serde::{Deserialize, Serialize};
 
-use super::world::Domain;
-use crate::stage::Checks;
+use super::objects::Domain;
+use crate::params::Checks;
 
 /// A pinhole camera.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
