@@ -286,6 +286,28 @@ fn a_panicking_plugin_stage_stops_the_run_naming_it_and_keeps_earlier_outputs() 
     assert!(!out.join("particles/particles_00003.vtp").exists());
 }
 
+/// Runs `scene` with `plugin` into `out`, checkpointing every frame, and stops it with SIGINT
+/// once its first checkpoint is on disk (it must exit 130, the checkpoint kept).
+fn interrupted_after_a_checkpoint(scene: &Path, plugin: &str, out: &Path) {
+    let mut child = crate::common::icemelt()
+        .args(["run", scene.to_str().unwrap(), "--plugin", plugin, "-q"])
+        .args(["--checkpoint-every", "1", "--out", out.to_str().unwrap()])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !out.join("checkpoint.bin").is_file() {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended");
+        assert!(t0.elapsed() < std::time::Duration::from_secs(120));
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert_eq!(child.wait().unwrap().code(), Some(130));
+}
+
 /// A scene with `PanicAt` set to panic in `method`.
 fn panic_scene(method: &str, frames: u32) -> (tempfile::TempDir, PathBuf) {
     scene_file(&format!(
@@ -372,23 +394,7 @@ fn a_plugin_stage_that_panics_restoring_its_state_stops_the_resume_naming_it() {
     let p = panicking.to_str().unwrap();
     let (dir, scene) = panic_scene("load_state", 100000);
     let out = dir.path().join("run");
-    let mut child = crate::common::icemelt()
-        .args(["run", scene.to_str().unwrap(), "--plugin", p, "-q"])
-        .args(["--checkpoint-every", "1", "--out", out.to_str().unwrap()])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let t0 = std::time::Instant::now();
-    while !out.join("checkpoint.bin").is_file() {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended");
-        assert!(t0.elapsed() < std::time::Duration::from_secs(120));
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert_eq!(child.wait().unwrap().code(), Some(130));
+    interrupted_after_a_checkpoint(&scene, p, &out);
     let o = run(&[
         "run",
         "--resume",
@@ -417,23 +423,7 @@ fn a_plugin_run_resumed_without_its_plugin_is_refused_naming_the_plugin() {
     let h = hair_dryer.to_str().unwrap();
     let (dir, scene) = scene_file(&DRYER_SCENE.replace("frames: 2", "frames: 100000"));
     let out = dir.path().join("run");
-    let mut child = crate::common::icemelt()
-        .args(["run", scene.to_str().unwrap(), "--plugin", h, "-q"])
-        .args(["--checkpoint-every", "1", "--out", out.to_str().unwrap()])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let t0 = std::time::Instant::now();
-    while !out.join("checkpoint.bin").is_file() {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended");
-        assert!(t0.elapsed() < std::time::Duration::from_secs(120));
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert_eq!(child.wait().unwrap().code(), Some(130));
+    interrupted_after_a_checkpoint(&scene, h, &out);
     let manifest = std::fs::read_to_string(out.join("manifest.json")).unwrap();
     assert!(manifest.contains("\"name\": \"hair-dryer\""), "{manifest}");
     let o = run(&["run", "--resume", out.to_str().unwrap(), "-q"]);

@@ -29,6 +29,7 @@ use crate::water::dfsph::{
     Totals, GUARD,
 };
 use crate::water::neighbours::Grid;
+use crate::water::sph::device::store_bindings;
 use crate::water::sph::{DivergenceFree, SphFluid};
 
 /// The kernels of the device path.
@@ -250,18 +251,11 @@ fn substeps(
     let mut all: Vec<(u32, wgpu::BindingResource<'_>)> = vec![
         (0, uniform.as_entire_binding()),
         (1, water_buf.as_entire_binding()),
-        (2, ctx.device_binding(POSITION.name)?),
-        (3, ctx.device_binding(VELOCITY.name)?),
-        (4, ctx.device_binding(MASS.name)?),
-        (5, ctx.device_binding(EXTERNAL_ACCEL.name)?),
-        (6, ctx.device_binding(DENSITY.name)?),
-        (7, ctx.device_binding(AGE.name)?),
         (8, xw.as_entire_binding()),
         (9, vw.as_entire_binding()),
         (10, aw.as_entire_binding()),
         (11, ew.as_entire_binding()),
         (12, rho.as_entire_binding()),
-        (13, ctx.device_binding(PRESSURE.name)?),
         (14, factor.as_entire_binding()),
         (15, wgrad.as_entire_binding()),
         (16, sgrad.as_entire_binding()),
@@ -286,6 +280,7 @@ fn substeps(
         (40, normals.as_entire_binding()),
         (41, impulse.as_entire_binding()),
     ];
+    all.extend(store_bindings(ctx)?);
     all.extend(grid.bindings());
     let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
     let kernels = DFSPH_KERNELS

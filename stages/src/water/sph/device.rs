@@ -114,24 +114,18 @@ impl SphFluid {
         let mut all: Vec<(u32, wgpu::BindingResource<'_>)> = vec![
             (0, uniform.as_entire_binding()),
             (1, water_buf.as_entire_binding()),
-            (2, ctx.device_binding(POSITION.name)?),
-            (3, ctx.device_binding(VELOCITY.name)?),
-            (4, ctx.device_binding(MASS.name)?),
-            (5, ctx.device_binding(EXTERNAL_ACCEL.name)?),
-            (6, ctx.device_binding(DENSITY.name)?),
-            (7, ctx.device_binding(AGE.name)?),
             (8, xw.as_entire_binding()),
             (9, vw.as_entire_binding()),
             (10, aw.as_entire_binding()),
             (11, ew.as_entire_binding()),
             (12, rho.as_entire_binding()),
-            (13, ctx.device_binding(PRESSURE.name)?),
             (17, maxima.as_entire_binding()),
             (18, planes_buf.as_entire_binding()),
             (19, lattice.as_entire_binding()),
             (20, step_dt.as_entire_binding()),
             (31, xw.as_entire_binding()),
         ];
+        all.extend(store_bindings(ctx)?);
         all.extend(grid.bindings());
         let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
         let kernels = SPH_KERNELS
@@ -190,4 +184,20 @@ impl SphFluid {
             .map_err(fail)?;
         Ok((steps, fastest))
     }
+}
+
+/// The store's device mirrors both water kernels bind, at the binding numbers their WGSL
+/// declares (`shaders/sph.wgsl`, `shaders/dfsph.wgsl`).
+pub(crate) fn store_bindings<'a>(
+    ctx: &'a StageCtx<'_>,
+) -> Result<Vec<(u32, wgpu::BindingResource<'a>)>, StageError> {
+    Ok(vec![
+        (2, ctx.device_binding(POSITION.name)?),
+        (3, ctx.device_binding(VELOCITY.name)?),
+        (4, ctx.device_binding(MASS.name)?),
+        (5, ctx.device_binding(EXTERNAL_ACCEL.name)?),
+        (6, ctx.device_binding(DENSITY.name)?),
+        (7, ctx.device_binding(AGE.name)?),
+        (13, ctx.device_binding(PRESSURE.name)?),
+    ])
 }

@@ -17,7 +17,7 @@ use crate::support::constants::RHO_WATER;
 use crate::support::fields::*;
 use crate::water::neighbours::{Columns, Grid};
 
-mod device;
+pub(crate) mod device;
 mod pairs;
 #[cfg(test)]
 mod tests;
