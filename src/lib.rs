@@ -44,10 +44,10 @@ static GPU: std::sync::OnceLock<Option<std::sync::Arc<framework::gpu::Gpu>>> =
 /// returns the GPU adapter's name when one is used.
 pub fn use_backend(backend: framework::gpu::Backend) -> Result<Option<String>, Error> {
     if let Some(g) = GPU.get() {
-        return Ok(g.as_ref().map(|g| g.adapter.clone()));
+        return Ok(g.as_ref().map(|g| g.adapter_name().to_string()));
     }
     let gpu = framework::gpu::Gpu::open(backend)?.map(std::sync::Arc::new);
-    let name = gpu.as_ref().map(|g| g.adapter.clone());
+    let name = gpu.as_ref().map(|g| g.adapter_name().to_string());
     let _ = GPU.set(gpu);
     Ok(name)
 }

@@ -304,7 +304,7 @@ fn bench_backends(
     let mut text = format!(
         "CPU ({} threads) vs GPU ({}), median ms per frame over {frames} frames; copies are timed with the stage that needs them.\n\n| bench | stage | CPU ms | GPU ms | GPU / CPU |\n|---|---|---:|---:|---:|\n",
         rayon::current_num_threads(),
-        gpu.adapter
+        gpu.adapter_name()
     );
     let mut records = vec![];
     for row in icemelt::bench::TABLE_2.iter() {
@@ -324,7 +324,7 @@ fn bench_backends(
                 .collect::<std::collections::BTreeMap<_, _>>()
         };
         records.push(serde_json::json!({
-            "bench": row.name, "frames": frames, "adapter": gpu.adapter,
+            "bench": row.name, "frames": frames, "adapter": gpu.adapter_name(),
             "cpu_stages_median_ms": stages(&cpu), "gpu_stages_median_ms": stages(&dev),
             "cpu_simulation_ms": cpu.summary.simulation_ms(),
             "gpu_simulation_ms": dev.summary.simulation_ms(),

@@ -11,7 +11,9 @@ use crate::field::{Element, Field, Value};
 use crate::info::{Key, StageInfo};
 use crate::lattice::Lattice;
 use crate::report::FrameRecord;
-use crate::residency::{DeviceStore, Transfers};
+use crate::residency::DeviceStore;
+#[cfg(feature = "gpu")]
+use crate::residency::Transfers;
 use crate::resources::{Ledger, Resources};
 use crate::store::Store;
 use crate::world::World;
@@ -172,6 +174,7 @@ impl<'a> StageCtx<'a> {
         self.device.map(DeviceStore::gpu)
     }
 
+    #[cfg(feature = "gpu")]
     fn device(&self) -> Result<&DeviceStore, StageError> {
         self.device.ok_or_else(|| {
             StageError::Other(format!(
@@ -184,6 +187,7 @@ impl<'a> StageCtx<'a> {
     /// The device mirror of a declared field, bound over its current length (device side
     /// only; the scheduler uploaded it if it was stale there). Kernels see `f32`, `u32`, or
     /// three `f32` per vector.
+    #[cfg(feature = "gpu")]
     pub fn device_binding(&self, field: &str) -> Result<wgpu::BindingResource<'_>, StageError> {
         self.check_read(Key::field(field))?;
         let bytes = self
@@ -202,6 +206,7 @@ impl<'a> StageCtx<'a> {
 
     /// Device mirrors of the structure (requires reading the particle set): the linear lattice
     /// cell of each particle and the particle of each linear cell, `u32::MAX` for none.
+    #[cfg(feature = "gpu")]
     pub fn device_structure(&self) -> Result<(&wgpu::Buffer, &wgpu::Buffer), StageError> {
         self.check_read(Key::Particles)?;
         self.device()?
@@ -211,6 +216,7 @@ impl<'a> StageCtx<'a> {
 
     /// Reads device buffers back (first `bytes` of each, one submission), counted in the
     /// run's transfers: for reductions a stage books on the host.
+    #[cfg(feature = "gpu")]
     pub fn read_back(&self, buffers: &[(&wgpu::Buffer, u64)]) -> Result<Vec<Vec<u8>>, StageError> {
         let d = self.device()?;
         let out = d
@@ -227,6 +233,7 @@ impl<'a> StageCtx<'a> {
 
     /// Uploads a table or parameter block the stage builds on the host (materials, uniforms),
     /// counted in the run's transfers.
+    #[cfg(feature = "gpu")]
     pub fn upload(
         &self,
         label: &str,

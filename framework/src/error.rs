@@ -320,7 +320,7 @@ pub enum RegistryError {
         /// Origin of the second.
         second: String,
     },
-    /// A plugin's registration function panicked.
+    /// A plugin's registration function panicked, or the `info` of a stage it registers.
     #[error("the registration of {origin} panicked: {message}")]
     Panicked {
         /// The plugin.

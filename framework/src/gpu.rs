@@ -52,6 +52,9 @@ pub enum GpuError {
     /// `--backend gpu` and no adapter.
     #[error("--backend gpu: no GPU adapter found ({0}); on a machine without a GPU install Mesa's software Vulkan driver (apt-get install mesa-vulkan-drivers libvulkan1) or use --backend cpu")]
     NoAdapter(String),
+    /// `--backend gpu` in a build without the `gpu` feature.
+    #[error("--backend gpu: this icemelt was built without its gpu feature (a plain `cargo build --release` has it); use --backend cpu or auto")]
+    NotBuilt,
     /// The device could not be opened.
     #[error("GPU adapter '{adapter}': cannot open a device: {reason}")]
     Device {
@@ -71,6 +74,7 @@ pub enum GpuError {
 }
 
 /// An open device.
+#[cfg(feature = "gpu")]
 pub struct Gpu {
     /// The device.
     pub device: wgpu::Device,
@@ -82,7 +86,13 @@ pub struct Gpu {
     pipelines: std::sync::Mutex<std::collections::HashMap<String, wgpu::ComputePipeline>>,
 }
 
+#[cfg(feature = "gpu")]
 impl Gpu {
+    /// Adapter name and backend, for reports.
+    pub fn adapter_name(&self) -> &str {
+        &self.adapter
+    }
+
     /// Opens a device for `backend`: `None` for `cpu`, and for `auto` without an adapter.
     pub fn open(backend: Backend) -> Result<Option<Gpu>, GpuError> {
         if backend == Backend::Cpu {
@@ -296,6 +306,28 @@ impl Gpu {
         drop(view);
         staging.unmap();
         Ok(out)
+    }
+}
+
+/// Built without the `gpu` feature: no device exists, `auto` and `cpu` run on the CPU and
+/// `gpu` is refused.
+#[cfg(not(feature = "gpu"))]
+#[derive(Debug)]
+pub enum Gpu {}
+
+#[cfg(not(feature = "gpu"))]
+impl Gpu {
+    /// `None` for `auto` and `cpu`; `gpu` is an error saying how to build with the GPU.
+    pub fn open(backend: Backend) -> Result<Option<Gpu>, GpuError> {
+        match backend {
+            Backend::Gpu => Err(GpuError::NotBuilt),
+            Backend::Auto | Backend::Cpu => Ok(None),
+        }
+    }
+
+    /// Never called: there is no device.
+    pub fn adapter_name(&self) -> &str {
+        match *self {}
     }
 }
 

@@ -226,7 +226,7 @@ pub enum Activity {
     Skip(&'static str),
 }
 
-/// What a setup stage will lay down ([`Stage::setup_plan`]).
+/// What a setup stage will lay down ([`Stage::setup_plan`](crate::Stage::setup_plan)).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SetupPlan {
     /// Lattice cells along x, y, z.

@@ -46,4 +46,5 @@ pub use store::Store;
 pub use bytemuck;
 pub use glam;
 pub use typetag;
+#[cfg(feature = "gpu")]
 pub use wgpu;

@@ -44,7 +44,7 @@ impl Checks {
         self
     }
     /// Checks `v` against the entry `name` of a stage's parameter table (its
-    /// [`StageType::PARAMS`]): the range there is the one `icemelt stages` shows.
+    /// [`StageType::PARAMS`](crate::StageType::PARAMS)): the range there is the one `icemelt stages` shows.
     pub fn param(&mut self, table: &[ParamDoc], name: &str, v: f64) -> &mut Self {
         match table.iter().find(|p| p.name == name) {
             Some(p) => match p.accepts {

@@ -33,12 +33,23 @@ pub const MAGIC: [u8; 8] = *b"ICEMELT\x01";
 const MAX_STR: usize = 4096;
 /// The rustc that built this framework (a plugin must match it exactly).
 pub const RUSTC_VERSION: &str = env!("ICEMELT_RUSTC_VERSION");
-/// This framework's version and git revision, when built from a checkout (a plugin must match
-/// it exactly: between releases the layout of shared types changes with the source).
+/// This framework's version, git revision (when built from a checkout) and whether it has
+/// its `gpu` feature (a plugin must match it exactly: between releases the layout of shared
+/// types changes with the source, and the contexts a stage is handed differ without the GPU).
+#[cfg(feature = "gpu")]
 pub const FRAMEWORK_VERSION: &str = concat!(
     env!("CARGO_PKG_VERSION"),
     "+",
-    env!("ICEMELT_FRAMEWORK_REV")
+    env!("ICEMELT_FRAMEWORK_REV"),
+    "+gpu"
+);
+/// See the `gpu` build's constant.
+#[cfg(not(feature = "gpu"))]
+pub const FRAMEWORK_VERSION: &str = concat!(
+    env!("CARGO_PKG_VERSION"),
+    "+",
+    env!("ICEMELT_FRAMEWORK_REV"),
+    "+cpu"
 );
 /// Name of the exported declaration.
 pub const SYMBOL: &str = "ICEMELT_PLUGIN";

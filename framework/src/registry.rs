@@ -85,7 +85,10 @@ impl Registry {
             summary: T::SUMMARY,
             params: T::PARAMS,
             defaults,
-            info: d.info(),
+            info: d.info_caught().map_err(|e| RegistryError::Panicked {
+                origin: origin.to_string(),
+                message: e.to_string(),
+            })?,
             origin,
             factory: factory::<T>,
             make_default: make_default::<T>,

@@ -10,6 +10,7 @@
 //! frame and over the run; [`plan_copies`] replays the same rules on a plan for
 //! `icemelt check`.
 
+#[cfg(feature = "gpu")]
 use std::cell::Cell;
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
@@ -56,6 +57,7 @@ pub struct Transfers {
 }
 
 impl Transfers {
+    #[cfg(feature = "gpu")]
     fn add(&mut self, o: Transfers) {
         self.upload_bytes += o.upload_bytes;
         self.download_bytes += o.download_bytes;
@@ -94,6 +96,7 @@ fn needs(info: &StageInfo, side: Side, all: &[&'static str]) -> Needs {
 pub const STRUCTURE: &str = "<particles: cells, lattice map>";
 
 /// The device mirrors of one run.
+#[cfg(feature = "gpu")]
 pub struct DeviceStore {
     gpu: Arc<Gpu>,
     columns: BTreeMap<String, (wgpu::Buffer, u64)>,
@@ -102,6 +105,7 @@ pub struct DeviceStore {
     total: Cell<Transfers>,
 }
 
+#[cfg(feature = "gpu")]
 impl DeviceStore {
     /// No mirrors yet.
     pub fn new(gpu: Arc<Gpu>) -> Self {
@@ -252,6 +256,47 @@ impl DeviceStore {
         let mut info = StageInfo::new("residency");
         info.reads.push(Key::AllFields);
         self.prepare(store, &info, Side::Host)
+    }
+}
+
+/// Built without the `gpu` feature there is no [`Gpu`], so no device store exists either;
+/// these are the methods the scheduler and the contexts call.
+#[cfg(not(feature = "gpu"))]
+pub enum DeviceStore {}
+
+#[cfg(not(feature = "gpu"))]
+impl DeviceStore {
+    /// Never called: there is no [`Gpu`] to pass.
+    pub fn new(gpu: Arc<Gpu>) -> Self {
+        match *gpu {}
+    }
+    /// The device.
+    pub fn gpu(&self) -> &Gpu {
+        match *self {}
+    }
+    /// Counts a transfer.
+    pub fn count(&self, _: Transfers) {
+        match *self {}
+    }
+    /// Transfers since the last call.
+    pub fn take_frame(&self) -> Transfers {
+        match *self {}
+    }
+    /// Transfers over the run.
+    pub fn total(&self) -> Transfers {
+        match *self {}
+    }
+    /// Makes the stage's columns fresh on `side`.
+    pub fn prepare(&mut self, _: &Store, _: &StageInfo, _: Side) -> Result<(), GpuError> {
+        match *self {}
+    }
+    /// Records that a device stage wrote its declared columns.
+    pub fn device_written(&self, _: &Store, _: &StageInfo) {
+        match *self {}
+    }
+    /// Brings every column back to the host.
+    pub fn download_all(&mut self, _: &Store) -> Result<(), GpuError> {
+        match *self {}
     }
 }
 

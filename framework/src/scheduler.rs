@@ -201,7 +201,7 @@ impl Simulation {
 
     /// The GPU adapter in use, if any.
     pub fn gpu_adapter(&self) -> Option<&str> {
-        self.gpu.as_ref().map(|g| g.adapter.as_str())
+        self.gpu.as_ref().map(|g| g.adapter_name())
     }
 
     /// The most memory the run may need (bytes), checked before `init` allocates anything;
@@ -456,6 +456,7 @@ impl Simulation {
         if let (Some(d), Side::Device) = (device, side) {
             d.device_written(store, &p.info);
             // A device stage's time includes its kernels finishing.
+            #[cfg(feature = "gpu")]
             let _ = d.gpu().device.poll(wgpu::PollType::wait_indefinitely());
         }
         let ms = t0.elapsed().as_secs_f64() * 1e3;

@@ -195,6 +195,7 @@ impl Store {
 
     /// Runs `f` on a column's bookkeeping and data (the residency layer: uploads read the
     /// bytes, downloads overwrite them, kernels mark their writes).
+    #[cfg(feature = "gpu")]
     pub(crate) fn with_column<R>(
         &self,
         name: &str,

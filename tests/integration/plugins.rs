@@ -404,15 +404,13 @@ fn a_plugin_stage_that_panics_restoring_its_state_stops_the_resume_naming_it() {
         "-q",
     ]);
     let err = stderr(&o);
-    assert!(
-        matches!(o.status.code(), Some(1 | 2)),
-        "a clean refusal, not a crash: {err}"
-    );
-    let last = err.lines().last().unwrap_or("");
-    assert!(
-        last.starts_with("error: ")
-            && last.contains("stage 'PanicAt (plugin panicking-fixture")
-            && last.ends_with("panicked in load_state: deliberate failure in load_state"),
+    // A panic is the stage's failure (exit 1), as in a run; not the checkpoint's.
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_eq!(
+        err.lines().last().unwrap_or(""),
+        format!(
+            "error: stage 'PanicAt (plugin panicking-fixture ({p}))' failed: panicked in load_state: deliberate failure in load_state"
+        ),
         "{err}"
     );
 }

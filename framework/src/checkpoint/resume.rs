@@ -150,7 +150,7 @@ impl Simulation {
         for (p, (label, state)) in sim.plan.stages.iter_mut().zip(&ckpt.stages) {
             p.stage
                 .load_state_caught(state)
-                .map_err(|e| bad(format!("stage '{label}': {e}")))?;
+                .map_err(|e| stage_error(label, e))?;
         }
         for (st, img) in sim.stats.iter_mut().zip(ckpt.stats) {
             st.frame_ms = img.frame_ms;

@@ -58,6 +58,15 @@ impl Stage for Sneaky {
             "lattice" => {
                 ctx.lattice()?;
             }
+            "named" => {
+                // By name: allowed as declared, and the element type is checked at run time.
+                let h = ctx.read_named::<f32>(HEAT.name)?[0];
+                ctx.write_named::<f32>(COLD.name)?[0] = -h;
+                if ctx.read_named::<u32>(HEAT.name).is_ok() {
+                    return Err(StageError::Other("heat read as u32".into()));
+                }
+                ctx.read_named::<f32>(ELSEWHERE.name)?;
+            }
             other => return Err(StageError::Other(format!("unknown attempt {other}"))),
         }
         Ok(())
@@ -114,6 +123,7 @@ fn an_undeclared_read_or_write_is_refused_naming_the_access_and_the_stage() {
         ("write_read_only", "a write of field 'heat'"),
         ("whole_store", "a read of all fields (the whole store)"),
         ("lattice", "a read of the particle set (the lattice)"),
+        ("named", "a read of field 'elsewhere'"),
     ] {
         let e = step(attempt).expect_err(attempt);
         assert_eq!(

@@ -1,5 +1,5 @@
-//! The framework's tests: the planner and the finiteness guards, one module per topic, linked
-//! as one test binary.
+//! The framework's tests: the planner, the context's refusal of undeclared access and the
+//! finiteness guards, one module per topic, linked as one test binary.
 
 mod access;
 mod finite;

@@ -13,10 +13,13 @@ use icemelt_framework::{
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+#[cfg(feature = "gpu")]
 use crate::support::device_tables::{kernel, DeviceGrid, GRID_KERNELS};
 use crate::support::fields::*;
 use crate::water::neighbours::{splat3, Columns, Grid};
+#[cfg(feature = "gpu")]
 use icemelt_framework::gpu::{groups, Gpu};
+#[cfg(feature = "gpu")]
 use icemelt_framework::wgpu;
 
 /// Attraction of water particles to ice and to each other.
@@ -59,6 +62,7 @@ impl StageType for IceWaterAttraction {
 }
 
 /// The WGSL kernels of [`IceWaterAttraction`]'s device path.
+#[cfg(feature = "gpu")]
 const ATTRACTION_WGSL: &str = concat!(
     include_str!("../support/shaders/common.wgsl"),
     include_str!("../support/shaders/grid.wgsl"),
@@ -78,6 +82,7 @@ impl IceWaterAttraction {
     }
 
     /// The device path: gather the water positions, build the grid, one kernel for the pull.
+    #[cfg(feature = "gpu")]
     fn run_device(&self, ctx: &StageCtx<'_>, gpu: &Gpu) -> Result<(), StageError> {
         let lat = ctx
             .lattice()?
@@ -183,6 +188,7 @@ impl Stage for IceWaterAttraction {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        #[cfg(feature = "gpu")]
         if let Some(gpu) = ctx.gpu() {
             return self.run_device(ctx, gpu);
         }

@@ -6,7 +6,9 @@
 //! deposits and sums the heat per workgroup (f32, compensated temperatures), and the host
 //! books the sums in f64.
 
+#[cfg(feature = "gpu")]
 use icemelt_framework::gpu::{groups, Gpu};
+#[cfg(feature = "gpu")]
 use icemelt_framework::wgpu;
 use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
@@ -18,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::heat::latent::{deposit, ENERGY_ABSORBED};
 use crate::setup::exposure::StaircaseNormals;
 use crate::support::compensated;
+#[cfg(feature = "gpu")]
 use crate::support::device_tables::{material_table, numbered, opaque_zero};
 use crate::support::fields::*;
 
@@ -92,6 +95,7 @@ pub fn newton_heat(g: f64, mc: f64, t: f64, ta: f64, tm: f64, dt: f64) -> f64 {
 }
 
 /// The WGSL kernel of [`AirHeat`]'s device path.
+#[cfg(feature = "gpu")]
 const AIR_HEAT_WGSL: &str = concat!(
     include_str!("../support/shaders/common.wgsl"),
     include_str!("shaders/newton_heat.wgsl")
@@ -101,6 +105,7 @@ impl AirHeat {
     /// The device path: one kernel computes, deposits and sums the heat on the device
     /// mirrors (f32 with compensated temperatures); the host books the per-workgroup sums in
     /// f64. Returns the heat taken, J.
+    #[cfg(feature = "gpu")]
     fn run_device(
         &self,
         ctx: &StageCtx<'_>,
@@ -224,6 +229,7 @@ impl Stage for AirHeat {
         if ctx.is_empty() {
             return Ok(());
         }
+        #[cfg(feature = "gpu")]
         if let Some(gpu) = ctx.gpu() {
             let total = self.run_device(ctx, gpu, h * face, ta, dt)?;
             ctx.ledger_add(ENERGY_ABSORBED, total);

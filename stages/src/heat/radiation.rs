@@ -16,10 +16,14 @@ use serde::{Deserialize, Serialize};
 use crate::heat::latent::{deposit, ENERGY_ABSORBED};
 use crate::heat::photons::{cosine_direction, sphere_direction, trace};
 use crate::support::constants::SIGMA;
+#[cfg(feature = "gpu")]
 use crate::support::device_tables::{material_table, opaque_zero};
 use crate::support::fields::*;
+#[cfg(feature = "gpu")]
 use icemelt_framework::bytemuck;
+#[cfg(feature = "gpu")]
 use icemelt_framework::gpu::{groups, Gpu};
+#[cfg(feature = "gpu")]
 use icemelt_framework::wgpu;
 
 /// Ledger key: radiant energy emitted by the sources, J.
@@ -102,6 +106,7 @@ macro_rules! radiation_stage {
                     .filter(|(_, s)| matches!(s.shape, $matches))
                     .collect();
                 for (i, s) in sources {
+                    #[cfg(feature = "gpu")]
                     if let Some(gpu) = ctx.gpu() {
                         let (absorbed, total) = radiate_device(
                             ctx,
@@ -114,9 +119,9 @@ macro_rules! radiation_stage {
                         ctx.ledger_add(ENERGY_ABSORBED, absorbed);
                         ctx.ledger_add(EMITTED, total);
                         ctx.ledger_add(ESCAPED, total - absorbed);
-                    } else {
-                        radiate(ctx, i, &s, self.photons, self.absorptivity as f64)?;
+                        continue;
                     }
+                    radiate(ctx, i, &s, self.photons, self.absorptivity as f64)?;
                 }
                 Ok(())
             }
@@ -152,6 +157,7 @@ fn emitted(s: &HeatSource, dt: f64) -> f64 {
 }
 
 /// The WGSL kernels of the device path.
+#[cfg(feature = "gpu")]
 const PHOTONS_WGSL: &str = concat!(
     include_str!("../support/shaders/common.wgsl"),
     include_str!("shaders/photons.wgsl")
@@ -161,6 +167,7 @@ const PHOTONS_WGSL: &str = concat!(
 /// the device (integer atomics: exact), heat deposited there; the ice-hit count comes back
 /// (8 bytes) so the ledger books `hits x E_p x absorptivity` exactly. Returns (absorbed,
 /// emitted), J.
+#[cfg(feature = "gpu")]
 fn radiate_device(
     ctx: &StageCtx<'_>,
     gpu: &Gpu,

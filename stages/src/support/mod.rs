@@ -3,5 +3,6 @@
 
 pub mod compensated;
 pub mod constants;
+#[cfg(feature = "gpu")]
 pub mod device_tables;
 pub mod fields;

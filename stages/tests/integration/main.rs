@@ -1,6 +1,7 @@
 //! The physics tests of the built-in stages, one module per topic, linked as one test binary.
 
 mod conduction;
+#[cfg(feature = "gpu")]
 mod gpu;
 mod melt_rate;
 mod parsers;

@@ -1,4 +1,4 @@
-// IceWaterAttraction on the device (stages/src/ice_water_attraction.rs): each water
+// IceWaterAttraction on the device (stages/src/baseline/ice_water_attraction.rs): each water
 // particle's pull towards the ice particles in the lattice cells around it and towards the
 // water particles in the neighbour grid of grid.wgsl (cell = the reach), in the CPU's order.
 struct Params {

@@ -143,11 +143,4 @@ impl Conduction {
         gpu.dispatch("conduction", &passes).map_err(fail)?;
         Ok(Some(steps))
     }
-
-    /// Internal substeps for a step of `dt` when the tightest particle allows
-    /// `safety * min_ratio` each.
-    pub(super) fn substeps(&self, dt: f64, min_ratio: f64) -> u64 {
-        let limit = self.safety as f64 * min_ratio;
-        ((dt / limit).ceil() as u64).clamp(1, self.max_substeps as u64)
-    }
 }

@@ -11,6 +11,13 @@ use icemelt_framework::{StageCtx, StageError};
 use rayon::prelude::*;
 
 impl Conduction {
+    /// Internal substeps for a step of `dt` when the tightest particle allows
+    /// `safety * min_ratio` each.
+    pub(super) fn substeps(&self, dt: f64, min_ratio: f64) -> u64 {
+        let limit = self.safety as f64 * min_ratio;
+        ((dt / limit).ceil() as u64).clamp(1, self.max_substeps as u64)
+    }
+
     /// A retained melt cell (an ice-phase particle with no ice mass left) needs the melt-layer
     /// model: ice conduction would give it no heat capacity.
     pub(super) fn refuse_retained_melt(&self, ctx: &StageCtx<'_>) -> Result<(), StageError> {

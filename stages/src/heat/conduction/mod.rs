@@ -12,6 +12,7 @@
 //! holds at any step size (no blow-up), and fluxes are exactly antisymmetric, so the heat
 //! moved is conserved to rounding. Sensible heat below the melting point, latent heat at it.
 
+#[cfg(feature = "gpu")]
 mod device;
 mod melt_layer;
 
@@ -126,6 +127,7 @@ impl Stage for Conduction {
             return self.run_melt_layer(ctx);
         }
         self.refuse_retained_melt(ctx)?;
+        #[cfg(feature = "gpu")]
         if let Some(gpu) = ctx.gpu() {
             if let Some(steps) = self.run_device(ctx, gpu)? {
                 ctx.record_sum("conduction_substeps", steps as f64);

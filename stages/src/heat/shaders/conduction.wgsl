@@ -1,4 +1,4 @@
-// Conduction on the device (stages/src/conduction.rs): the lattice heat equation with
+// Conduction on the device (stages/src/heat/conduction/): the lattice heat equation with
 // harmonic-mean conductivities and the pair-flux clip. `links` builds each particle's links
 // (neighbours, conductances, capacities) once per step and the stability limit; `step` is one
 // internal substep, reading one set of (T hi, T lo, E) buffers and writing the other

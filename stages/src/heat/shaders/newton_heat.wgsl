@@ -1,6 +1,6 @@
-// AirHeat on the device (stages/src/air_heat.rs): the heat each exposed ice particle takes
+// AirHeat on the device (stages/src/heat/air_heat.rs): the heat each exposed ice particle takes
 // from the air over one step, integrated exactly (newton_heat, in f32), deposited into its
-// temperature pair and latent heat (heat.rs), and summed per workgroup in a fixed tree order
+// temperature pair and latent heat (heat/latent.rs), and summed per workgroup in a fixed tree order
 // so that the host books the same total on every run.
 struct Params {
     ta: f32,          // air temperature, K

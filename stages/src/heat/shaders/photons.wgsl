@@ -1,4 +1,4 @@
-// PanelRadiation / PointRadiation on the device (stages/src/radiation.rs, photons.rs): each
+// PanelRadiation / PointRadiation on the device (stages/src/heat/radiation.rs, photons.rs): each
 // invocation emits photons from the source, traces them by a voxel DDA through the lattice and
 // counts a hit on the first occupied voxel. Every photon of a step carries the same energy, so
 // per-particle integer counts (atomic adds: exact, independent of the order) give the heat;

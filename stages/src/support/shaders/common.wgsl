@@ -14,7 +14,7 @@ fn rounded(v: f32) -> f32 {
 }
 
 // (hi, lo) + x as a renormalised pair (Fast2Sum, |x| <= |hi|): the low bits an f32 would
-// drop are kept, as the compensated columns on the CPU do (stages/src/compensated.rs).
+// drop are kept, as the compensated columns on the CPU do (stages/src/support/compensated.rs).
 fn pair_add(p: vec2<f32>, x: f32) -> vec2<f32> {
     var a = p.x;
     var b = x;
@@ -30,7 +30,7 @@ fn pair_add(p: vec2<f32>, x: f32) -> vec2<f32> {
 
 // Heat dq (J) into a particle of heat capacity mc (J/K) and melting point tm (K): sensible
 // heat below tm, latent heat e (J) at it; heat removed takes latent heat back first
-// (stages/src/heat.rs::deposit_f64). Returns (T hi, T lo, e).
+// (stages/src/heat/latent.rs::deposit_f64). Returns (T hi, T lo, e).
 fn deposit(dq: f32, mc: f32, tm: f32, t: vec2<f32>, e: f32) -> vec3<f32> {
     var tt = t;
     var ee = e;

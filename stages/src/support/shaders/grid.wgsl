@@ -1,4 +1,4 @@
-// A uniform grid over points by counting sort (stages/src/neighbours.rs), prepended to the
+// A uniform grid over points by counting sort (stages/src/water/neighbours.rs), prepended to the
 // kernels that query neighbours: count, exclusive scan, scatter, then each cell's list sorted
 // by point index, so that every neighbour loop visits points in the CPU's order (the
 // scatter's own order depends on timing). Cells of edge G.cell from G.lo, points outside

@@ -9,6 +9,7 @@
 //! in parallel.
 
 mod calibration;
+#[cfg(feature = "gpu")]
 mod device;
 pub use calibration::{CalibratedCache, CalibratedTable};
 
@@ -332,6 +333,7 @@ impl Stage for DensityField {
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("DensityField needs the ice lattice".into()))?;
+        #[cfg(feature = "gpu")]
         if let Some(gpu) = ctx.gpu() {
             let grid = self.sample_device(ctx, gpu, lat)?;
             ctx.record_count("field_cubes", grid.cubes.len() as f64);

@@ -1,4 +1,4 @@
-// DensityField on the device (stages/src/density_field.rs): Eq. 4 at each sampled grid
+// DensityField on the device (stages/src/surface/density_field/): Eq. 4 at each sampled grid
 // corner, Phi = sqrt(sum [f(X_a) (1 - r / h)]^2) over the ice particles of the lattice cells
 // within h, in the CPU's loop order.
 struct Params {

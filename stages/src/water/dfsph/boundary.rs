@@ -176,6 +176,7 @@ impl HalfSpace {
 
 /// The half-space tables for a device kernel: for q = i / 1024 (i = 0..=1024), `(phi, a, adh,
 /// 0)` then `(drag t, drag n, 0, 0)`, read there as [`HalfSpace`] reads them here.
+#[cfg(feature = "gpu")]
 pub(crate) fn half_space_table() -> Vec<[f32; 4]> {
     let t = HalfSpace::shared();
     (0..=HalfSpace::N)

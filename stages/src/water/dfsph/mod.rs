@@ -28,6 +28,7 @@
 //! so a run is the same on any thread count.
 
 pub mod boundary;
+#[cfg(feature = "gpu")]
 pub mod device;
 pub mod kernel;
 mod lists;
@@ -36,6 +37,7 @@ mod tension;
 #[cfg(test)]
 pub(crate) mod tests;
 
+#[cfg(feature = "gpu")]
 pub(crate) use boundary::half_space_table;
 pub use boundary::{lattice_volume, Boundary, IceBoundary, Wall};
 pub use kernel::Cubic;

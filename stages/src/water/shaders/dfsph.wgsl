@@ -1,5 +1,5 @@
-// The divergence-free solver of SphFluid on the device (stages/src/dfsph.rs, the CPU twin;
-// host side in stages/src/dfsph_device.rs): the same substep over the water particles,
+// The divergence-free solver of SphFluid on the device (stages/src/water/dfsph/, the CPU twin;
+// host side in stages/src/water/dfsph/device.rs): the same substep over the water particles,
 // gathered into compact arrays. Neighbours are found afresh in each pass from two grids of
 // cells of the support radius: the fluid's (grid.wgsl, rebuilt every substep) and the
 // boundary samples' (built on the host once a step; same cells). Every sum runs over the 27
@@ -64,7 +64,7 @@ const RELAXING_KICK: f32 = 1.0;
 const ADHESION_SCALE: f32 = 0.007;
 const PI: f32 = 3.14159265358979;
 
-// ---- kernels and tables (dfsph.rs: Cubic, HalfSpace, cohesion, adhesion_shape) ----
+// ---- kernels and tables (water/dfsph/: kernel.rs Cubic, boundary.rs HalfSpace, tension.rs cohesion, adhesion_shape) ----
 
 fn cubic_w(r: f32) -> f32 {
     let q = r / P.h;
@@ -305,7 +305,7 @@ fn df_densities(@builtin(global_invocation_id) id: vec3<u32>) {
     sgrad[i] = vec4<f32>(solid, 0.0);
 }
 
-// The relative density change rate of particle i at the present velocities (dfsph.rs `rate`).
+// The relative density change rate of particle i at the present velocities (water/dfsph/solver.rs `rate`).
 fn rate(i: u32) -> f32 {
     let x = xw[i].xyz;
     let v = vw[i].xyz;
@@ -418,7 +418,7 @@ fn set_k_div(@builtin(global_invocation_id) id: vec3<u32>) {
     ksum[i] += k;
 }
 
-// One Jacobi update of the velocities by the stiffnesses kk (dfsph.rs `apply`).
+// One Jacobi update of the velocities by the stiffnesses kk (water/dfsph/solver.rs `apply`).
 @compute @workgroup_size(64)
 fn apply(@builtin(global_invocation_id) id: vec3<u32>) {
     if (done()) {
@@ -505,7 +505,7 @@ fn reset_state(@builtin(global_invocation_id) id: vec3<u32>) {
     }
 }
 
-// Whether the divergence solve stops at its present iteration (dfsph.rs step 2).
+// Whether the divergence solve stops at its present iteration (water/dfsph/solver.rs, step 2).
 @compute @workgroup_size(64)
 fn reduce_div(@builtin(local_invocation_index) li: u32) {
     let r = reduce_all(li);
@@ -754,7 +754,7 @@ fn set_k_dens(@builtin(global_invocation_id) id: vec3<u32>) {
     ksum[i] += k;
 }
 
-// Whether the constant-density solve stops at its present iteration (dfsph.rs step 4).
+// Whether the constant-density solve stops at its present iteration (water/dfsph/solver.rs, step 4).
 @compute @workgroup_size(64)
 fn reduce_dens(@builtin(local_invocation_index) li: u32) {
     let r = reduce_all(li);

@@ -1,4 +1,4 @@
-// SphFluid on the device (stages/src/sph_fluid.rs): the same substep as the CPU path over
+// SphFluid on the device (stages/src/water/sph/): the same substep as the CPU path over
 // the water particles, gathered into compact arrays; the neighbour grid of grid.wgsl (cell =
 // support radius) over them; poly6 density, spiky pressure and viscosity forces with the
 // step's speed and acceleration maxima (atomic max on float bits: exact and

@@ -1,5 +1,5 @@
 // What SphFluid's two device paths share, appended to sph.wgsl and dfsph.wgsl: the collision
-// guard (sph_fluid.rs `Walls::collide`) and the write of a water particle back to the store.
+// guard (water/sph/walls.rs `Walls::collide`) and the write of a water particle back to the store.
 // Their Params name the same fields (nw, radius, restitution, lo, hi, nplanes, ldims,
 // lorigin, lspacing, dt_total), they bind the store's columns and the compact arrays at the
 // same numbers (1-9), the planes at 18 and the ice lattice at 19.

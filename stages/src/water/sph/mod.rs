@@ -17,6 +17,7 @@ use crate::support::constants::RHO_WATER;
 use crate::support::fields::*;
 use crate::water::neighbours::{Columns, Grid};
 
+#[cfg(feature = "gpu")]
 pub(crate) mod device;
 mod pairs;
 #[cfg(test)]
@@ -240,14 +241,18 @@ impl Stage for SphFluid {
         if let Pressure::DivergenceFree(d) = &self.pressure {
             let mut ice = std::mem::take(&mut self.ice);
             let d = d.clone();
+            #[cfg(feature = "gpu")]
             let result = if ctx.gpu().is_some() {
                 crate::water::dfsph::device::run(self, &d, &mut ice, ctx)
             } else {
                 crate::water::dfsph::run(self, &d, &mut ice, ctx)
             };
+            #[cfg(not(feature = "gpu"))]
+            let result = crate::water::dfsph::run(self, &d, &mut ice, ctx);
             self.ice = ice;
             return result;
         }
+        #[cfg(feature = "gpu")]
         if let Some(gpu) = ctx.gpu() {
             let (steps, fastest) = self.run_device(ctx, gpu)?;
             record_substeps(ctx, steps, fastest);
