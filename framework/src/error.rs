@@ -37,6 +37,13 @@ pub enum StageError {
     Other(String),
 }
 
+/// A failed kernel, device or adapter inside a stage's device path.
+impl From<crate::gpu::GpuError> for StageError {
+    fn from(e: crate::gpu::GpuError) -> Self {
+        StageError::Other(e.to_string())
+    }
+}
+
 impl StageError {
     /// An input error with a message.
     pub fn input(msg: impl Into<String>) -> Self {

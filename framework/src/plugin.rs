@@ -1,5 +1,5 @@
 //! Dynamic stage plugins. A plugin is a `cdylib` crate that depends on this framework and
-//! calls [`export_plugin!`]: that exports one C-ABI static, `ICEMELT_PLUGIN`, holding a magic
+//! calls [`export_plugin!`](crate::export_plugin): that exports one C-ABI static, `ICEMELT_PLUGIN`, holding a magic
 //! number and the declaration's size, the plugin interface version, the rustc and framework
 //! versions it was built with, its name and its registration function. The host checks those
 //! as plain data, in that order (a symbol of that name that is not a declaration, such as a
@@ -74,7 +74,7 @@ impl StrRef {
     /// The string (lossy if it is not UTF-8).
     ///
     /// # Safety
-    /// `ptr`/`len` must describe live bytes (true for a declaration made by [`export_plugin!`]
+    /// `ptr`/`len` must describe live bytes (true for a declaration made by [`export_plugin!`](crate::export_plugin)
     /// in a library that stays loaded).
     unsafe fn get(&self) -> String {
         String::from_utf8_lossy(std::slice::from_raw_parts(self.ptr, self.len)).into_owned()
@@ -122,7 +122,7 @@ impl PluginRegistrar<'_> {
 }
 
 /// Runs a plugin's registration function with a panic turned into a refusal of the plugin.
-/// [`export_plugin!`] exports this wrapper, not `register` itself: the wrapper is compiled into
+/// [`export_plugin!`](crate::export_plugin) exports this wrapper, not `register` itself: the wrapper is compiled into
 /// the plugin, so the panic is caught by the plugin's runtime, on its side of the boundary.
 pub fn register_caught(r: &mut PluginRegistrar<'_>, register: fn(&mut PluginRegistrar<'_>)) {
     if let Err(p) = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| register(r))) {

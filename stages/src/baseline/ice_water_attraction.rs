@@ -138,7 +138,6 @@ impl IceWaterAttraction {
                     groups(nw, 64),
                 )))
                 .collect();
-        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
         let built = kernels
             .iter()
             .map(|(entry, used, wg)| {
@@ -147,7 +146,8 @@ impl IceWaterAttraction {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let passes: Vec<_> = built.iter().map(|(p, g, w)| (p, g, *w)).collect();
-        gpu.dispatch("attraction", &passes).map_err(fail)
+        gpu.dispatch("attraction", &passes)
+            .map_err(StageError::from)
     }
 }
 
@@ -181,10 +181,7 @@ impl Stage for IceWaterAttraction {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        match ctx.read(&PHASE) {
-            Ok(ph) if !ph.contains(&WATER) => Activity::Skip("no water particles"),
-            _ => Activity::Run,
-        }
+        when_water(ctx)
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {

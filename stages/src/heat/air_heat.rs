@@ -139,36 +139,30 @@ impl AirHeat {
         let (cells, lattice) = ctx.device_structure()?;
         let partial = gpu.storage("air_heat partial sums", wg as u64 * 4);
         let opaque = opaque_zero(ctx)?;
-        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
-        let pipeline = gpu
-            .pipeline("air_heat", AIR_HEAT_WGSL, "main")
-            .map_err(fail)?;
-        let group = gpu
-            .bind(
-                "air_heat",
-                &pipeline,
-                &[
-                    numbered(vec![
-                        uniform.as_entire_binding(),
-                        ctx.device_binding(AIR_FACES.name)?,
-                        ctx.device_binding(MASS.name)?,
-                        ctx.device_binding(OBJECT.name)?,
-                        ctx.device_binding(PHASE.name)?,
-                        ctx.device_binding(TEMPERATURE.name)?,
-                        ctx.device_binding(TEMPERATURE_LO.name)?,
-                        ctx.device_binding(LATENT_HEAT.name)?,
-                        materials.as_entire_binding(),
-                        cells.as_entire_binding(),
-                        lattice.as_entire_binding(),
-                        partial.as_entire_binding(),
-                    ]),
-                    vec![(63, opaque.as_entire_binding())],
-                ]
-                .concat(),
-            )
-            .map_err(fail)?;
-        gpu.dispatch("air_heat", &[(&pipeline, &group, wg)])
-            .map_err(fail)?;
+        let pipeline = gpu.pipeline("air_heat", AIR_HEAT_WGSL, "main")?;
+        let group = gpu.bind(
+            "air_heat",
+            &pipeline,
+            &[
+                numbered(vec![
+                    uniform.as_entire_binding(),
+                    ctx.device_binding(AIR_FACES.name)?,
+                    ctx.device_binding(MASS.name)?,
+                    ctx.device_binding(OBJECT.name)?,
+                    ctx.device_binding(PHASE.name)?,
+                    ctx.device_binding(TEMPERATURE.name)?,
+                    ctx.device_binding(TEMPERATURE_LO.name)?,
+                    ctx.device_binding(LATENT_HEAT.name)?,
+                    materials.as_entire_binding(),
+                    cells.as_entire_binding(),
+                    lattice.as_entire_binding(),
+                    partial.as_entire_binding(),
+                ]),
+                vec![(63, opaque.as_entire_binding())],
+            ]
+            .concat(),
+        )?;
+        gpu.dispatch("air_heat", &[(&pipeline, &group, wg)])?;
         let sums = ctx.read_back(&[(&partial, wg as u64 * 4)])?;
         Ok(icemelt_framework::bytemuck::cast_slice::<u8, f32>(&sums[0])
             .iter()

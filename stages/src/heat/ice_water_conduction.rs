@@ -112,10 +112,7 @@ impl Stage for IceWaterConduction {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        match ctx.read(&PHASE) {
-            Ok(ph) if !ph.contains(&WATER) => Activity::Skip("no water particles"),
-            _ => Activity::Run,
-        }
+        when_water(ctx)
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {

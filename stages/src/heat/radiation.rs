@@ -228,52 +228,42 @@ fn radiate_device(
     let totals = gpu.storage("photon totals", 8);
     let opaque = opaque_zero(ctx)?;
     let (_, lattice) = ctx.device_structure()?;
-    let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
-    let trace_k = gpu
-        .pipeline("photons", PHOTONS_WGSL, "trace")
-        .map_err(fail)?;
-    let deposit_k = gpu
-        .pipeline("photons", PHOTONS_WGSL, "deposit_hits")
-        .map_err(fail)?;
-    let g1 = gpu
-        .bind(
-            "photon trace",
-            &trace_k,
-            &[
-                (0, params.as_entire_binding()),
-                (1, lattice.as_entire_binding()),
-                (2, hits.as_entire_binding()),
-                (3, totals.as_entire_binding()),
-            ],
-        )
-        .map_err(fail)?;
-    let g2 = gpu
-        .bind(
-            "photon deposit",
-            &deposit_k,
-            &[
-                (0, params.as_entire_binding()),
-                (2, hits.as_entire_binding()),
-                (3, totals.as_entire_binding()),
-                (4, ctx.device_binding(MASS.name)?),
-                (5, ctx.device_binding(OBJECT.name)?),
-                (6, ctx.device_binding(PHASE.name)?),
-                (7, ctx.device_binding(TEMPERATURE.name)?),
-                (8, ctx.device_binding(TEMPERATURE_LO.name)?),
-                (9, ctx.device_binding(LATENT_HEAT.name)?),
-                (10, materials.as_entire_binding()),
-                (63, opaque.as_entire_binding()),
-            ],
-        )
-        .map_err(fail)?;
+    let trace_k = gpu.pipeline("photons", PHOTONS_WGSL, "trace")?;
+    let deposit_k = gpu.pipeline("photons", PHOTONS_WGSL, "deposit_hits")?;
+    let g1 = gpu.bind(
+        "photon trace",
+        &trace_k,
+        &[
+            (0, params.as_entire_binding()),
+            (1, lattice.as_entire_binding()),
+            (2, hits.as_entire_binding()),
+            (3, totals.as_entire_binding()),
+        ],
+    )?;
+    let g2 = gpu.bind(
+        "photon deposit",
+        &deposit_k,
+        &[
+            (0, params.as_entire_binding()),
+            (2, hits.as_entire_binding()),
+            (3, totals.as_entire_binding()),
+            (4, ctx.device_binding(MASS.name)?),
+            (5, ctx.device_binding(OBJECT.name)?),
+            (6, ctx.device_binding(PHASE.name)?),
+            (7, ctx.device_binding(TEMPERATURE.name)?),
+            (8, ctx.device_binding(TEMPERATURE_LO.name)?),
+            (9, ctx.device_binding(LATENT_HEAT.name)?),
+            (10, materials.as_entire_binding()),
+            (63, opaque.as_entire_binding()),
+        ],
+    )?;
     gpu.dispatch(
         "photons",
         &[
             (&trace_k, &g1, groups(n as usize, 64).min(65_535)),
             (&deposit_k, &g2, groups(ctx.len(), 64)),
         ],
-    )
-    .map_err(fail)?;
+    )?;
     let back = ctx.read_back(&[(&totals, 8)])?;
     let counts: &[u32] = bytemuck::cast_slice(&back[0]);
     Ok((counts[0] as f64 * e_p * absorptivity, total))

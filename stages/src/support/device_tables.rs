@@ -168,14 +168,12 @@ pub fn kernel(
     ),
     icemelt_framework::StageError,
 > {
-    let fail =
-        |e: icemelt_framework::gpu::GpuError| icemelt_framework::StageError::Other(e.to_string());
-    let pipeline = gpu.pipeline(label, wgsl, entry).map_err(fail)?;
+    let pipeline = gpu.pipeline(label, wgsl, entry)?;
     let entries: Vec<_> = all
         .iter()
         .filter(|(b, _)| used.contains(b))
         .cloned()
         .collect();
-    let group = gpu.bind(entry, &pipeline, &entries).map_err(fail)?;
+    let group = gpu.bind(entry, &pipeline, &entries)?;
     Ok((pipeline, group))
 }

@@ -1,7 +1,7 @@
 //! The particle fields of the paper's model (Sec. 3), with their SI units.
 
 use icemelt_framework::glam::Vec3;
-use icemelt_framework::Field;
+use icemelt_framework::{Activity, Field, StageCtx};
 
 /// Particle centre, m.
 pub const POSITION: Field<Vec3> = Field::vec3("position", "m", "particle centre");
@@ -107,3 +107,12 @@ pub const DENSITY: Field<f32> = Field::f32(
 /// `c_s^2 (rho - rho_0)` of the weakly compressible model, or the constant-density solve's
 /// `rho_0 kappa / dt^2` of the divergence-free one.
 pub const PRESSURE: Field<f32> = Field::f32("pressure", "Pa", "pressure of a water particle", 0.0);
+
+/// A water stage's activity: `Skip("no water particles")` when the store holds none (it must
+/// declare a read of [`PHASE`]).
+pub fn when_water(ctx: &StageCtx<'_>) -> Activity {
+    match ctx.read(&PHASE) {
+        Ok(ph) if !ph.contains(&WATER) => Activity::Skip("no water particles"),
+        _ => Activity::Run,
+    }
+}

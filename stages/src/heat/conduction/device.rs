@@ -9,7 +9,7 @@ use icemelt_framework::wgpu;
 use icemelt_framework::{StageCtx, StageError};
 
 /// The WGSL kernels of [`Conduction`]'s device path.
-pub(super) const CONDUCTION_WGSL: &str = concat!(
+const CONDUCTION_WGSL: &str = concat!(
     include_str!("../../support/shaders/common.wgsl"),
     include_str!("../shaders/conduction.wgsl")
 );
@@ -42,7 +42,6 @@ impl Conduction {
             }
             b
         };
-        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
         let uniform = wgpu::BufferUsages::UNIFORM;
         let storage = wgpu::BufferUsages::STORAGE;
         let materials = ctx.upload("materials", &material_table(ctx.world()), storage)?;
@@ -57,31 +56,26 @@ impl Conduction {
             storage,
         )?;
         let links = gpu.storage("conduction links", n as u64 * 64);
-        let stability = gpu
-            .pipeline("conduction", CONDUCTION_WGSL, "build_links")
-            .map_err(fail)?;
-        let group = gpu
-            .bind(
-                "conduction stability",
-                &stability,
-                &[
-                    (0, p0.as_entire_binding()),
-                    (1, ctx.device_binding(MASS.name)?),
-                    (2, ctx.device_binding(OBJECT.name)?),
-                    (3, ctx.device_binding(PHASE.name)?),
-                    (4, ctx.device_binding(ICE_VOLUME.name)?),
-                    (5, ctx.device_binding(ICE_VOLUME_LO.name)?),
-                    (12, materials.as_entire_binding()),
-                    (13, cells.as_entire_binding()),
-                    (14, lattice.as_entire_binding()),
-                    (6, ctx.device_binding(TEMPERATURE.name)?),
-                    (15, ratio.as_entire_binding()),
-                    (16, links.as_entire_binding()),
-                ],
-            )
-            .map_err(fail)?;
-        gpu.dispatch("conduction stability", &[(&stability, &group, wg)])
-            .map_err(fail)?;
+        let stability = gpu.pipeline("conduction", CONDUCTION_WGSL, "build_links")?;
+        let group = gpu.bind(
+            "conduction stability",
+            &stability,
+            &[
+                (0, p0.as_entire_binding()),
+                (1, ctx.device_binding(MASS.name)?),
+                (2, ctx.device_binding(OBJECT.name)?),
+                (3, ctx.device_binding(PHASE.name)?),
+                (4, ctx.device_binding(ICE_VOLUME.name)?),
+                (5, ctx.device_binding(ICE_VOLUME_LO.name)?),
+                (12, materials.as_entire_binding()),
+                (13, cells.as_entire_binding()),
+                (14, lattice.as_entire_binding()),
+                (6, ctx.device_binding(TEMPERATURE.name)?),
+                (15, ratio.as_entire_binding()),
+                (16, links.as_entire_binding()),
+            ],
+        )?;
+        gpu.dispatch("conduction stability", &[(&stability, &group, wg)])?;
         let back = ctx.read_back(&[(&ratio, 12)])?;
         let bits: &[u32] = icemelt_framework::bytemuck::cast_slice(&back[0]);
         let min_ratio = f32::from_bits(bits[0]) as f64;
@@ -103,12 +97,8 @@ impl Conduction {
             ctx.device_binding(LATENT_HEAT.name)?,
         ];
         let b: Vec<wgpu::BindingResource<'_>> = b.iter().map(|x| x.as_entire_binding()).collect();
-        let step = gpu
-            .pipeline("conduction", CONDUCTION_WGSL, "step")
-            .map_err(fail)?;
-        let copy = gpu
-            .pipeline("conduction", CONDUCTION_WGSL, "copy_back")
-            .map_err(fail)?;
+        let step = gpu.pipeline("conduction", CONDUCTION_WGSL, "step")?;
+        let copy = gpu.pipeline("conduction", CONDUCTION_WGSL, "copy_back")?;
         fn sets<'b>(
             from: &[wgpu::BindingResource<'b>],
             to: &[wgpu::BindingResource<'b>],
@@ -127,20 +117,21 @@ impl Conduction {
                 (63, opaque.as_entire_binding()),
             ];
             v.extend(sets(from, to));
-            gpu.bind("conduction step", &step, &v).map_err(fail)
+            gpu.bind("conduction step", &step, &v)
+                .map_err(StageError::from)
         };
         let ab = step_entries(&a, &b)?;
         let ba = step_entries(&b, &a)?;
         let mut back = vec![(0, p1.as_entire_binding())];
         back.extend(sets(&b, &a));
-        let back = gpu.bind("conduction copy", &copy, &back).map_err(fail)?;
+        let back = gpu.bind("conduction copy", &copy, &back)?;
         let mut passes: Vec<(&wgpu::ComputePipeline, &wgpu::BindGroup, u32)> = (0..steps)
             .map(|s| (&step, if s % 2 == 0 { &ab } else { &ba }, wg))
             .collect();
         if steps % 2 == 1 {
             passes.push((&copy, &back, wg));
         }
-        gpu.dispatch("conduction", &passes).map_err(fail)?;
+        gpu.dispatch("conduction", &passes)?;
         Ok(Some(steps))
     }
 }

@@ -71,7 +71,7 @@ impl StageType for Conduction {
 
 /// Neighbour list and conductances of one particle.
 #[derive(Clone, Copy, Default)]
-pub(super) struct Links {
+struct Links {
     n: u8,
     to: [u32; 6],
     g: [f64; 6],

@@ -2,7 +2,7 @@
 //! particle contributes, tabulated per number of open faces from placed test particles, and
 //! cached per (radius, theta).
 
-/// f(X) calibrated on the lattice ([`VolumeFunction::Calibrated`]) for the three places a
+/// f(X) calibrated on the lattice ([`VolumeFunction::Calibrated`](super::VolumeFunction::Calibrated)) for the three places a
 /// particle holds on a voxel solid's surface, told apart by its open faces: in a face (1), on
 /// an edge (2), at a corner (3). For each, the volume inside the isosurface near the particle
 /// is counted on a fine sample grid with the particle at weight f (in a face: its whole layer;
@@ -11,16 +11,16 @@
 #[derive(Clone, Debug, PartialEq)]
 pub struct CalibratedTable {
     /// Per place (open faces - 1), f at X / V_init = i * STEP.
-    pub(super) f: [Vec<f32>; 3],
+    f: [Vec<f32>; 3],
 }
 
 impl CalibratedTable {
     /// Table step in X / V_init.
-    pub(super) const STEP: f64 = 1.0 / 64.0;
+    const STEP: f64 = 1.0 / 64.0;
     /// Largest X / V_init tabulated (f is held beyond).
-    pub(super) const X_MAX: f64 = 2.0;
+    const X_MAX: f64 = 2.0;
     /// Sample points per voxel spacing along each axis.
-    pub(super) const SAMPLES: usize = 16;
+    const SAMPLES: usize = 16;
 
     /// The table for h = `radius` voxels and iso-level `theta`.
     pub fn new(radius: f32, theta: f32) -> CalibratedTable {
@@ -40,7 +40,7 @@ impl CalibratedTable {
     }
 
     /// The table of one place: its first `open` axes point out of the solid (+ side).
-    pub(super) fn place(open: usize, radius: f64, theta: f64) -> Vec<f32> {
+    fn place(open: usize, radius: f64, theta: f64) -> Vec<f32> {
         let th2 = theta * theta;
         // Samples: one period [-0.5, 0.5) along a closed axis (the varying particles repeat
         // along it); from inside the solid to beyond the particle's reach along an open one.

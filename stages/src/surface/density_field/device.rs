@@ -12,7 +12,7 @@ use icemelt_framework::wgpu;
 use icemelt_framework::{Lattice, StageCtx, StageError};
 
 /// The WGSL kernel of [`DensityField`]'s device path.
-pub(super) const DENSITY_WGSL: &str = concat!(
+const DENSITY_WGSL: &str = concat!(
     include_str!("../../support/shaders/common.wgsl"),
     include_str!("../shaders/density.wgsl")
 );
@@ -73,24 +73,20 @@ impl DensityField {
         let weights = ctx.upload("weights", bytemuck::cast_slice(&band.weights), storage)?;
         let values = gpu.storage("density values", m as u64 * 4);
         let (_, lattice) = ctx.device_structure()?;
-        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
-        let pipeline = gpu.pipeline("density", DENSITY_WGSL, "phi").map_err(fail)?;
-        let group = gpu
-            .bind(
-                "density",
-                &pipeline,
-                &numbered(vec![
-                    params.as_entire_binding(),
-                    corners_buf.as_entire_binding(),
-                    ctx.device_binding(POSITION.name)?,
-                    weights.as_entire_binding(),
-                    lattice.as_entire_binding(),
-                    values.as_entire_binding(),
-                ]),
-            )
-            .map_err(fail)?;
-        gpu.dispatch("density", &[(&pipeline, &group, groups(m, 64))])
-            .map_err(fail)?;
+        let pipeline = gpu.pipeline("density", DENSITY_WGSL, "phi")?;
+        let group = gpu.bind(
+            "density",
+            &pipeline,
+            &numbered(vec![
+                params.as_entire_binding(),
+                corners_buf.as_entire_binding(),
+                ctx.device_binding(POSITION.name)?,
+                weights.as_entire_binding(),
+                lattice.as_entire_binding(),
+                values.as_entire_binding(),
+            ]),
+        )?;
+        gpu.dispatch("density", &[(&pipeline, &group, groups(m, 64))])?;
         let out = ctx.read_back(&[(&values, m as u64 * 4)])?;
         let vals: &[f32] = bytemuck::cast_slice(&out[0]);
         let mut grid = band.grid;

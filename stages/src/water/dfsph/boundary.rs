@@ -134,13 +134,13 @@ impl HalfSpace {
     }
 
     /// The tables, computed once per process (they depend on nothing: unit support).
-    pub(super) fn shared() -> &'static HalfSpace {
+    fn shared() -> &'static HalfSpace {
         static TABLES: std::sync::OnceLock<HalfSpace> = std::sync::OnceLock::new();
         TABLES.get_or_init(HalfSpace::new)
     }
 
     /// drag at q (nearest entry).
-    pub(super) fn drag_at(&self, q: f32) -> (f32, f32) {
+    fn drag_at(&self, q: f32) -> (f32, f32) {
         if q >= 1.0 {
             return (0.0, 0.0);
         }
@@ -148,7 +148,7 @@ impl HalfSpace {
     }
 
     /// adh at q, linearly interpolated (as [`HalfSpace::at`]).
-    pub(super) fn adhesion_at(&self, q: f32) -> f32 {
+    fn adhesion_at(&self, q: f32) -> f32 {
         if q >= 1.0 {
             return 0.0;
         }
@@ -199,7 +199,7 @@ pub struct Boundary {
     /// Sample volumes `V_b = 1 / sum_k W_bk`, m^3.
     pub volume: Vec<f32>,
     pub(super) grid: Grid,
-    pub(super) half: &'static HalfSpace,
+    half: &'static HalfSpace,
 }
 
 impl Boundary {
@@ -324,16 +324,16 @@ pub fn lattice_volume(a: f32, kernel: Cubic) -> f32 {
 #[derive(Default)]
 pub struct IceBoundary {
     /// Occupancy bits of the lattice it was built from.
-    pub(super) bits: Vec<u64>,
+    bits: Vec<u64>,
     /// Occupied cells (linear index).
-    pub(super) cells: std::collections::BTreeSet<u32>,
+    cells: std::collections::BTreeSet<u32>,
     /// What it was built for: lattice dims, origin, spacing; support; walls.
-    pub(super) key: Option<BoundaryKey>,
-    pub(super) boundary: Option<Boundary>,
+    key: Option<BoundaryKey>,
+    boundary: Option<Boundary>,
 }
 
 /// What an [`IceBoundary`] was built for: lattice dims, origin and spacing; support; walls.
-pub(super) type BoundaryKey = ([u32; 3], Vec3, f32, f32, Vec<Wall>);
+type BoundaryKey = ([u32; 3], Vec3, f32, f32, Vec<Wall>);
 
 impl Clone for IceBoundary {
     /// A clone starts empty (it is a cache, rebuilt on first use).

@@ -282,7 +282,6 @@ fn substeps(
     ];
     all.extend(store_bindings(ctx)?);
     all.extend(grid.bindings());
-    let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
     let kernels = DFSPH_KERNELS
         .iter()
         .chain(&GRID_KERNELS)
@@ -316,7 +315,7 @@ fn substeps(
             for _ in 0..batch {
                 passes.extend_from_slice(iteration);
             }
-            gpu.dispatch("dfsph", &passes).map_err(fail)?;
+            gpu.dispatch("dfsph", &passes)?;
             let s = read_state()?;
             if s[0] != 0 {
                 return Ok(s);
@@ -327,8 +326,7 @@ fn substeps(
     gpu.dispatch(
         "dfsph",
         &[pass("gather"), pass("clear_maxima"), pass("speed_max")],
-    )
-    .map_err(fail)?;
+    )?;
     let mut totals = Totals {
         steps: 0,
         fastest: 0.0,
@@ -413,15 +411,14 @@ fn substeps(
                 pass("clear_maxima"),
                 pass("df_integrate"),
             ],
-        )
-        .map_err(fail)?;
+        )?;
         t += dt;
     }
     totals.time = t;
     // The density written is that of the positions written.
     let mut last = grid_passes.clone();
     last.extend([pass("df_densities"), pass("df_scatter_back")]);
-    gpu.dispatch("dfsph", &last).map_err(fail)?;
+    gpu.dispatch("dfsph", &last)?;
     let b = ctx.read_back(&[(&impulse, n * 32)])?;
     let rows: &[[f32; 4]] = bytemuck::cast_slice(&b[0]);
     let (mut p, mut q) = ([0.0f64; 3], [0.0f64; 3]);

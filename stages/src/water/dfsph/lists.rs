@@ -16,7 +16,7 @@ pub(super) struct Pair {
 }
 
 /// One chunk's lists: fluid partners and their ends, boundary partners and their ends.
-pub(super) type ChunkLists = (Vec<Pair>, Vec<u32>, Vec<Pair>, Vec<u32>);
+type ChunkLists = (Vec<Pair>, Vec<u32>, Vec<Pair>, Vec<u32>);
 
 /// Each particle's neighbours within h, one particle's after another.
 #[derive(Default)]
@@ -33,7 +33,7 @@ pub(super) struct Lists {
 
 impl Lists {
     /// Particles per parallel chunk of the list build.
-    pub(super) const CHUNK: usize = 256;
+    const CHUNK: usize = 256;
 
     pub(super) fn fluid_of(&self, i: usize) -> &[Pair] {
         &self.fluid[Self::span(&self.fluid_end, i)]
@@ -43,7 +43,7 @@ impl Lists {
     }
     /// Particle `i`'s entries in a list whose particles end at `ends`.
     #[inline]
-    pub(super) fn span(ends: &[u32], i: usize) -> std::ops::Range<usize> {
+    fn span(ends: &[u32], i: usize) -> std::ops::Range<usize> {
         let a = if i == 0 { 0 } else { ends[i - 1] as usize };
         a..ends[i] as usize
     }

@@ -78,12 +78,12 @@ pub fn max_step(cfl: f32, spacing: f32, vmax: f32, h: f32, nu: f32, g: f32) -> f
 }
 
 /// See [`max_step`].
-pub(super) const GRAVITY_CFL: f32 = 0.125;
+const GRAVITY_CFL: f32 = 0.125;
 
 /// The fewest particles a parallel pass of a substep hands one task: each of the dozen passes
 /// per solver iteration is a few microseconds of work per hundred particles, about rayon's
 /// cost of splitting it further.
-pub(super) const MIN_LEN: usize = 128;
+const MIN_LEN: usize = 128;
 
 /// The collision guard's radius, in spacings: how close to a wall, plane or ice voxel face a
 /// particle may end a substep. It only catches what the solve lets through: in a resting
@@ -496,21 +496,21 @@ pub(crate) struct Totals {
 /// born overlapping others (emission at the ice) is pushed out over several substeps at about
 /// this speed instead of at `error x spacing / dt` in one (6 m/s was seen); compression that
 /// builds up within one substep (falling water, about `g dt^2 / spacing`) is far below it.
-pub(super) const CORRECTION_SPEED: f32 = 0.1;
+const CORRECTION_SPEED: f32 = 0.1;
 
 /// The largest velocity change the constant-density solve may give a relaxing particle or a
 /// neighbour of one in a substep, m/s (see [`substep`], step 4).
-pub(super) const RELAXING_KICK: f32 = 1.0;
+const RELAXING_KICK: f32 = 1.0;
 
 /// The constant-density solve also iterates until no particle's error is above `PEAK` times
 /// the tolerance (the mean alone let the bottom of a puddle stay 2% compressed at 0.1% mean).
-pub(super) const PEAK: f32 = 10.0;
+const PEAK: f32 = 10.0;
 
 /// Relaxation of the Jacobi updates: each particle's and its neighbours' stiffnesses both act
 /// on a pair, so the full step overshoots where neighbours are compressed alike.
-pub(super) const RELAX: f32 = 0.5;
+const RELAX: f32 = 0.5;
 
-pub(super) fn mean(v: &[f32]) -> f32 {
+fn mean(v: &[f32]) -> f32 {
     if v.is_empty() {
         0.0
     } else {

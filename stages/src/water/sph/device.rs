@@ -127,7 +127,6 @@ impl SphFluid {
         ];
         all.extend(store_bindings(ctx)?);
         all.extend(grid.bindings());
-        let fail = |e: icemelt_framework::gpu::GpuError| StageError::Other(e.to_string());
         let kernels = SPH_KERNELS
             .iter()
             .chain(&GRID_KERNELS)
@@ -154,7 +153,7 @@ impl SphFluid {
         neighbours_and_forces.push(pass("forces", per_particle));
         let mut first = vec![pass("gather", per_particle)];
         first.extend_from_slice(&neighbours_and_forces);
-        gpu.dispatch("sph", &first).map_err(fail)?;
+        gpu.dispatch("sph", &first)?;
         let (mut t, mut steps, mut fastest) = (0.0f32, 0u32, 0.0f32);
         loop {
             let m = ctx.read_back(&[(&maxima, 8)])?;
@@ -175,13 +174,12 @@ impl SphFluid {
             if t < dt_total {
                 passes.extend_from_slice(&neighbours_and_forces);
             }
-            gpu.dispatch("sph", &passes).map_err(fail)?;
+            gpu.dispatch("sph", &passes)?;
             if t >= dt_total {
                 break;
             }
         }
-        gpu.dispatch("sph", &[pass("scatter_back", per_particle)])
-            .map_err(fail)?;
+        gpu.dispatch("sph", &[pass("scatter_back", per_particle)])?;
         Ok((steps, fastest))
     }
 }

@@ -28,7 +28,7 @@ impl Neighbour {
 
 /// For each 4-bit lane mask, its set lanes in order (then padding): the density pass appends
 /// the candidates within h of a group of four with one 4-wide store.
-pub(super) const PACKED_LANES: [[u32; 4]; 16] = {
+const PACKED_LANES: [[u32; 4]; 16] = {
     let mut table = [[0u32; 4]; 16];
     let mut mask = 0;
     while mask < 16 {
@@ -46,7 +46,7 @@ pub(super) const PACKED_LANES: [[u32; 4]; 16] = {
 };
 
 /// Particles per task of the pair passes.
-pub(super) const PAIR_CHUNK: usize = 256;
+const PAIR_CHUNK: usize = 256;
 
 /// Visits every pair of particles within `h` once, from the lower of its two slots in the
 /// grid's sorted order, and adds what the pair gives to both particles: half the distance
@@ -64,7 +64,7 @@ pub(super) struct HalfPairs {
 
 /// One task's partner lists and partial sums.
 #[derive(Default)]
-pub(super) struct PairTask {
+struct PairTask {
     /// First slot of the task.
     first: usize,
     /// The partners (slots above the particle's, within h) of each particle, one after another.
@@ -124,7 +124,7 @@ impl PairTask {
     /// [`HalfPairs::densities`] for the particles in `slots` (kept out of line, as is
     /// [`PairTask::forces`], so that profiles name the two passes).
     #[inline(never)]
-    pub(super) fn densities(
+    fn densities(
         &mut self,
         slots: std::ops::Range<usize>,
         grid: &Grid,
@@ -197,7 +197,7 @@ impl PairTask {
 
     /// [`HalfPairs::forces`] for this task's particles.
     #[inline(never)]
-    pub(super) fn forces(&mut self, me: &[Neighbour], h: f32) {
+    fn forces(&mut self, me: &[Neighbour], h: f32) {
         let first = self.first;
         self.forces.clear();
         self.forces.resize(self.rho.len(), [Vec3::ZERO; 2]);
@@ -261,7 +261,7 @@ impl PairTask {
 
 /// The four lanes of `v`, each splatted.
 #[inline]
-pub(super) fn splat4(v: Vec4) -> (Vec4, Vec4, Vec4, Vec4) {
+fn splat4(v: Vec4) -> (Vec4, Vec4, Vec4, Vec4) {
     (
         Vec4::splat(v.x),
         Vec4::splat(v.y),
@@ -272,14 +272,14 @@ pub(super) fn splat4(v: Vec4) -> (Vec4, Vec4, Vec4, Vec4) {
 
 /// Four records as four lane vectors: x of each, then y, z and w.
 #[inline]
-pub(super) fn transpose(rows: [Vec4; 4]) -> [Vec4; 4] {
+fn transpose(rows: [Vec4; 4]) -> [Vec4; 4] {
     let m = Mat4::from_cols(rows[0], rows[1], rows[2], rows[3]).transpose();
     [m.x_axis, m.y_axis, m.z_axis, m.w_axis]
 }
 
 /// Adds every task's partial sums into `out`, slot by slot in task order (parallel over runs
 /// of [`PAIR_CHUNK`] output slots).
-pub(super) fn gather_partials<T: Copy + Send + Sync>(
+fn gather_partials<T: Copy + Send + Sync>(
     out: &mut [T],
     tasks: &[PairTask],
     part: impl Fn(&PairTask) -> &[T] + Sync,

@@ -1,6 +1,10 @@
 //! Steps a [`Plan`] over the store, frame after frame: substep-rate stages in every substep,
 //! then frame-rate stages, then the outputs; times every stage and counts skips.
 
+mod memory;
+
+pub use memory::available_memory;
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -13,7 +17,7 @@ use crate::residency::{placement, plan_copies, DeviceStore, PlannedCopy, Side, T
 use crate::resources::{Ledger, Resources};
 use crate::run_dir::RunDir;
 use crate::scene::{resolved_ron, LoadedScene, Scene};
-use crate::stage::{Activity, Key, MemoryPlan, Rate};
+use crate::stage::{Activity, Key, Rate};
 use crate::store::Store;
 use crate::world::World;
 use std::sync::Arc;
@@ -202,98 +206,6 @@ impl Simulation {
     /// The GPU adapter in use, if any.
     pub fn gpu_adapter(&self) -> Option<&str> {
         self.gpu.as_ref().map(|g| g.adapter_name())
-    }
-
-    /// The most memory the run may need (bytes), checked before `init` allocates anything;
-    /// `None`: no check. Default: the memory the machine has available (`MemAvailable`).
-    pub fn set_max_memory(&mut self, bytes: Option<u64>) {
-        self.max_memory = bytes;
-        self.max_memory_source = "--max-memory";
-    }
-
-    /// The memory the scene will need, estimated from the setup stage's lattice and particle
-    /// bound ([`Stage::setup_plan`](crate::Stage::setup_plan)), the fields' bytes per particle
-    /// and the stages' bytes per cell, before anything is allocated.
-    pub fn memory_plan(&self) -> Result<MemoryPlan, Error> {
-        let mut cells = 0u64;
-        let mut particles = 0u64;
-        let mut scratch = 0u64;
-        let mut setup_stage = None;
-        for p in &self.plan.stages {
-            let plan = p
-                .stage
-                .setup_plan_caught(&self.world)
-                .map_err(|e| stage_error(&p.label(), e))?;
-            if let Some(sp) = plan {
-                let laid = sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d));
-                cells = cells.max(laid);
-                particles = particles.saturating_add(sp.particles_max);
-                scratch = scratch.max(sp.scratch_bytes);
-                // Named in a refusal as the stage that lays the lattice down (a stage that
-                // only adds particles, like a block of water, lays none).
-                if laid > 0 {
-                    setup_stage.get_or_insert_with(|| p.label());
-                }
-            }
-        }
-        let per_particle: u64 = self
-            .store
-            .specs()
-            .iter()
-            .map(|s| s.kind.bytes() as u64)
-            .sum::<u64>()
-            // ids, lattice cell, a copy made when the particle set changes
-            + 8;
-        // The lattice map (u32 per cell) and the copy the store takes of it.
-        let mut per_cell = 8;
-        for p in &self.plan.stages {
-            per_cell += p
-                .stage
-                .bytes_per_cell_caught()
-                .map_err(|e| stage_error(&p.label(), e))?;
-        }
-        let bytes = cells
-            .saturating_mul(per_cell)
-            .saturating_add(particles.saturating_mul(per_particle).saturating_mul(2))
-            .saturating_add(scratch);
-        Ok(MemoryPlan {
-            bytes,
-            cells,
-            particles,
-            setup_stage,
-        })
-    }
-
-    fn check_memory(&self) -> Result<(), Error> {
-        let Some(limit) = self.max_memory else {
-            return Ok(());
-        };
-        let m = self.memory_plan()?;
-        if m.bytes <= limit {
-            return Ok(());
-        }
-        let size = |b: u64| {
-            if b >= 1 << 30 {
-                format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
-            } else {
-                format!("{:.1} MiB", b as f64 / (1u64 << 20) as f64)
-            }
-        };
-        let knob = match &m.setup_stage {
-            Some(s) => format!("use larger cells ({s}.cell) or a smaller domain, or "),
-            None => String::new(),
-        };
-        Err(Error::Memory {
-            file: self.scene_file.clone(),
-            message: format!(
-                "the scene needs about {} ({} lattice cells, up to {} particles) but {} may be used ({}); {knob}raise --max-memory",
-                size(m.bytes),
-                m.cells,
-                m.particles,
-                size(limit),
-                self.max_memory_source,
-            ),
-        })
     }
 
     /// Runs every stage's `init` in plan order (voxelisation, ...), after checking that the
@@ -707,13 +619,4 @@ impl Simulation {
             .map(|(k, v)| (k.clone(), mean(v)))
             .collect()
     }
-}
-
-/// The memory available to a new process (`MemAvailable` of `/proc/meminfo`), bytes; `None`
-/// where that cannot be read.
-pub fn available_memory() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
 }
