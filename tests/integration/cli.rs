@@ -58,7 +58,7 @@ fn unknown_keys_are_errors() {
     assert_eq!(code, 2);
     assert!(
         err.contains(
-            "stage 'AirHeat': Unexpected field named `coefficent`, expected either `coefficient`"
+            "stage 'AirHeat': Unexpected field named `coefficent`, expected one of `coefficient`"
         ),
         "{err}"
     );
@@ -345,7 +345,9 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
                 .map(|s| s["side"].as_str().unwrap().to_string())
         };
         assert_eq!(side("AirHeat").as_deref(), Some("device"));
-        assert_eq!(side("Conduction").as_deref(), Some("device"));
+        // The implicit conduction solve has no device path (docs/gpu.md); the explicit one
+        // does (stages/tests/integration/gpu.rs).
+        assert_eq!(side("Conduction").as_deref(), Some("host"));
         assert_eq!(side("SphFluid").as_deref(), Some("device"));
         assert_eq!(side("PhaseTransition").as_deref(), Some("host"));
         assert!(timings["gpu_transfers"]["upload_bytes"].as_u64().unwrap() > 0);
@@ -386,9 +388,9 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
         let o = run(&["check", "configs/cube.ron", "--backend", "gpu"]);
         let text = stdout(&o);
         assert!(
-            text.contains("on the device: AirHeat, Conduction")
+            text.contains("on the device: AirHeat, SphFluid")
                 && text.contains("copies in a steady-state frame")
-                && text.contains("download before IceWaterConduction"),
+                && text.contains("download before Conduction"),
             "{text}"
         );
     } else {

@@ -56,7 +56,7 @@ const DRYER_SCENE: &str = r#"(
     domain: (min: (-0.04, 0.0, -0.04), max: (0.04, 0.08, 0.04)),
     objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.01, 0.0), temperature: 263.15)],
     planes: [(height: 0.0)],
-    air: (temperature: 263.15, coefficient: 10.0),
+    air: (temperature: 263.15, coefficient: 0.0),
     effects: ["air", "conduction", "melting"],
     stages: [
         (type: "Voxelize", params: (cell: Size(0.0025))),
@@ -88,7 +88,7 @@ fn the_example_plugin_heats_the_faces_that_face_it_by_its_formula() {
     );
     let record = sim.step().unwrap().clone();
     // The +x face (the one facing the nozzle) warmed; the -x face did not get heat from the jet
-    // (air is at the ice's temperature, so AirHeat adds nothing; conduction only spreads).
+    // (no air exchange, so AirHeat adds nothing; conduction only spreads).
     let temp = sim.store.read::<f32>("temperature").unwrap().to_vec();
     let spacing = 0.0025f32;
     let face = |x: f32| -> f64 {

@@ -299,9 +299,18 @@ fn sweep_values(file: &str, frames: Option<u32>, values: &[&[&str]]) -> Vec<f64>
     r.iter().map(|p| p.error).collect()
 }
 
+/// Observed orders of convergence between successive errors of a sweep refined by 2 a point.
+fn orders(e: &[f64]) -> Vec<f64> {
+    e.windows(2).map(|w| (w[0] / w[1]).log2()).collect()
+}
+
 #[test]
 fn the_cube_in_air_error_falls_as_the_lattice_is_refined() {
-    let e = sweep_values("configs/studies/cube_resolution.ron", None, &[]);
+    let e = sweep_values(
+        "configs/studies/cube_resolution.ron",
+        None,
+        &[&["Implicit"]],
+    );
     assert_eq!(e.len(), 5);
     assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
     assert!(e[4] < 0.01, "{e:?}");
@@ -309,37 +318,68 @@ fn the_cube_in_air_error_falls_as_the_lattice_is_refined() {
 
 #[test]
 fn the_sphere_conduction_error_falls_as_space_and_time_are_refined_together() {
-    // dt ~ dx^2: (2 mm, 1 substep) -> (1 mm, 4 substeps); 30 s of the 60.
+    // dt ~ dx^2: (2 mm, 1 substep) -> (1 mm, 4 substeps); 30 s of the 60. The whole study
+    // (docs/conduction.md): implicit 3.91e-2, 1.26e-2, 5.27e-3, 4.38e-3 at 2, 1, 0.67, 0.5 mm
+    // (orders 1.6, 1.5 by halvings: the staircase surface holds it below second order).
     let e = sweep_values(
         "configs/studies/sphere_conduction.ron",
         Some(30),
-        &[&[
-            "stages.Voxelize.cell=Size(0.002); substeps=1",
-            "stages.Voxelize.cell=Size(0.001); substeps=4",
-        ]],
+        &[
+            &["Implicit"],
+            &[
+                "stages.Voxelize.cell=Size(0.002); substeps=1",
+                "stages.Voxelize.cell=Size(0.001); substeps=4",
+            ],
+        ],
     );
-    assert!(e[1] < 0.6 * e[0], "{e:?}");
+    assert!(orders(&e)[0] > 1.4, "{e:?}");
 }
 
 #[test]
-fn the_stefan_front_converges_at_first_order_and_the_default_lattice_is_within_its_tolerance() {
-    // The convergence run (`icemelt study configs/studies/stefan.ron`, README "What accuracy
-    // costs"): 6.42e-2, 3.21e-2, 1.63e-2, 8.19e-3 at 2, 1, 0.5, 0.25 mm, first order
-    // (e = 0.032 dx / 1 mm: the enthalpy method's front lags by a third of a cell, a steady
-    // offset), and the Richardson extrapolation of the last two lies 0.07% from the analytic
-    // front at 3600 s, so the reference itself is right and what remains at 1 mm is the
-    // lattice's. Tolerance at the default 1 mm: the measured 3.21e-2 plus 10%.
+fn the_stefan_front_of_the_implicit_melt_layer_beats_the_plain_enthalpy_method_at_every_cell() {
+    // The convergence run (`icemelt study configs/studies/stefan.ron`, docs/conduction.md):
+    // the plain enthalpy method (the explicit path) 6.42e-2, 3.21e-2, 1.63e-2 at 2, 1, 0.5 mm,
+    // first order (its front sits at the melting cell's centre); the implicit step's sub-cell
+    // front 9.8e-3, 1.05e-2, 6.3e-3, at a floor its 60 s step and the front's lag leave.
     let e = sweep_values(
         "configs/studies/stefan.ron",
         None,
-        &[&["Size(0.002)", "Size(0.001)", "Size(0.0005)"], &["0.9"]],
+        &[
+            &["Implicit", "Explicit"],
+            &["Size(0.002)", "Size(0.001)", "Size(0.0005)"],
+        ],
     );
-    assert!(e[1] < 0.0353, "1 mm: {e:?}");
-    assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
-    for w in e.windows(2) {
-        let order = (w[0] / w[1]).log2();
-        assert!((order - 1.0).abs() < 0.15, "order {order}: {e:?}");
+    let (implicit, explicit) = (&e[..3], &e[3..]);
+    for o in orders(explicit) {
+        assert!((o - 1.0).abs() < 0.15, "explicit order {o}: {e:?}");
     }
+    for (i, x) in implicit.iter().zip(explicit) {
+        assert!(*i < 0.4 * x, "{e:?}");
+    }
+    assert!(implicit[1] < 0.0115, "1 mm: {e:?}");
+}
+
+#[test]
+fn the_slab_conduction_converges_at_second_order_when_space_and_time_are_refined_together() {
+    // The cube with held faces (three slabs): 2 mm with 1 substep, 1 mm with 4, 0.5 mm with 16
+    // (parabolic refinement), the held faces acting on the voxel faces. Measured 2.82e-2,
+    // 9.10e-3, 2.48e-3 (orders 1.63 from 10 to 20 cells across, 1.88 from 20 to 40); the
+    // explicit path, whose air exchange is split from the conduction, 1.49, 1.25.
+    let e = sweep_values(
+        "configs/studies/cube_conduction.ron",
+        None,
+        &[
+            &["Implicit"],
+            &[
+                "stages.Voxelize.cell=Size(0.002); substeps=1",
+                "stages.Voxelize.cell=Size(0.001); substeps=4",
+                "stages.Voxelize.cell=Size(0.0005); substeps=16",
+            ],
+        ],
+    );
+    let o = orders(&e);
+    assert!(o[0] > 1.5, "{o:?}: {e:?}");
+    assert!(o[1] >= 1.8, "{o:?}: {e:?}");
 }
 
 #[test]
@@ -386,26 +426,12 @@ fn the_photon_noise_falls_as_the_photon_count_grows() {
 
 #[test]
 fn the_sphere_in_air_error_falls_as_the_lattice_is_refined() {
-    // 5, 10, 15, 20 voxels across the radius: 3.60e-2, 2.58e-2, 1.64e-2, 1.61e-2.
-    let e = sweep_values("configs/studies/sphere_in_air.ron", None, &[]);
+    // 5, 10, 15, 20 voxels across the radius: 3.60e-2, 2.58e-2, 1.64e-2, 1.61e-2 (the ice is
+    // at its melting point: both schemes alike).
+    let e = sweep_values("configs/studies/sphere_in_air.ron", None, &[&["Implicit"]]);
     assert_eq!(e.len(), 4);
     assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
     assert!(e[3] < 0.02, "{e:?}");
-}
-
-#[test]
-fn the_slab_conduction_error_falls_as_space_and_time_are_refined_together() {
-    // The cube with held faces (three slabs): 2 mm with 1 substep, then 1 mm with 4; the
-    // study goes on to 0.5 mm with 16: 0.162, 0.067, 0.031 (first order).
-    let e = sweep_values(
-        "configs/studies/cube_conduction.ron",
-        None,
-        &[&[
-            "stages.Voxelize.cell=Size(0.002); substeps=1",
-            "stages.Voxelize.cell=Size(0.001); substeps=4",
-        ]],
-    );
-    assert!(e[1] < 0.5 * e[0], "{e:?}");
 }
 
 #[test]

@@ -19,7 +19,9 @@ pub enum Metric {
     /// A sphere below the melting point whose surface is held at the air's temperature (a
     /// very large h): the centre follows `theta = 2 sum (-1)^(n+1) exp(-n^2 pi^2 alpha t / R^2)`.
     /// Largest `|theta_run - theta|` over the frames while `theta > 0.01`; the centre is the
-    /// coldest (warming) or warmest (cooling) particle.
+    /// coldest (warming) or warmest (cooling) particle, and `theta` is taken where that
+    /// particle is (half a cell off the centre in each axis when the centre is a lattice
+    /// corner).
     SphereCentre,
     /// Conduction in a slab, by way of a cube whose faces are held at the air's temperature:
     /// separation of variables makes the cube's centre the product of three slabs' (edge l),
@@ -84,6 +86,13 @@ pub fn recession_speed(h: f64, dt: f64, rho: f64, latent: f64) -> f64 {
 
 /// Centre temperature ratio of a sphere with its surface held fixed (Dirichlet).
 pub fn sphere_centre(alpha: f64, radius: f64, t: f64) -> f64 {
+    sphere_at(alpha, radius, 0.0, t)
+}
+
+/// Temperature ratio at distance `r` from the centre of a sphere of radius `radius` whose
+/// surface is held fixed: `theta = 2 sum (-1)^(n+1) sin(n pi r / R) / (n pi r / R)
+/// exp(-n^2 pi^2 alpha t / R^2)`.
+pub fn sphere_at(alpha: f64, radius: f64, r: f64, t: f64) -> f64 {
     if t <= 0.0 {
         return 1.0;
     }
@@ -91,23 +100,118 @@ pub fn sphere_centre(alpha: f64, radius: f64, t: f64) -> f64 {
     (1..=200)
         .map(|n| {
             let sign = if n % 2 == 1 { 1.0 } else { -1.0 };
-            2.0 * sign * (-(n * n) as f64 * x).exp()
+            let u = n as f64 * std::f64::consts::PI * r / radius;
+            let shape = if u.abs() < 1e-12 { 1.0 } else { u.sin() / u };
+            2.0 * sign * shape * (-(n * n) as f64 * x).exp()
         })
         .sum()
 }
 
 /// Centre temperature ratio of a slab of thickness `thickness` with both faces held fixed.
 pub fn slab_centre(alpha: f64, thickness: f64, t: f64) -> f64 {
+    slab_at(alpha, thickness, 0.0, t)
+}
+
+/// Temperature ratio at `x` from the mid-plane of a slab of thickness `thickness` whose faces
+/// are held fixed: `theta = 4/pi sum (-1)^n / (2n+1) cos((2n+1) pi x / l)
+/// exp(-(2n+1)^2 pi^2 alpha t / l^2)`.
+pub fn slab_at(alpha: f64, thickness: f64, x: f64, t: f64) -> f64 {
     if t <= 0.0 {
         return 1.0;
     }
-    let x = std::f64::consts::PI.powi(2) * alpha * t / (thickness * thickness);
+    let e = std::f64::consts::PI.powi(2) * alpha * t / (thickness * thickness);
     (0..200)
         .map(|n| {
             let (k, sign) = ((2 * n + 1) as f64, if n % 2 == 0 { 1.0 } else { -1.0 });
-            4.0 / std::f64::consts::PI * sign / k * (-k * k * x).exp()
+            let shape = (k * std::f64::consts::PI * x / thickness).cos();
+            4.0 / std::f64::consts::PI * sign / k * shape * (-k * k * e).exp()
         })
         .sum()
+}
+
+/// The root of `f` in `(lo, hi)` where it changes sign, by bisection to rounding.
+fn bisect(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64) -> f64 {
+    let flo = f(lo);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if mid <= lo || mid >= hi {
+            break;
+        }
+        if (f(mid) > 0.0) == (flo > 0.0) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// Temperature ratio at `x` from the mid-plane of a slab of thickness `thickness` cooled or
+/// warmed through a film: Biot number `bi = h (l / 2) / k` (infinite: the faces held). With
+/// `L = l / 2`: `theta = sum C_n cos(z_n x / L) exp(-z_n^2 alpha t / L^2)`,
+/// `z_n tan z_n = Bi`, `C_n = 4 sin z_n / (2 z_n + sin 2 z_n)` (Carslaw & Jaeger 3.11).
+pub fn slab_robin(alpha: f64, thickness: f64, bi: f64, x: f64, t: f64) -> f64 {
+    use std::f64::consts::PI;
+    if !bi.is_finite() || bi > 1e12 {
+        return slab_at(alpha, thickness, x, t);
+    }
+    if t <= 0.0 {
+        return 1.0;
+    }
+    let half = thickness / 2.0;
+    (0..200)
+        .map(|n| {
+            let lo = n as f64 * PI;
+            let z = bisect(
+                |z| z * z.sin() - bi * z.cos(),
+                lo + 1e-15,
+                lo + PI / 2.0 - 1e-15,
+            );
+            let c = 4.0 * z.sin() / (2.0 * z + (2.0 * z).sin());
+            c * (z * x / half).cos() * (-z * z * alpha * t / (half * half)).exp()
+        })
+        .sum()
+}
+
+/// The same for a sphere of radius `radius`, `bi = h R / k`:
+/// `theta = sum C_n sin(z_n r / R) / (z_n r / R) exp(-z_n^2 alpha t / R^2)`,
+/// `1 - z_n cot z_n = Bi`, `C_n = 4 (sin z_n - z_n cos z_n) / (2 z_n - sin 2 z_n)`.
+pub fn sphere_robin(alpha: f64, radius: f64, bi: f64, r: f64, t: f64) -> f64 {
+    use std::f64::consts::PI;
+    if !bi.is_finite() || bi > 1e12 {
+        return sphere_at(alpha, radius, r, t);
+    }
+    if t <= 0.0 {
+        return 1.0;
+    }
+    (1..=200)
+        .map(|n| {
+            let hi = n as f64 * PI;
+            // z cos z + (Bi - 1) sin z = 0 has one root in ((n - 1/2) pi, n pi) when Bi > 1,
+            // and in ((n - 1) pi, n pi) otherwise.
+            let lo = if bi > 1.0 { hi - PI / 2.0 } else { hi - PI };
+            let z = bisect(
+                |z| z * z.cos() + (bi - 1.0) * z.sin(),
+                lo + 1e-12,
+                hi - 1e-12,
+            );
+            let c = 4.0 * (z.sin() - z * z.cos()) / (2.0 * z - (2.0 * z).sin());
+            let u = z * r / radius;
+            let shape = if u.abs() < 1e-12 { 1.0 } else { u.sin() / u };
+            c * shape * (-z * z * alpha * t / (radius * radius)).exp()
+        })
+        .sum()
+}
+
+/// Where the coldest (or warmest) particle of a body centred on a lattice corner or cell
+/// lies: `m` cells across it (`m` even: the centre is a corner, and the eight particles
+/// around it sit half a cell off it in each axis), as the offset per axis, m.
+fn centre_offset(m: f64, dx: f64) -> f64 {
+    if (m.round() as i64) % 2 == 0 {
+        dx / 2.0
+    } else {
+        0.0
+    }
 }
 
 /// The error function, by its Taylor series (|x| <= 3; beyond, +-1 to 2e-5).
@@ -228,16 +332,35 @@ impl Metric {
             }
             Metric::SphereCentre | Metric::CubeCentre => {
                 let o = single_object(scene)?;
+                // The analytic value at the measured particle, not at the centre: on a
+                // lattice with an even number of cells across, the coldest particles are half
+                // a cell off the centre in each axis (an O(dx^2) offset that would otherwise
+                // add to, or cancel, the scheme's own error). The cell from the particle
+                // count at frame 0 (exact for a box, to O(dx^2) for a sphere).
+                // The film's Biot number: the reference scenes hold the surface with a large h,
+                // whose small film resistance is a lasting error against a held face.
+                let n0 = col(s, "ice_particles")
+                    .first()
+                    .copied()
+                    .unwrap_or(0.0)
+                    .max(1.0);
+                let (h, k) = (scene.air.coefficient as f64, o.material.conductivity as f64);
                 let series: Box<dyn Fn(f64, f64) -> f64> = match (&o.shape, self) {
                     (Shape::Sphere { radius }, Metric::SphereCentre) => {
                         let r = *radius as f64;
-                        Box::new(move |alpha, t| sphere_centre(alpha, r, t))
+                        let dx = (4.0 / 3.0 * std::f64::consts::PI * r.powi(3) / n0).cbrt();
+                        let at = 3f64.sqrt() * centre_offset(2.0 * r / dx, dx);
+                        let bi = h * r / k;
+                        Box::new(move |alpha, t| sphere_robin(alpha, r, bi, at, t))
                     }
                     (Shape::Box { size }, Metric::CubeCentre)
                         if size.x == size.y && size.y == size.z =>
                     {
                         let l = size.x as f64;
-                        Box::new(move |alpha, t| slab_centre(alpha, l, t).powi(3))
+                        let m = n0.cbrt();
+                        let at = centre_offset(m, l / m.round());
+                        let bi = h * l / 2.0 / k;
+                        Box::new(move |alpha, t| slab_robin(alpha, l, bi, at, t).powi(3))
                     }
                     _ => {
                         return Err(

@@ -179,7 +179,9 @@ fn the_sphere_centre_metric_is_the_largest_departure_from_the_series() {
     let scene: Scene = ron::from_str(text).unwrap();
     let alpha = 2.2 / (917.0 * 2100.0);
     // The centre warming exactly as the series says, then 0.05 (in theta) too cold at 10 s.
-    let rows = |bump: f64| centre_rows(60, 10, bump, |t| sphere_centre(alpha, 0.01, t));
+    // The series of the scene's film: Bi = h R / k = 454.5.
+    let bi = 1e5 * 0.01 / 2.2;
+    let rows = |bump: f64| centre_rows(60, 10, bump, |t| sphere_robin(alpha, 0.01, bi, 0.0, t));
     let e = Metric::SphereCentre
         .error(&scene, &rows(0.0), None)
         .unwrap();
@@ -188,6 +190,45 @@ fn the_sphere_centre_metric_is_the_largest_departure_from_the_series() {
         .error(&scene, &rows(0.05), None)
         .unwrap();
     assert!((e - 0.05).abs() < 1e-5, "{e}");
+}
+
+#[test]
+fn the_film_series_have_the_textbook_roots_and_tend_to_the_held_ones() {
+    // Slab, Bi = 1: the first root of z tan z = 1 is 0.8603 (Carslaw & Jaeger, Table 3.11.1),
+    // so late on theta ~ C1 exp(-0.7401 alpha t / L^2), C1 = 4 sin z / (2 z + sin 2z) = 1.1191.
+    let (alpha, l) = (1e-6, 0.02);
+    let half: f64 = l / 2.0;
+    let t = 200.0;
+    let late = slab_robin(alpha, l, 1.0, 0.0, t);
+    let z: f64 = 0.860_333_6;
+    let c1 = 4.0 * z.sin() / (2.0 * z + (2.0 * z).sin());
+    assert!(
+        (late / (c1 * (-z * z * alpha * t / (half * half)).exp()) - 1.0).abs() < 1e-3,
+        "{late}"
+    );
+    // Sphere, Bi = 1: 1 - z cot z = 1 at z = pi / 2, C1 = 4 (1 - 0) / pi.
+    let r: f64 = 0.01;
+    let z = std::f64::consts::FRAC_PI_2;
+    let late = sphere_robin(alpha, r, 1.0, 0.0, t);
+    let c1 = 4.0 / std::f64::consts::PI;
+    assert!(
+        (late / (c1 * (-z * z * alpha * t / (r * r)).exp()) - 1.0).abs() < 1e-3,
+        "{late}"
+    );
+    // Large Biot numbers approach the held faces; the shape factors off the centre too.
+    for t in [5.0, 20.0, 60.0] {
+        let (a, b) = (
+            slab_robin(alpha, l, 1e7, 0.003, t),
+            slab_at(alpha, l, 0.003, t),
+        );
+        assert!((a - b).abs() < 1e-5, "{a} {b}");
+        let (a, b) = (
+            sphere_robin(alpha, r, 1e7, 0.004, t),
+            sphere_at(alpha, r, 0.004, t),
+        );
+        assert!((a - b).abs() < 1e-5, "{a} {b}");
+    }
+    assert!(slab_at(alpha, l, 0.0, 60.0) > slab_at(alpha, l, 0.005, 60.0));
 }
 
 #[test]
@@ -205,7 +246,9 @@ fn the_slab_series_decays_with_the_slowest_modes_time_constant_and_the_cube_metr
            objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.0, 0.0, 0.0), temperature: 253.15)],
            air: (temperature: 263.15, coefficient: 100000.0), effects: [], outputs: [], stages: [])"#;
     let scene: Scene = ron::from_str(text).unwrap();
-    let rows = |bump: f64| centre_rows(30, 5, bump, |t| slab_centre(alpha, 0.02, t).powi(3));
+    let bi = 1e5 * 0.01 / 2.2;
+    let rows =
+        |bump: f64| centre_rows(30, 5, bump, |t| slab_robin(alpha, 0.02, bi, 0.0, t).powi(3));
     assert!(Metric::CubeCentre.error(&scene, &rows(0.0), None).unwrap() < 1e-5);
     let e = Metric::CubeCentre.error(&scene, &rows(0.03), None).unwrap();
     assert!((e - 0.03).abs() < 1e-5, "{e}");

@@ -18,11 +18,13 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::heat::latent::{deposit, ENERGY_ABSORBED};
+use crate::heat::surroundings::{self, Exchange, SURROUNDINGS};
 use crate::setup::exposure::StaircaseNormals;
 use crate::support::compensated;
 #[cfg(feature = "gpu")]
 use crate::support::device_tables::{material_table, numbered, opaque_zero};
 use crate::support::fields::*;
+use icemelt_framework::lattice::NONE;
 
 /// Newton heat exchange between the air and the exposed faces of ice particles.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -32,6 +34,9 @@ pub struct AirHeat {
     pub coefficient: Option<f32>,
     /// How a particle's exposed area is counted.
     pub area: AreaModel,
+    /// Where the air's temperature acts: on the voxel faces (`Face`) or at the particle's
+    /// centre (`Centre`, IUDN10).
+    pub boundary: Boundary,
     /// The lattice's staircase normals, kept up to date between calls.
     #[serde(skip)]
     pub normals: StaircaseNormals,
@@ -65,6 +70,11 @@ impl StageType for AirHeat {
             "-",
             "Normal (faces corrected for the staircase) or Faces (IUDN10's face count)",
         ),
+        ParamDoc::new(
+            "boundary",
+            "-",
+            "Face (the air acts on the voxel faces, through the half cell) or Centre (at the particle, IUDN10)",
+        ),
     ];
 }
 
@@ -72,26 +82,66 @@ impl StageType for AirHeat {
 /// (W/K), heat capacity `mc` (J/K) and melting point `tm`, integrated exactly: the temperature
 /// relaxes exponentially towards `ta` and stops at `tm`, where the rest is latent heat.
 pub fn newton_heat(g: f64, mc: f64, t: f64, ta: f64, tm: f64, dt: f64) -> f64 {
-    if g <= 0.0 || dt <= 0.0 {
+    newton_heat_surface(g, g, mc, t, ta, tm, dt)
+}
+
+/// [`newton_heat`] with the conductance `g_below` while the particle is below its melting
+/// point and `g_at` once it is at it: the boundary at the voxel's face, where heat reaching a
+/// cold cell crosses its half cell ([`half_cell`]) but heat reaching a melting cell melts its
+/// surface (at the melting point) directly.
+pub fn newton_heat_surface(
+    g_below: f64,
+    g_at: f64,
+    mc: f64,
+    t: f64,
+    ta: f64,
+    tm: f64,
+    dt: f64,
+) -> f64 {
+    if g_below <= 0.0 || g_at <= 0.0 || dt <= 0.0 {
         return 0.0;
     }
     if t >= tm && ta >= tm {
-        return g * (ta - tm) * dt; // at the melting point: all latent
+        return g_at * (ta - tm) * dt; // at the melting point: all latent
     }
-    let tau = mc / g;
+    let tau = mc / g_below;
     if ta > tm && t < tm {
         // Time to reach the melting point.
         let t_star = tau * ((ta - t) / (ta - tm)).ln();
         if dt <= t_star {
             mc * (ta - t) * (1.0 - (-dt / tau).exp())
         } else {
-            mc * (tm - t) + g * (ta - tm) * (dt - t_star)
+            mc * (tm - t) + g_at * (ta - tm) * (dt - t_star)
         }
     } else {
         // Cooling or warming that stays on one side of the melting point.
         let target = if t > tm { tm.max(ta) } else { ta };
         mc * (target - t) * (1.0 - (-dt / tau).exp())
     }
+}
+
+/// The share of a film coefficient `h` (W/(m^2 K)) that reaches a cell's centre through half a
+/// cell of ice (edge `dx`, m; conductivity `k`, W/(m K)): the two resistances in series,
+/// `1 / (1 + h dx / (2 k))`. With it the surroundings act on the voxel's face, the true
+/// surface, rather than at the particle's centre half a cell inside it (a second-order
+/// boundary: a held face is the limit `h -> inf`, `2 k / dx`).
+pub fn half_cell(h: f64, k: f64, dx: f64) -> f64 {
+    if k > 0.0 {
+        1.0 / (1.0 + h * dx / (2.0 * k))
+    } else {
+        0.0
+    }
+}
+
+/// Where the air's temperature acts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Boundary {
+    /// On the voxel's exposed faces, through the half cell ([`half_cell`]) while the particle
+    /// is below its melting point: converges at second order in space.
+    #[default]
+    Face,
+    /// At the particle's centre (IUDN10): half a cell inside the true surface, first order.
+    Centre,
 }
 
 /// The WGSL kernel of [`AirHeat`]'s device path.
@@ -102,6 +152,14 @@ const AIR_HEAT_WGSL: &str = concat!(
 );
 
 impl AirHeat {
+    /// The share of the coefficient that reaches a cold particle's centre (1 at the centre).
+    fn share(&self, h: f64, k: f64, dx: f64) -> f64 {
+        match self.boundary {
+            Boundary::Face => half_cell(h, k, dx),
+            Boundary::Centre => 1.0,
+        }
+    }
+
     /// The device path: one kernel computes, deposits and sums the heat on the device
     /// mirrors (f32 with compensated temperatures); the host books the per-workgroup sums in
     /// f64. Returns the heat taken, J.
@@ -110,7 +168,7 @@ impl AirHeat {
         &self,
         ctx: &StageCtx<'_>,
         gpu: &Gpu,
-        hf: f64,
+        [hf, half]: [f64; 2],
         ta: f64,
         dt: f64,
     ) -> Result<f64, StageError> {
@@ -128,6 +186,10 @@ impl AirHeat {
             dims[2],
             (self.area == AreaModel::Normal) as u32,
         ] {
+            params.extend_from_slice(&v.to_le_bytes());
+        }
+        // h dx / 2 (W/(m K)), then the padding to the uniform's 48 bytes.
+        for v in [half as f32, 0.0, 0.0, 0.0] {
             params.extend_from_slice(&v.to_le_bytes());
         }
         let uniform = ctx.upload("air_heat params", &params, wgpu::BufferUsages::UNIFORM)?;
@@ -190,6 +252,8 @@ impl Stage for AirHeat {
             .read_key(Key::Particles)
             .reads(&[&AIR_FACES, &MASS, &OBJECT, &PHASE])
             .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT])
+            .read_key(Key::resource(SURROUNDINGS))
+            .write_key(Key::resource(SURROUNDINGS))
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -214,36 +278,52 @@ impl Stage for AirHeat {
         let h = self.coefficient.unwrap_or(scene.air.coefficient) as f64;
         let ta = scene.air.temperature as f64;
         let dt = ctx.thermal_dt();
-        let face = {
+        let dx = {
             let lat = ctx.lattice()?.ok_or_else(|| {
                 StageError::Other("AirHeat needs the ice lattice (Voxelize)".into())
             })?;
-            (lat.spacing as f64).powi(2)
+            lat.spacing as f64
         };
+        let face = dx * dx;
         if ctx.is_empty() {
             return Ok(());
         }
         #[cfg(feature = "gpu")]
         if let Some(gpu) = ctx.gpu() {
-            let total = self.run_device(ctx, gpu, h * face, ta, dt)?;
+            let half = match self.boundary {
+                Boundary::Face => h * dx / 2.0,
+                Boundary::Centre => 0.0,
+            };
+            let total = self.run_device(ctx, gpu, [h * face, half], ta, dt)?;
             ctx.ledger_add(ENERGY_ABSORBED, total);
             return Ok(());
         }
         let objects = &scene.objects;
         let factor: Vec<f64> = {
             let lat = ctx.lattice()?.expect("checked above");
+            let faces_col = ctx.read(&AIR_FACES)?;
+            let faces: &[u32] = &faces_col;
+            let cells = ctx.cell_indices()?;
             if self.area == AreaModel::Normal {
                 self.normals.update(lat);
+                let exposed: Vec<u32> = (0..cells.len())
+                    .filter(|&p| faces[p] > 0)
+                    .map(|p| cells[p])
+                    .collect();
+                self.normals.prepare(lat, &exposed);
             }
-            let faces = ctx.read(&AIR_FACES)?;
+            let normals = &self.normals;
             (0..ctx.len())
-                .map(|p| match (self.area, faces[p], ctx.cell_of(p)) {
-                    (AreaModel::Normal, f, Ok(Some(c))) if f > 0 => self.normals.factor(c),
+                .into_par_iter()
+                .map(|p| match (self.area, faces[p], cells[p]) {
+                    (AreaModel::Normal, f, l) if f > 0 && l != NONE => {
+                        normals.factor(lat.coords(l))
+                    }
                     _ => 1.0,
                 })
                 .collect()
         };
-        let total: f64 = {
+        let (total, exchanges): (f64, Vec<Exchange>) = {
             let (faces_col, mass_col) = (ctx.read(&AIR_FACES)?, ctx.read(&MASS)?);
             let (object_col, phase_col) = (ctx.read(&OBJECT)?, ctx.read(&PHASE)?);
             let (faces, mass, object, phase) = (&*faces_col, &*mass_col, &*object_col, &*phase_col);
@@ -251,7 +331,7 @@ impl Stage for AirHeat {
             let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
             let mut latent = ctx.write(&LATENT_HEAT)?;
             let chunk = 4096;
-            let partial: Vec<f64> = (
+            let partial: Vec<(f64, Vec<Exchange>)> = (
                 temp.par_chunks_mut(chunk),
                 temp_lo.par_chunks_mut(chunk),
                 latent.par_chunks_mut(chunk),
@@ -260,6 +340,7 @@ impl Stage for AirHeat {
                 .enumerate()
                 .map(|(ci, (ts, tls, es))| {
                     let mut sum = 0.0;
+                    let mut booked = vec![];
                     for (k, ((t, tl), e)) in ts
                         .iter_mut()
                         .zip(tls.iter_mut())
@@ -274,17 +355,30 @@ impl Stage for AirHeat {
                         let m = mass[p] as f64;
                         let c = mat.specific_heat as f64;
                         let tm = mat.melting_point as f64;
+                        // The film acts over the true area (the staircase's, scaled by the
+                        // factor), the half cell over the voxel faces, in series.
                         let g = h * face * faces[p] as f64 * factor[p];
-                        let q = newton_heat(g, m * c, compensated::value(*t, *tl), ta, tm, dt);
+                        let below = g * self.share(h * factor[p], mat.conductivity as f64, dx);
+                        let tt = compensated::value(*t, *tl);
+                        let q = newton_heat_surface(below, g, m * c, tt, ta, tm, dt);
                         deposit(q, m, c, tm, t, tl, e);
                         sum += q;
+                        booked.push(Exchange {
+                            particle: p as u32,
+                            g_below: below,
+                            g_at: g,
+                            temperature: ta,
+                            heat: q,
+                        });
                     }
-                    sum
+                    (sum, booked)
                 })
                 .collect();
-            partial.iter().sum()
+            let total = partial.iter().map(|(q, _)| q).sum();
+            (total, partial.into_iter().flat_map(|(_, b)| b).collect())
         };
         ctx.ledger_add(ENERGY_ABSORBED, total);
+        surroundings::book(ctx, exchanges)?;
         Ok(())
     }
 }

@@ -1,6 +1,8 @@
 //! Heat from a warm floor, table or ceiling by contact: a voxel face resting on a plane with a
 //! temperature exchanges `h_c (T_plane - T) A dt` (h_c the plane's `contact_coefficient`, A the
-//! face area), integrated exactly like the air exchange (stable at any step).
+//! face area), integrated exactly like the air exchange (stable at any step), on the voxel's
+//! face: through the half cell while the particle is below its melting point
+//! (`air_heat::half_cell`).
 
 use icemelt_framework::lattice::FACES;
 use icemelt_framework::{
@@ -8,8 +10,9 @@ use icemelt_framework::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::heat::air_heat::newton_heat;
+use crate::heat::air_heat::{half_cell, newton_heat_surface};
 use crate::heat::latent::{deposit, ENERGY_ABSORBED};
+use crate::heat::surroundings::{self, Exchange, SURROUNDINGS};
 use crate::setup::exposure::face_on_plane;
 use crate::support::compensated;
 use crate::support::fields::*;
@@ -39,6 +42,8 @@ impl Stage for ContactHeat {
             .read_key(Key::Particles)
             .reads(&[&MASS, &OBJECT, &PHASE, &OPEN_FACES])
             .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT])
+            .read_key(Key::resource(SURROUNDINGS))
+            .write_key(Key::resource(SURROUNDINGS))
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
@@ -62,6 +67,7 @@ impl Stage for ContactHeat {
             .ok_or_else(|| StageError::Other("ContactHeat needs the ice lattice".into()))?;
         let face = (lat.spacing as f64).powi(2);
         let mut total = 0.0;
+        let mut booked = vec![];
         {
             let (mass, object, phase, open) = (
                 ctx.read(&MASS)?,
@@ -94,8 +100,11 @@ impl Stage for ContactHeat {
                             mat.specific_heat as f64,
                             mat.melting_point as f64,
                         );
-                        let g = plane.contact_coefficient as f64 * face;
-                        let q = newton_heat(
+                        let hc = plane.contact_coefficient as f64;
+                        let g = hc * face;
+                        let below = g * half_cell(hc, mat.conductivity as f64, lat.spacing as f64);
+                        let q = newton_heat_surface(
+                            below,
                             g,
                             m * cc,
                             compensated::value(t[p], tl[p]),
@@ -105,11 +114,19 @@ impl Stage for ContactHeat {
                         );
                         deposit(q, m, cc, tm, &mut t[p], &mut tl[p], &mut e[p]);
                         total += q;
+                        booked.push(Exchange {
+                            particle: p as u32,
+                            g_below: below,
+                            g_at: g,
+                            temperature: tp as f64,
+                            heat: q,
+                        });
                     }
                 }
             }
         }
         ctx.ledger_add(ENERGY_ABSORBED, total);
+        surroundings::book(ctx, booked)?;
         Ok(())
     }
 }

@@ -9,3 +9,4 @@ pub mod ice_water_conduction;
 pub mod latent;
 pub mod photons;
 pub mod radiation;
+pub mod surroundings;

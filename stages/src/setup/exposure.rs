@@ -100,17 +100,23 @@ const WEIGHTS: [i32; 13] = [
     65536, 32726, 16342, 8160, 4075, 2035, 1016, 507, 253, 127, 63, 32, 16,
 ];
 
-/// The occupancy gradients of [`staircase_factor`] for every cell of a lattice, updated by the
-/// cells that changed since the last call (a melting solid loses a few cells per step; the
-/// 124-cell sums are then not rebuilt for each exposed particle). Not part of any
+/// The occupancy gradients of [`staircase_factor`] for the cells of a lattice that have been
+/// asked for, updated by the cells that changed since the last call (a melting solid loses a
+/// few cells per step; the 124-cell sums are then not rebuilt for each exposed particle). A
+/// cell's sum is formed when it is first asked for ([`StaircaseNormals::prepare`]), so memory
+/// and the first call's work follow the surface, not the domain. Not part of any
 /// configuration: equal whatever it holds.
 #[derive(Clone, Debug, Default)]
 pub struct StaircaseNormals {
     dims: [u32; 3],
     /// The lattice's map at the last update.
     seen: Vec<u32>,
+    /// Per cell: the gradient, or [`UNSET`] in x until it is asked for.
     grad: Vec<IVec3>,
 }
+
+/// A gradient not formed yet.
+const UNSET: i32 = i32::MIN;
 
 impl PartialEq for StaircaseNormals {
     fn eq(&self, _: &Self) -> bool {
@@ -122,13 +128,44 @@ impl StaircaseNormals {
     /// Cells compared at once (a chunk that did not change costs one slice comparison).
     const CHUNK: usize = 256;
 
+    /// Forms the gradients of the linear cells `cells` not formed yet (after
+    /// [`StaircaseNormals::update`] with the same lattice), in parallel: each gathers its
+    /// block, the same integer sum the updates keep.
+    pub fn prepare(&mut self, lat: &Lattice, cells: &[u32]) {
+        use rayon::prelude::*;
+        let mut todo: Vec<u32> = cells
+            .iter()
+            .copied()
+            .filter(|&l| l != NONE && self.grad[l as usize].x == UNSET)
+            .collect();
+        todo.sort_unstable();
+        todo.dedup();
+        let sums: Vec<IVec3> = todo
+            .par_iter()
+            .map(|&l| {
+                let c = lat.coords(l);
+                let mut g = IVec3::ZERO;
+                for (d, w) in block() {
+                    if lat.occupied(c + d) {
+                        g += d * w;
+                    }
+                }
+                g
+            })
+            .collect();
+        for (&l, g) in todo.iter().zip(sums) {
+            self.grad[l as usize] = g;
+        }
+    }
+
     /// Brings the gradients up to date with `lat`.
     pub fn update(&mut self, lat: &Lattice) {
         let map = lat.map();
         if self.dims != lat.dims || self.seen.len() != map.len() {
             self.dims = lat.dims;
-            self.seen = vec![NONE; map.len()];
-            self.grad = vec![IVec3::ZERO; map.len()];
+            self.seen = map.to_vec();
+            self.grad = vec![IVec3::new(UNSET, 0, 0); map.len()];
+            return;
         }
         for start in (0..map.len()).step_by(Self::CHUNK) {
             let end = (start + Self::CHUNK).min(map.len());
@@ -151,7 +188,10 @@ impl StaircaseNormals {
         for (d, w) in block() {
             let a = b - d;
             if a.x >= 0 && a.y >= 0 && a.z >= 0 && a.x < nx && a.y < ny && a.z < nz {
-                self.grad[(a.x + nx * (a.y + ny * a.z)) as usize] += d * (sign * w);
+                let g = &mut self.grad[(a.x + nx * (a.y + ny * a.z)) as usize];
+                if g.x != UNSET {
+                    *g += d * (sign * w);
+                }
             }
         }
     }
@@ -159,7 +199,9 @@ impl StaircaseNormals {
     /// [`staircase_factor`] at `c` (a cell of the lattice last passed to `update`).
     pub fn factor(&self, c: IVec3) -> f64 {
         let [nx, ny, _] = self.dims.map(|n| n as i32);
-        factor_of(self.grad[(c.x + nx * (c.y + ny * c.z)) as usize])
+        let g = self.grad[(c.x + nx * (c.y + ny * c.z)) as usize];
+        debug_assert!(g.x != UNSET, "StaircaseNormals::prepare the cell first");
+        factor_of(g)
     }
 }
 

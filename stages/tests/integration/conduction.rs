@@ -30,9 +30,17 @@ const ALPHA: f64 = 2.2 / (917.0 * 2100.0);
 /// 0.2% off the continuum one and explicit time stepping ~0.6%; the test allows 2%.
 #[test]
 fn slab_decays_with_the_analytic_time_constant() {
+    // Explicit in its own substeps; backward Euler in 20 steps of 0.5 s a frame (its first-order
+    // time error slows the slowest mode by dt / (2 tau) = 0.7%).
+    for (scheme, substeps) in [("Explicit", 1), ("Implicit", 20)] {
+        slab_decays(scheme, substeps);
+    }
+}
+
+fn slab_decays(scheme: &str, substeps: u32) {
     let text = format!(
         r#"(
-        frames: 1, frame_time: 10.0, substeps: 1,
+        frames: 1, frame_time: 10.0, substeps: {substeps},
         domain: (min: (-0.0005, 0.0, -0.0005), max: (0.0005, 0.021, 0.0005)),
         objects: [
             (shape: Box(size: (0.001, 0.019, 0.001)), center: (0.0, 0.0105, 0.0), temperature: 250.0),
@@ -40,7 +48,7 @@ fn slab_decays_with_the_analytic_time_constant() {
             (shape: Box(size: (0.001, 0.001, 0.001)), center: (0.0, 0.0205, 0.0), {RESERVOIR}),
         ],
         effects: ["conduction"],
-        stages: [(type: "Voxelize", params: (cell: Size(0.001))), (type: "Conduction"), (type: "Diagnostics")],
+        stages: [(type: "Voxelize", params: (cell: Size(0.001))), (type: "Conduction", params: (scheme: {scheme})), (type: "Diagnostics")],
     )"#
     );
     let mut s = sim(&text);
@@ -58,13 +66,13 @@ fn slab_decays_with_the_analytic_time_constant() {
     assert!((expect - 35.5).abs() < 0.1);
     assert!(
         ((tau - expect) / expect).abs() < 0.02,
-        "tau {tau} s vs {expect} s"
+        "{scheme}: tau {tau} s vs {expect} s"
     );
     // The amplitude of the slowest mode is 4/pi.
     let amp = samples[3] * (40.0 / expect).exp();
     assert!(
         (amp - 4.0 / std::f64::consts::PI).abs() < 0.03,
-        "amplitude {amp}"
+        "{scheme}: amplitude {amp}"
     );
 }
 
@@ -76,20 +84,28 @@ fn slab_decays_with_the_analytic_time_constant() {
 /// staircase shifts the mode amplitudes by ~3% at this resolution).
 #[test]
 fn sphere_centre_follows_the_analytic_series() {
+    // Backward Euler in steps of 1/8 s: its time error slows the slowest mode by
+    // lambda dt / 2 = 0.7%.
+    for (scheme, substeps) in [("Explicit", 1), ("Implicit", 80)] {
+        sphere_centre(scheme, substeps);
+    }
+}
+
+fn sphere_centre(scheme: &str, substeps: u32) {
     let cells = 16.0;
     let r = 0.01;
     let h = r / cells;
     let half = (cells + 2.0) * h;
     let text = format!(
         r#"(
-        frames: 1, frame_time: 10.0, substeps: 1,
+        frames: 1, frame_time: 10.0, substeps: {substeps},
         domain: (min: (-{half}, -{half}, -{half}), max: ({half}, {half}, {half})),
         objects: [
             (shape: Sphere(radius: {r}), center: (0.0, 0.0, 0.0), temperature: 250.0),
             (shape: Box(size: ({b}, {b}, {b})), center: (0.0, 0.0, 0.0), {RESERVOIR}),
         ],
         effects: ["conduction"],
-        stages: [(type: "Voxelize", params: (cell: Size({h}))), (type: "Conduction"), (type: "Diagnostics")],
+        stages: [(type: "Voxelize", params: (cell: Size({h}))), (type: "Conduction", params: (scheme: {scheme})), (type: "Diagnostics")],
     )"#,
         b = 2.0 * half
     );
@@ -159,14 +175,14 @@ fn sphere_centre_follows_the_analytic_series() {
         // mode (the amplitudes), by ~3% at 16 cells per radius; the decay rate is checked to 2%
         // below.
         if t <= 30.0 {
-            assert!(((th - a) / a).abs() < 0.04, "t {t}: {th} vs {a}");
+            assert!(((th - a) / a).abs() < 0.04, "{scheme}, t {t}: {th} vs {a}");
         }
     }
     let tau = 20.0 / (theta[1] / theta[3]).ln();
     let expect = r_eff * r_eff / (std::f64::consts::PI.powi(2) * ALPHA);
     assert!(
         ((tau - expect) / expect).abs() < 0.02,
-        "tau {tau} vs {expect}"
+        "{scheme}: tau {tau} vs {expect}"
     );
 }
 
@@ -174,7 +190,16 @@ fn sphere_centre_follows_the_analytic_series() {
 /// range (maximum principle) and conserves the heat moved.
 #[test]
 fn any_step_size_stays_bounded_and_conserves_heat() {
-    let text = r#"(
+    // Explicit: three substeps of a limit 10^8 times shorter, held by the flux clip; implicit:
+    // one backward-Euler solve, its temperature error under its tolerance (1e-4 K).
+    for scheme in ["Explicit", "Implicit"] {
+        any_step(scheme);
+    }
+}
+
+fn any_step(scheme: &str) {
+    let text = format!(
+        r#"(
         frames: 1, frame_time: 1e5, substeps: 1,
         domain: (min: (-0.004, 0.0, -0.004), max: (0.004, 0.008, 0.004)),
         objects: [
@@ -182,21 +207,25 @@ fn any_step_size_stays_bounded_and_conserves_heat() {
             (shape: Box(size: (0.008, 0.004, 0.008)), center: (0.0, 0.006, 0.0), temperature: 270.0),
         ],
         effects: ["conduction"],
-        stages: [(type: "Voxelize", params: (cell: Cells(8))), (type: "Conduction", params: (max_substeps: 3)), (type: "Diagnostics")],
-    )"#;
-    let mut s = sim(text);
+        stages: [(type: "Voxelize", params: (cell: Cells(8))), (type: "Conduction", params: (max_substeps: 3, scheme: {scheme})), (type: "Diagnostics")],
+    )"#
+    );
+    let mut s = sim(&text);
     for _ in 0..3 {
         s.step().unwrap();
         let t = s.store.read::<f32>("temperature").unwrap();
         assert!(
             t.iter()
                 .all(|&x| (199.999..=270.001).contains(&x) && x.is_finite()),
-            "{:?}",
+            "{scheme}: {:?}",
             &t[..8]
         );
     }
     let r = s.step().unwrap();
     let bal = r.get("energy_balance_J").unwrap();
     let stored_scale = 917.0 * 0.004f64 * 0.008 * 0.008 * 2100.0 * 70.0;
-    assert!(bal.abs() < 1e-6 * stored_scale, "energy balance {bal} J");
+    assert!(
+        bal.abs() < 1e-6 * stored_scale,
+        "{scheme}: energy balance {bal} J"
+    );
 }

@@ -41,7 +41,7 @@ const SCENE: &str = r#"(
     planes: [(height: 0.0)],
     air: (temperature: 303.15, coefficient: 25.0),
     effects: ["air", "conduction", "melting"],
-    stages: [(type: "Voxelize", params: (cell: Cells(16))), (type: "AirHeat"), (type: "Conduction"),
+    stages: [(type: "Voxelize", params: (cell: Cells(16))), (type: "AirHeat"), (type: "Conduction", params: (scheme: Explicit)),
              (type: "PhaseTransition"), (type: "Diagnostics")],
 )"#;
 
@@ -55,7 +55,7 @@ const BRICKS: &str = r#"(
         (shape: Box(size: (0.02, 0.01, 0.02)), center: (0.0, 0.015, 0.0), temperature: 272.15),
     ],
     effects: ["conduction"],
-    stages: [(type: "Voxelize", params: (cell: Size(0.002))), (type: "Conduction"), (type: "Diagnostics")],
+    stages: [(type: "Voxelize", params: (cell: Size(0.002))), (type: "Conduction", params: (scheme: Explicit)), (type: "Diagnostics")],
 )"#;
 
 fn sim(text: &str, gpu: Option<Arc<Gpu>>) -> Simulation {

@@ -147,9 +147,14 @@ fn staircase_normals_kept_up_to_date_equal_the_direct_factor() {
     let full = lattice_of(&|_| true);
     // A pseudo-random third of the cells gone, and a whole slice.
     let part = lattice_of(&|c| (c.x * 7 + c.y * 13 + c.z * 29) % 3 != 0 && c.y != 4);
+    // Half the cells' sums formed on the full lattice and kept up to date through the change,
+    // the other half formed only after it.
+    let all: Vec<u32> = (0..12 * 12 * 12).collect();
     let mut n = StaircaseNormals::default();
     n.update(full.lattice().unwrap());
+    n.prepare(full.lattice().unwrap(), &all[..all.len() / 2]);
     n.update(part.lattice().unwrap());
+    n.prepare(part.lattice().unwrap(), &all);
     let lat = part.lattice().unwrap();
     for k in 0..12 {
         for j in 0..12 {

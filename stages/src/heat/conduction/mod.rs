@@ -14,9 +14,10 @@
 
 #[cfg(feature = "gpu")]
 mod device;
+mod implicit;
 mod melt_layer;
 
-use icemelt_framework::lattice::FACES;
+use icemelt_framework::lattice::{FACES, NONE};
 use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
     StageType,
@@ -35,6 +36,17 @@ pub const MELT_LAYER: &str = "melt layer";
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Conduction {
+    /// Time integration: `Implicit` (backward Euler, one solve per step) or `Explicit`
+    /// (substeps under the stability limit, as many as it asks).
+    pub scheme: Scheme,
+    /// The largest temperature error the implicit solve may leave in a cell (its residual
+    /// over its heat capacity), K: also how far a step may overshoot the maximum principle.
+    pub tolerance: f64,
+    /// Most conjugate-gradient iterations per implicit solve; beyond it the step fails with
+    /// an error that says how far the solve got.
+    pub max_iterations: u32,
+    /// The conjugate gradients' preconditioner.
+    pub preconditioner: Preconditioner,
     /// Fraction of the explicit stability limit used per internal substep, in (0, 1].
     pub safety: f32,
     /// Most internal substeps per scheduler step; beyond it the clipped fluxes keep the result
@@ -46,14 +58,62 @@ pub struct Conduction {
     /// conducts as ice while it holds ice and as water once melted, re-evaluated every
     /// internal substep; no contact-area factor (ice and melt fill the voxel). CPU only.
     pub melt_layer: bool,
+    /// The implicit solve's multigrid, kept between steps while its unknowns stay the same
+    /// (a cache: rebuilt when they change, and after a resume).
+    #[serde(skip)]
+    hierarchy: Cached<implicit::Multigrid>,
+}
+
+/// A stage's cache: not part of its parameters (a clone starts empty, and any two compare
+/// equal).
+#[derive(Debug, Default)]
+struct Cached<T>(T);
+
+impl<T: Default> Clone for Cached<T> {
+    fn clone(&self) -> Self {
+        Cached(T::default())
+    }
+}
+
+impl<T> PartialEq for Cached<T> {
+    fn eq(&self, _: &Self) -> bool {
+        true
+    }
+}
+
+/// How [`Conduction`] steps in time.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Scheme {
+    /// Backward Euler: one linear solve per step (conjugate gradients), unconditionally stable
+    /// and monotone; the melting point by an active set (`implicit.rs`).
+    #[default]
+    Implicit,
+    /// Forward Euler in internal substeps under the stability limit, with the flux clip.
+    Explicit,
+}
+
+/// The implicit solve's preconditioner.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preconditioner {
+    /// An aggregation multigrid V-cycle on 2 x 2 x 2 blocks of the lattice: iterations
+    /// nearly independent of the lattice's size.
+    #[default]
+    Multigrid,
+    /// The diagonal: iterations grow with the square root of `dt alpha / dx^2`.
+    Jacobi,
 }
 
 impl Default for Conduction {
     fn default() -> Self {
         Conduction {
+            scheme: Scheme::default(),
+            tolerance: 1e-4,
+            max_iterations: 500,
+            preconditioner: Preconditioner::default(),
             safety: 0.9,
             max_substeps: 10_000,
             melt_layer: false,
+            hierarchy: Default::default(),
         }
     }
 }
@@ -63,6 +123,10 @@ impl StageType for Conduction {
     const SUMMARY: &'static str =
         "heat equation on the ice lattice, harmonic-mean conductivities, stable at any step (docs/method.md, Beyond the paper)";
     const PARAMS: &'static [ParamDoc] = &[
+        ParamDoc::new("scheme", "-", "Implicit (backward Euler, one solve per step) or Explicit (substeps under the stability limit)"),
+        ParamDoc::new("tolerance", "K", "largest temperature error the implicit solve may leave in a cell").range(1e-12, 1.0),
+        ParamDoc::new("max_iterations", "-", "most conjugate-gradient iterations per implicit solve (then an error)").range(1.0, 1e6),
+        ParamDoc::new("preconditioner", "-", "Multigrid (2x2x2 aggregation V-cycle) or Jacobi"),
         ParamDoc::new("safety", "-", "fraction of the explicit stability limit per internal substep").range(1e-6, 1.0),
         ParamDoc::new("max_substeps", "-", "most internal substeps per step").range(1.0, 1e6),
         ParamDoc::new("melt_layer", "-", "melt stays in its voxel and conducts as water (with PhaseTransition.retain_melt; CPU only)"),
@@ -74,7 +138,7 @@ impl StageType for Conduction {
 struct Links {
     n: u8,
     to: [u32; 6],
-    g: [f64; 6],
+    g: [f32; 6],
 }
 
 #[typetag::serde]
@@ -90,16 +154,26 @@ impl Stage for Conduction {
             .read_key(Key::Particles)
             .reads(&[&MASS, &OBJECT, &PHASE, &ICE_VOLUME, &ICE_VOLUME_LO])
             .updates(&[&TEMPERATURE, &TEMPERATURE_LO, &LATENT_HEAT]);
-        if self.melt_layer {
+        let info = if self.melt_layer {
             info.reads(&[&VIRTUAL_WATER, &VIRTUAL_WATER_LO])
                 .provides(MELT_LAYER)
-        } else {
+        } else if self.scheme == Scheme::Explicit {
             info.gpu()
+        } else {
+            info
+        };
+        if self.scheme == Scheme::Implicit {
+            // Couples the air and contact exchanges of the step (heat::surroundings).
+            info.read_key(Key::resource(crate::heat::surroundings::SURROUNDINGS))
+        } else {
+            info
         }
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
         let mut c = Checks::default();
+        c.param(Self::PARAMS, "tolerance", self.tolerance);
+        c.param(Self::PARAMS, "max_iterations", self.max_iterations as f64);
         c.param(Self::PARAMS, "safety", self.safety as f64);
         c.param(Self::PARAMS, "max_substeps", self.max_substeps as f64);
         c.finish()
@@ -147,26 +221,30 @@ impl Stage for Conduction {
             let phase_col = ctx.read(&PHASE)?;
             let (mass, object, phase): (&[f32], &[u32], &[u32]) =
                 (&mass_col, &object_col, &phase_col);
-            let (vh, vl) = (ctx.read(&ICE_VOLUME)?, ctx.read(&ICE_VOLUME_LO)?);
+            let (vh_col, vl_col) = (ctx.read(&ICE_VOLUME)?, ctx.read(&ICE_VOLUME_LO)?);
+            let (vh, vl): (&[f32], &[f32]) = (&vh_col, &vl_col);
             let area: Vec<f64> = (0..n)
+                .into_par_iter()
                 .map(|p| {
                     (compensated::value(vh[p], vl[p]) / v_init)
                         .max(0.0)
                         .powf(2.0 / 3.0)
                 })
                 .collect();
-            let cells = ctx.cells()?;
+            let cells = ctx.cell_indices()?;
             let k = |p: usize| objects[object[p] as usize].material.conductivity as f64;
             let cap: Vec<f64> = (0..n)
+                .into_par_iter()
                 .map(|p| mass[p] as f64 * objects[object[p] as usize].material.specific_heat as f64)
                 .collect();
             let links: Vec<Links> = (0..n)
                 .into_par_iter()
                 .map(|p| {
                     let mut l = Links::default();
-                    let Some(c) = cells[p].filter(|_| phase[p] == ICE) else {
+                    if cells[p] == NONE || phase[p] != ICE {
                         return l;
-                    };
+                    }
+                    let c = lat.coords(cells[p]);
                     for d in FACES {
                         if let Some(q) = lat.at(c + d).filter(|&q| phase[q as usize] == ICE) {
                             let (ka, kb) = (k(p), k(q as usize));
@@ -178,7 +256,7 @@ impl Stage for Conduction {
                             let g = kh * dx * area[p].min(area[q as usize]);
                             if g > 0.0 {
                                 l.to[l.n as usize] = q;
-                                l.g[l.n as usize] = g;
+                                l.g[l.n as usize] = g as f32;
                                 l.n += 1;
                             }
                         }
@@ -188,12 +266,92 @@ impl Stage for Conduction {
                 .collect();
             // Stability from particles that still hold a tenth of their ice; thinner ones are
             // kept bounded by the flux clip.
-            let min_ratio = (0..n)
-                .filter(|&p| links[p].n > 0 && area[p] > 0.1f64.powf(2.0 / 3.0))
-                .map(|p| cap[p] / links[p].g[..links[p].n as usize].iter().sum::<f64>())
-                .fold(f64::INFINITY, f64::min);
+            let min_ratio = if self.scheme == Scheme::Explicit {
+                (0..n)
+                    .filter(|&p| links[p].n > 0 && area[p] > 0.1f64.powf(2.0 / 3.0))
+                    .map(|p| {
+                        let g = &links[p].g[..links[p].n as usize];
+                        cap[p] / g.iter().map(|&g| g as f64).sum::<f64>()
+                    })
+                    .fold(f64::INFINITY, f64::min)
+            } else {
+                f64::INFINITY
+            };
             (links, cap, min_ratio)
         };
+        if self.scheme == Scheme::Implicit {
+            let dt = ctx.thermal_dt();
+            let mut cells: Vec<Option<implicit::Cell>> = {
+                let (temp_col, temp_lo_col, latent_col) = (
+                    ctx.read(&TEMPERATURE)?,
+                    ctx.read(&TEMPERATURE_LO)?,
+                    ctx.read(&LATENT_HEAT)?,
+                );
+                let object_col = ctx.read(&OBJECT)?;
+                let (temp, temp_lo, latent, object): (&[f32], &[f32], &[f32], &[u32]) =
+                    (&temp_col, &temp_lo_col, &latent_col, &object_col);
+                (0..n)
+                    .into_par_iter()
+                    .map(|p| {
+                        (links[p].n > 0 && cap[p] > 0.0).then(|| {
+                            let tm = objects[object[p] as usize].material.melting_point as f64;
+                            let t = compensated::value(temp[p], temp_lo[p]);
+                            implicit::Cell {
+                                tm,
+                                h: cap[p] * (t - tm) + latent[p] as f64,
+                                t,
+                                c_below: cap[p],
+                                c_above: 0.0,
+                                melt: f64::INFINITY,
+                            }
+                        })
+                    })
+                    .collect()
+            };
+            let bounds = self.take_back_surroundings(ctx, &mut cells, &links)?;
+            let lattice_cells = ctx.cell_indices()?;
+            let out = self.solve(
+                ctx,
+                &links,
+                &cells,
+                &bounds,
+                dt,
+                |a, i, _, _| links[a].g[i] as f64,
+                |p| match lattice_cells[p] {
+                    NONE => [0; 3],
+                    l => lat.coords(l).to_array(),
+                },
+            )?;
+            let (object_col, mass_col) = (ctx.read(&OBJECT)?, ctx.read(&MASS)?);
+            let (object, mass): (&[u32], &[f32]) = (&object_col, &mass_col);
+            let mut temp = ctx.write(&TEMPERATURE)?;
+            let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
+            let mut latent = ctx.write(&LATENT_HEAT)?;
+            temp.par_iter_mut()
+                .zip(temp_lo.par_iter_mut())
+                .zip(latent.par_iter_mut())
+                .enumerate()
+                .filter(|(p, _)| cells[*p].is_some())
+                .for_each(|(p, ((th, tl), lat_e))| {
+                    let mat = &objects[object[p] as usize].material;
+                    let mut t = compensated::value(*th, *tl);
+                    let mut e = *lat_e as f64;
+                    deposit_f64(
+                        out.heat[p] - bounds.taken(p),
+                        mass[p] as f64,
+                        mat.specific_heat as f64,
+                        mat.melting_point as f64,
+                        &mut t,
+                        &mut e,
+                    );
+                    compensated::set(th, tl, t);
+                    *lat_e = e as f32;
+                });
+            drop((temp, temp_lo, latent, object_col, mass_col));
+            Self::book_surroundings(ctx, &out, &bounds);
+            self.record(ctx, &out);
+            return Ok(());
+        }
         if !min_ratio.is_finite() {
             return Ok(());
         }
@@ -222,7 +380,7 @@ impl Stage for Conduction {
                 for (i, o) in out.iter_mut().enumerate().take(l.n as usize) {
                     let b = l.to[i] as usize;
                     let nb = links[b].n as f64;
-                    *o = (l.g[i] * h, (cap[a] / l.n as f64).min(cap[b] / nb));
+                    *o = (l.g[i] as f64 * h, (cap[a] / l.n as f64).min(cap[b] / nb));
                 }
                 out
             })

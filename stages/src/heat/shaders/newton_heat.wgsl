@@ -9,6 +9,7 @@ struct Params {
     n: u32,           // particles
     dims: vec3<u32>,  // lattice cells per axis
     normal_area: u32, // 1: faces scaled by the staircase factor (AreaModel::Normal)
+    h_half: f32,      // h dx / 2, W/(m K) (0: the air acts at the particle's centre)
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -34,13 +35,14 @@ fn one_minus_exp(x: f32) -> f32 {
     return 1.0 - exp(-x);
 }
 
-// Heat from air over dt with conductance g (W/K), heat capacity c (J/K), temperature t.
-fn newton_heat(g: f32, c: f32, t: f32, ta: f32, tm: f32, dt: f32) -> f32 {
-    if (g <= 0.0 || dt <= 0.0) {
+// Heat from air over dt with conductance g (W/K) below the melting point and ga at it (air_heat.rs,
+// newton_heat_surface), heat capacity c (J/K), temperature t.
+fn newton_heat(g: f32, ga: f32, c: f32, t: f32, ta: f32, tm: f32, dt: f32) -> f32 {
+    if (g <= 0.0 || ga <= 0.0 || dt <= 0.0) {
         return 0.0;
     }
     if (t >= tm && ta >= tm) {
-        return g * (ta - tm) * dt;
+        return ga * (ta - tm) * dt;
     }
     let tau = c / g;
     if (ta > tm && t < tm) {
@@ -48,7 +50,7 @@ fn newton_heat(g: f32, c: f32, t: f32, ta: f32, tm: f32, dt: f32) -> f32 {
         if (dt <= ts) {
             return c * (ta - t) * one_minus_exp(dt / tau);
         }
-        return c * (tm - t) + g * (ta - tm) * (dt - ts);
+        return c * (tm - t) + ga * (ta - tm) * (dt - ts);
     }
     var goal = ta;
     if (t > tm) {
@@ -93,10 +95,14 @@ fn main(@builtin(global_invocation_id) id: vec3<u32>,
         if (P.normal_area == 1u && cells[i] != NONE) {
             factor = staircase(cell_coords(cells[i], P.dims));
         }
-        let g = P.hf * f32(air_faces[i]) * factor;
+        let ga = P.hf * f32(air_faces[i]) * factor;
+        var g = 0.0;
+        if (mat.z > 0.0) {
+            g = ga / (1.0 + P.h_half * factor / mat.z); // air_heat.rs, half_cell of h x factor
+        }
         let c = mass[i] * mat.x;
         let t = vec2<f32>(temp[i], temp_lo[i]);
-        q = newton_heat(g, c, t.x + t.y, P.ta, mat.y, P.dt);
+        q = newton_heat(g, ga, c, t.x + t.y, P.ta, mat.y, P.dt);
         let r = deposit(q, c, mat.y, t, latent[i]);
         temp[i] = r.x;
         temp_lo[i] = r.y;
