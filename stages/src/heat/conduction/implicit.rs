@@ -553,26 +553,39 @@ fn pcg(
     })
 }
 
-/// One backward-Euler step of `dt` seconds over the cells (`None`: not conducting) and their
-/// face links; `g(a, slot, region_a, region_b)` is the conductance (W/K) of `a`'s link in
-/// `slot` given the two cells' regions, and `coords(a)` its lattice cell (for the multigrid's
-/// aggregates). `bounds` holds the particles' exchanges with their surroundings;
-/// `hierarchy` the multigrid kept from the last solve (rebuilt when the unknowns change).
-#[allow(clippy::too_many_arguments)]
+/// One backward-Euler step's system: the cells (`None`: not conducting) and their face
+/// links, the exchanges with their surroundings, the step `dt` (s), the conductance
+/// `g(a, slot, region_a, region_b)` (W/K) of `a`'s link in `slot` given the two cells'
+/// regions, and `coords(a)` its lattice cell (for the smoother's colours and the multigrid's
+/// aggregates).
+pub(super) struct Problem<'a, G, X> {
+    pub links: &'a [Links],
+    pub cells: &'a [Option<Cell>],
+    pub bounds: &'a Bounds,
+    pub dt: f64,
+    pub g: G,
+    pub coords: X,
+}
+
+/// Solves one backward-Euler step; `hierarchy` is the multigrid kept from the last solve
+/// (rebuilt when the unknowns change).
 pub(super) fn backward_euler<G, X>(
-    links: &[Links],
-    cells: &[Option<Cell>],
-    bounds: &Bounds,
-    dt: f64,
+    problem: &Problem<'_, G, X>,
     s: &Settings,
     hierarchy: &mut Multigrid,
-    g: G,
-    coords: X,
 ) -> Result<Outcome, NotConverged>
 where
     G: Fn(usize, usize, Region, Region) -> f64 + Sync,
     X: Fn(usize) -> [i32; 3] + Sync,
 {
+    let Problem {
+        links,
+        cells,
+        bounds,
+        dt,
+        ref g,
+        ref coords,
+    } = *problem;
     let n = cells.len();
     let live: Vec<bool> = (0..n)
         .map(|p| cells[p].is_some() && links[p].n > 0)
@@ -766,16 +779,39 @@ mod tests {
         dt: f64,
         s: &Settings,
     ) -> Result<Outcome, NotConverged> {
-        backward_euler(
+        let problem = Problem {
             links,
             cells,
             bounds,
             dt,
-            s,
-            &mut Multigrid::default(),
-            |a, i, _, _| links[a].g[i] as f64,
-            |p| coords[p],
+            g: |a: usize, i: usize, _, _| links[a].g[i] as f64,
+            coords: |p: usize| coords[p],
+        };
+        backward_euler(&problem, s, &mut Multigrid::default())
+    }
+
+    /// A step with no surroundings, converged to 1e-10 K.
+    fn plain(
+        links: &[Links],
+        coords: &[[i32; 3]],
+        cells: &[Option<Cell>],
+        dt: f64,
+        multigrid: bool,
+    ) -> Outcome {
+        step(
+            links,
+            coords,
+            cells,
+            &Bounds::default(),
+            dt,
+            &settings(multigrid),
         )
+        .unwrap()
+    }
+
+    /// Cold cells of capacity `c` (J/K) at a deterministic spread of temperatures.
+    fn cold_cells(n: usize, c: f64) -> Vec<Option<Cell>> {
+        temperatures(n).into_iter().map(|t| cold(c, t)).collect()
     }
 
     /// A deterministic spread of temperatures, K.
@@ -791,15 +827,7 @@ mod tests {
         let (c1, c2, dt) = (3.0, 5.0, 7.0);
         let cells = vec![cold(c1, 253.15), cold(c2, 263.15)];
         for mg in [false, true] {
-            let out = step(
-                &links,
-                &coords,
-                &cells,
-                &Bounds::default(),
-                dt,
-                &settings(mg),
-            )
-            .unwrap();
+            let out = plain(&links, &coords, &cells, dt, mg);
             // dT' = dT / (1 + dt G (1/C1 + 1/C2)); the heat moved, J.
             let gap = 10.0 / (1.0 + dt * (1.0 / c1 + 1.0 / c2));
             let moved = c1 * (10.0 - gap) * c2 / (c1 + c2);
@@ -818,15 +846,7 @@ mod tests {
             .iter()
             .fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
         for dt in [0.01, 1.0, 1e4] {
-            let out = step(
-                &links,
-                &coords,
-                &cells,
-                &Bounds::default(),
-                dt,
-                &settings(true),
-            )
-            .unwrap();
+            let out = plain(&links, &coords, &cells, dt, true);
             let total: f64 = out.heat.iter().sum();
             assert!(total.abs() < 1e-9, "dt {dt}: {total}");
             for (p, &q) in out.heat.iter().enumerate() {
@@ -839,28 +859,9 @@ mod tests {
     #[test]
     fn multigrid_and_jacobi_solve_the_same_system() {
         let (links, coords) = block(12, 10, 8);
-        let cells: Vec<Option<Cell>> = temperatures(links.len())
-            .into_iter()
-            .map(|t| cold(0.5, t))
-            .collect();
-        let a = step(
-            &links,
-            &coords,
-            &cells,
-            &Bounds::default(),
-            50.0,
-            &settings(true),
-        )
-        .unwrap();
-        let b = step(
-            &links,
-            &coords,
-            &cells,
-            &Bounds::default(),
-            50.0,
-            &settings(false),
-        )
-        .unwrap();
+        let cells = cold_cells(links.len(), 0.5);
+        let a = plain(&links, &coords, &cells, 50.0, true);
+        let b = plain(&links, &coords, &cells, 50.0, false);
         for (x, y) in a.heat.iter().zip(&b.heat) {
             assert!((x - y).abs() < 1e-8, "{x} {y}");
         }
@@ -875,27 +876,13 @@ mod tests {
     #[test]
     fn the_result_is_the_same_on_one_and_two_threads() {
         let (links, coords) = block(20, 16, 12);
-        let cells: Vec<Option<Cell>> = temperatures(links.len())
-            .into_iter()
-            .map(|t| cold(0.5, t))
-            .collect();
+        let cells = cold_cells(links.len(), 0.5);
         let run = |threads: usize| {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap()
-                .install(|| {
-                    step(
-                        &links,
-                        &coords,
-                        &cells,
-                        &Bounds::default(),
-                        20.0,
-                        &settings(true),
-                    )
-                    .unwrap()
-                    .heat
-                })
+                .install(|| plain(&links, &coords, &cells, 20.0, true).heat)
         };
         assert_eq!(run(1), run(2));
     }
@@ -913,15 +900,7 @@ mod tests {
             melt: f64::INFINITY,
         });
         let cells = vec![cold(1.0, 263.15), melting, cold(1.0, 268.15)];
-        let out = step(
-            &links,
-            &coords,
-            &cells,
-            &Bounds::default(),
-            0.5,
-            &settings(true),
-        )
-        .unwrap();
+        let out = plain(&links, &coords, &cells, 0.5, true);
         // Held at TM (pinned: it moves by a billionth of its neighbours' pull): each cold
         // neighbour takes G dt (TM - T') with T' its implicit value.
         let t0 = (263.15 + 0.5 * TM) / 1.5;
@@ -930,15 +909,7 @@ mod tests {
         assert!((out.heat[2] - (t2 - 268.15)).abs() < 1e-7);
         assert!((out.heat[1] + out.heat[0] + out.heat[2]).abs() < 1e-12);
         // Cooled by more than its latent heat, the cell leaves the plateau (a second pass).
-        let out = step(
-            &links,
-            &coords,
-            &cells,
-            &Bounds::default(),
-            500.0,
-            &settings(true),
-        )
-        .unwrap();
+        let out = plain(&links, &coords, &cells, 500.0, true);
         assert!(out.passes >= 2, "{}", out.passes);
         assert!(10.0 + out.heat[1] < 0.0);
     }
@@ -974,10 +945,7 @@ mod tests {
     #[test]
     fn a_solve_that_cannot_reach_its_tolerance_says_how_far_it_got() {
         let (links, coords) = block(8, 8, 8);
-        let cells: Vec<Option<Cell>> = temperatures(links.len())
-            .into_iter()
-            .map(|t| cold(0.01, t))
-            .collect();
+        let cells = cold_cells(links.len(), 0.01);
         let s = Settings {
             tolerance: 1e-14,
             max_iterations: 2,

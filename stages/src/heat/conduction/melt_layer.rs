@@ -27,16 +27,10 @@ impl Conduction {
 
     /// One backward-Euler solve with this stage's settings (`implicit::backward_euler`); a
     /// solve that does not converge is an error naming the stage's knobs.
-    #[allow(clippy::too_many_arguments)]
     pub(super) fn solve<G, X>(
         &mut self,
         ctx: &StageCtx<'_>,
-        links: &[Links],
-        cells: &[Option<implicit::Cell>],
-        bounds: &Bounds,
-        dt: f64,
-        g: G,
-        coords: X,
+        problem: implicit::Problem<'_, G, X>,
     ) -> Result<Outcome, StageError>
     where
         G: Fn(usize, usize, Region, Region) -> f64 + Sync,
@@ -53,7 +47,7 @@ impl Conduction {
         // then split and join among the workers instead of each being handed to the pool
         // from outside it (a wake-up per loop, which dominates a small lattice's solve).
         rayon::scope(|_| {
-            implicit::backward_euler(links, cells, bounds, dt, &settings, hierarchy, &g, &coords)
+            implicit::backward_euler(&problem, &settings, hierarchy)
         }).map_err(|e| {
             StageError::Other(format!(
                 "Conduction: the implicit solve of frame {} substep {} stopped at {} iterations with \
@@ -365,13 +359,12 @@ impl Conduction {
                 .then(|| f.clamp(FRONT_MIN, 1.0))
         };
         let lattice_cells = ctx.cells()?;
-        let out = self.solve(
-            ctx,
+        let problem = implicit::Problem {
             links,
-            &cells,
-            &bounds,
+            cells: &cells,
+            bounds: &bounds,
             dt,
-            |a, i, ra, rb| {
+            g: |a: usize, i: usize, ra: Region, rb: Region| {
                 let b = links[a].to[i] as usize;
                 match (front(a, b, ra), front(b, a, rb)) {
                     (Some(f), _) => dx / (0.5 / k(b, rb) + f / K_WATER),
@@ -379,8 +372,9 @@ impl Conduction {
                     _ => dx * harmonic(k(a, ra), k(b, rb)),
                 }
             },
-            |p| lattice_cells[p].map_or([0; 3], |c| c.to_array()),
-        )?;
+            coords: |p: usize| lattice_cells[p].map_or([0; 3], |c| c.to_array()),
+        };
+        let out = self.solve(ctx, problem)?;
         let mut temp = ctx.write(&TEMPERATURE)?;
         let mut temp_lo = ctx.write(&TEMPERATURE_LO)?;
         let mut latent = ctx.write(&LATENT_HEAT)?;

@@ -310,18 +310,18 @@ impl Stage for Conduction {
             };
             let bounds = self.take_back_surroundings(ctx, &mut cells, &links)?;
             let lattice_cells = ctx.cell_indices()?;
-            let out = self.solve(
-                ctx,
-                &links,
-                &cells,
-                &bounds,
+            let problem = implicit::Problem {
+                links: &links,
+                cells: &cells,
+                bounds: &bounds,
                 dt,
-                |a, i, _, _| links[a].g[i] as f64,
-                |p| match lattice_cells[p] {
+                g: |a: usize, i: usize, _, _| links[a].g[i] as f64,
+                coords: |p: usize| match lattice_cells[p] {
                     NONE => [0; 3],
                     l => lat.coords(l).to_array(),
                 },
-            )?;
+            };
+            let out = self.solve(ctx, problem)?;
             let (object_col, mass_col) = (ctx.read(&OBJECT)?, ctx.read(&MASS)?);
             let (object, mass): (&[u32], &[f32]) = (&object_col, &mass_col);
             let mut temp = ctx.write(&TEMPERATURE)?;
