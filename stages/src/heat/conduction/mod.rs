@@ -1,16 +1,21 @@
-//! Heat conduction inside the ice (docs/method.md, Beyond the paper): the heat equation on the lattice, six
-//! face neighbours, `dQ_ab = G_ab (T_b - T_a) dt` with `G_ab = k_ab dx a_ab`, `k_ab` the
-//! harmonic mean of the two conductivities and `a_ab` the smaller contact-area factor
-//! `(V / V_init)^(2/3)` of the two (a shrinking particle touches less).
+//! Heat conduction inside the ice (docs/conduction.md; docs/method.md, Beyond the paper): the
+//! heat equation on the lattice, six face neighbours, `dQ_ab = G_ab (T_b - T_a) dt` with
+//! `G_ab = k_ab dx a_ab`, `k_ab` the harmonic mean of the two conductivities and `a_ab` the
+//! smaller contact-area factor `(V / V_init)^(2/3)` of the two (a shrinking particle touches
+//! less). Sensible heat below the melting point, latent heat at it.
 //!
-//! Explicit in time, with as many internal substeps as the stability limit
+//! `Scheme::Implicit` (the default, `implicit.rs`): backward Euler, one solve per step,
+//! `H_a(T_a') - H_a = dt sum_b G_ab (T_b' - T_a') + dt g_a (T_s - T_a')` with the step's air
+//! and contact exchanges `g_a` coupled in (`heat::surroundings`); the solved system is an
+//! M-matrix (the maximum principle) and the heat is booked as antisymmetric fluxes (conserved
+//! to rounding).
+//!
+//! `Scheme::Explicit`: as many internal substeps as the stability limit
 //! `dt <= safety * min_a C_a / sum_b G_ab` asks (C_a = m_a c_a; counted in the report). Each
 //! pair flux is also clipped so that neither particle moves more than `1/n` of the way to the
 //! other's temperature (n = its neighbour count), which makes every update a convex
-//! combination of neighbour temperatures: the maximum principle
-
-//! holds at any step size (no blow-up), and fluxes are exactly antisymmetric, so the heat
-//! moved is conserved to rounding. Sensible heat below the melting point, latent heat at it.
+//! combination of neighbour temperatures: the maximum principle holds at any step size (no
+//! blow-up), and fluxes are exactly antisymmetric, so the heat moved is conserved to rounding.
 
 #[cfg(feature = "gpu")]
 mod device;
