@@ -233,6 +233,11 @@ impl Default for Air {
 /// Largest temperature accepted anywhere, K.
 pub const MAX_TEMPERATURE: f64 = 10_000.0;
 
+/// Checks a temperature field: finite, in [1, MAX_TEMPERATURE] K.
+fn temperature(c: &mut Checks, field: &str, value: f32) {
+    c.range(field, value as f64, 1.0, MAX_TEMPERATURE, "K");
+}
+
 fn finite_vec(c: &mut Checks, field: &str, v: Vec3) {
     if !v.is_finite() {
         c.fail(field, format!("must be finite; got {v}"));
@@ -281,13 +286,7 @@ impl Material {
             0.0,
             "J/kg",
         );
-        c.range(
-            &format!("{at}.melting_point"),
-            self.melting_point as f64,
-            1.0,
-            MAX_TEMPERATURE,
-            "K",
-        );
+        temperature(c, &format!("{at}.melting_point"), self.melting_point);
     }
 }
 
@@ -347,13 +346,7 @@ impl Shape {
 impl Object {
     pub(crate) fn check(&self, c: &mut Checks, at: &str, domain: &Domain) {
         finite_vec(c, &format!("{at}.center"), self.center);
-        c.range(
-            &format!("{at}.temperature"),
-            self.temperature as f64,
-            1.0,
-            MAX_TEMPERATURE,
-            "K",
-        );
+        temperature(c, &format!("{at}.temperature"), self.temperature);
         self.material.check(c, &format!("{at}.material"));
         self.shape.check(c, &format!("{at}.shape"));
         if let Some(h) = self.shape.half_extent() {
@@ -382,13 +375,7 @@ impl Plane {
     pub(crate) fn check(&self, c: &mut Checks, at: &str) {
         c.range(&format!("{at}.height"), self.height as f64, -1e6, 1e6, "m");
         if let Some(t) = self.temperature {
-            c.range(
-                &format!("{at}.temperature"),
-                t as f64,
-                1.0,
-                MAX_TEMPERATURE,
-                "K",
-            );
+            temperature(c, &format!("{at}.temperature"), t);
         }
         c.range(
             &format!("{at}.contact_coefficient"),
@@ -412,13 +399,7 @@ impl Plane {
 
 impl HeatSource {
     pub(crate) fn check(&self, c: &mut Checks, at: &str) {
-        c.range(
-            &format!("{at}.temperature"),
-            self.temperature as f64,
-            1.0,
-            MAX_TEMPERATURE,
-            "K",
-        );
+        temperature(c, &format!("{at}.temperature"), self.temperature);
         c.range(
             &format!("{at}.emissivity"),
             self.emissivity as f64,
@@ -456,13 +437,7 @@ impl HeatSource {
 
 impl Air {
     pub(crate) fn check(&self, c: &mut Checks) {
-        c.range(
-            "air.temperature",
-            self.temperature as f64,
-            1.0,
-            MAX_TEMPERATURE,
-            "K",
-        );
+        temperature(c, "air.temperature", self.temperature);
         c.range(
             "air.coefficient",
             self.coefficient as f64,

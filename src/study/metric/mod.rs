@@ -84,6 +84,15 @@ pub fn recession_speed(h: f64, dt: f64, rho: f64, latent: f64) -> f64 {
     h * dt / (rho * latent)
 }
 
+/// `sin(u) / u`, 1 at 0: a sphere's radial mode shape.
+fn sinc(u: f64) -> f64 {
+    if u.abs() < 1e-12 {
+        1.0
+    } else {
+        u.sin() / u
+    }
+}
+
 /// Centre temperature ratio of a sphere with its surface held fixed (Dirichlet).
 pub fn sphere_centre(alpha: f64, radius: f64, t: f64) -> f64 {
     sphere_at(alpha, radius, 0.0, t)
@@ -101,7 +110,7 @@ pub fn sphere_at(alpha: f64, radius: f64, r: f64, t: f64) -> f64 {
         .map(|n| {
             let sign = if n % 2 == 1 { 1.0 } else { -1.0 };
             let u = n as f64 * std::f64::consts::PI * r / radius;
-            let shape = if u.abs() < 1e-12 { 1.0 } else { u.sin() / u };
+            let shape = sinc(u);
             2.0 * sign * shape * (-(n * n) as f64 * x).exp()
         })
         .sum()
@@ -197,7 +206,7 @@ pub fn sphere_robin(alpha: f64, radius: f64, bi: f64, r: f64, t: f64) -> f64 {
             );
             let c = 4.0 * (z.sin() - z * z.cos()) / (2.0 * z - (2.0 * z).sin());
             let u = z * r / radius;
-            let shape = if u.abs() < 1e-12 { 1.0 } else { u.sin() / u };
+            let shape = sinc(u);
             c * shape * (-z * z * alpha * t / (radius * radius)).exp()
         })
         .sum()
