@@ -233,6 +233,9 @@ pub struct SetupPlan {
     pub lattice: [u64; 3],
     /// At most this many particles.
     pub particles_max: u64,
+    /// At most this many cells in the lattice's allocated bricks (the 8x8x8 bricks that can
+    /// hold its particles; see [`crate::Lattice`]).
+    pub brick_cells: u64,
     /// Bytes of scratch memory the stage needs in `init` beyond the lattice.
     pub scratch_bytes: u64,
 }
@@ -244,6 +247,8 @@ pub struct MemoryPlan {
     pub bytes: u64,
     /// The lattice's cells.
     pub cells: u64,
+    /// The cells of the bricks that can hold the lattice's particles.
+    pub brick_cells: u64,
     /// The bound on particles.
     pub particles: u64,
     /// The stage that lays the lattice down (named in the refusal), if any.

@@ -281,6 +281,18 @@ pub struct RunSummary {
     pub wall_s: f64,
     /// Host-device copies over the run (`None`: no GPU in use).
     pub transfers: Option<crate::residency::Transfers>,
+    /// The process's peak resident memory so far, bytes (`VmHWM` of `/proc/self/status`;
+    /// `None` where it cannot be read). For a run alone in its process (`icemelt run`), the
+    /// run's peak.
+    pub peak_resident_bytes: Option<u64>,
+}
+
+/// The process's peak resident memory so far, bytes (`None` where `/proc` cannot tell).
+pub fn peak_resident_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// Group of output stages, excluded from the simulation total.
@@ -342,6 +354,7 @@ impl RunSummary {
             "simulation_ms_per_frame": self.simulation_ms(),
             "groups_ms_per_frame": groups,
             "average_counts": counts,
+            "peak_resident_bytes": self.peak_resident_bytes,
             "gpu_transfers": self.transfers,
             "gpu_bytes_per_frame": self.transfers.map(|t| {
                 (t.upload_bytes + t.download_bytes) as f64 / self.frames.max(1) as f64

@@ -227,7 +227,7 @@ impl DeviceStore {
                     let cells = bytemuck::cast_slice::<u32, u8>(store.particle_cells());
                     let map = store
                         .lattice()
-                        .map(|l| bytemuck::cast_slice::<u32, u8>(l.map()))
+                        .map(|l| bytemuck::cast_slice::<u32, u8>(l.device_words()))
                         .unwrap_or(&[]);
                     let usage = wgpu::BufferUsages::STORAGE;
                     let c = self.gpu.buffer_with("cells", cells, usage);

@@ -384,14 +384,25 @@ fn a_fully_melted_surface_is_an_empty_frame_that_vtk_reads() {
     assert_eq!(v[0]["polys"], 0, "{v}");
 }
 
+/// SMALL with its 2 cm cube shrunk to 1 mm at `Cells(1024)` (10^9 lattice cells, 26^3 ice
+/// particles), or filling the domain.
+fn fine_domain(cube: f32) -> String {
+    SMALL
+        .replace("Cells(16)", "Cells(1024)")
+        .replace(
+            "size: (0.02, 0.02, 0.02)",
+            &format!("size: ({cube}, {cube}, {cube})"),
+        )
+        .replace(
+            "center: (0.0, 0.01, 0.0)",
+            &format!("center: (0.0, {}, 0.0)", cube / 2.0 + 0.0001),
+        )
+}
+
 #[test]
 fn a_lattice_too_large_for_the_memory_is_refused_before_it_is_allocated() {
-    let (_d, scene) = scene_file(
-        &SMALL
-            .replace("Cells(16)", "Cells(1024)")
-            .replace("size: (0.02, 0.02, 0.02)", "size: (0.001, 0.001, 0.001)")
-            .replace("center: (0.0, 0.01, 0.0)", "center: (0.0, 0.0006, 0.0)"),
-    );
+    // Ice over the whole of a 1024^3 lattice.
+    let (_d, scene) = scene_file(&fine_domain(0.0398));
     let t0 = Instant::now();
     let o = run(&["check", scene.to_str().unwrap(), "--max-memory", "2GiB"]);
     let err = stderr(&o);
@@ -407,7 +418,7 @@ fn a_lattice_too_large_for_the_memory_is_refused_before_it_is_allocated() {
         !err.contains("panicked") && !err.contains("memory allocation"),
         "{err}"
     );
-    // Refused from the estimate, not after allocating 4 GiB.
+    // Refused from the estimate, not after allocating the lattice.
     assert!(t0.elapsed() < Duration::from_secs(20));
     // The same scene at a sane resolution fits.
     let (_d2, ok) = scene_file(SMALL);
@@ -418,6 +429,23 @@ fn a_lattice_too_large_for_the_memory_is_refused_before_it_is_allocated() {
         assert_eq!(o.status.code(), Some(2), "{bad}");
         assert!(stderr(&o).contains("--max-memory"), "{}", stderr(&o));
     }
+}
+
+#[test]
+fn a_small_object_in_a_fine_domain_pays_for_its_ice_not_for_the_domain() {
+    // The dense map asked 4 GiB for this lattice; the bricked one holds the cube's bricks.
+    let (d, scene) = scene_file(&fine_domain(0.001).replace("frames: 12", "frames: 2"));
+    let o = run(&["check", scene.to_str().unwrap(), "--max-memory", "256MiB"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = d.path().join("out");
+    let o = run_small(&scene, &out, &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap()).unwrap();
+    let peak = t["peak_resident_bytes"].as_u64().expect("peak memory read");
+    assert!(peak < 256 << 20, "peak resident memory {peak} bytes");
+    let ice = column(&diagnostics(&out), "ice_particles");
+    assert!(ice[0] > 16_000.0, "{ice:?}");
 }
 
 #[test]

@@ -18,6 +18,7 @@ impl Simulation {
     /// and the stages' bytes per cell, before anything is allocated.
     pub fn memory_plan(&self) -> Result<MemoryPlan, Error> {
         let mut cells = 0u64;
+        let mut brick_cells = 0u64;
         let mut particles = 0u64;
         let mut scratch = 0u64;
         let mut setup_stage = None;
@@ -29,6 +30,7 @@ impl Simulation {
             if let Some(sp) = plan {
                 let laid = sp.lattice.iter().fold(1u64, |a, &d| a.saturating_mul(d));
                 cells = cells.max(laid);
+                brick_cells = brick_cells.max(sp.brick_cells);
                 particles = particles.saturating_add(sp.particles_max);
                 scratch = scratch.max(sp.scratch_bytes);
                 // Named in a refusal as the stage that lays the lattice down (a stage that
@@ -46,7 +48,9 @@ impl Simulation {
             .sum::<u64>()
             // ids, lattice cell, a copy made when the particle set changes
             + 8;
-        // The lattice map (u32 per cell) and the copy the store takes of it.
+        // The lattice's map: u32 per cell of its allocated bricks, and the copy the store takes
+        // of it; the brick table and its stamps: 12 bytes per brick of the domain. Stages' own
+        // per-cell data follow the bricks too.
         let mut per_cell = 8;
         for p in &self.plan.stages {
             per_cell += p
@@ -54,13 +58,15 @@ impl Simulation {
                 .bytes_per_cell_caught()
                 .map_err(|e| stage_error(&p.label(), e))?;
         }
-        let bytes = cells
+        let bytes = brick_cells
             .saturating_mul(per_cell)
+            .saturating_add(cells.div_ceil(crate::lattice::BRICK_CELLS as u64) * 12)
             .saturating_add(particles.saturating_mul(per_particle).saturating_mul(2))
             .saturating_add(scratch);
         Ok(MemoryPlan {
             bytes,
             cells,
+            brick_cells,
             particles,
             setup_stage,
         })
@@ -88,9 +94,10 @@ impl Simulation {
         Err(Error::Memory {
             file: self.scene_file.clone(),
             message: format!(
-                "the scene needs about {} ({} lattice cells, up to {} particles) but {} may be used ({}); {knob}raise --max-memory",
+                "the scene needs about {} ({} lattice cells, {} of them in bricks that can hold ice; up to {} particles) but {} may be used ({}); {knob}raise --max-memory",
                 size(m.bytes),
                 m.cells,
+                m.brick_cells,
                 m.particles,
                 size(limit),
                 self.max_memory_source,

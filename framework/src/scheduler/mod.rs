@@ -610,6 +610,7 @@ impl Simulation {
                     .map(|s| s.elapsed().as_secs_f64())
                     .unwrap_or(0.0),
             transfers: self.transfers(),
+            peak_resident_bytes: crate::report::peak_resident_bytes(),
         }
     }
 

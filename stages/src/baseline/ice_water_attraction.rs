@@ -5,7 +5,6 @@
 //! fluid solver applies.
 
 use icemelt_framework::glam::{BVec4A, IVec3, Vec3, Vec4};
-use icemelt_framework::lattice::NONE;
 use icemelt_framework::{
     Activity, Checks, Key, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError, StageInfo,
     StageType,
@@ -65,6 +64,7 @@ impl StageType for IceWaterAttraction {
 #[cfg(feature = "gpu")]
 const ATTRACTION_WGSL: &str = concat!(
     include_str!("../support/shaders/common.wgsl"),
+    include_str!("../support/shaders/lattice.wgsl"),
     include_str!("../support/shaders/grid.wgsl"),
     include_str!("shaders/attraction.wgsl")
 );
@@ -211,11 +211,7 @@ impl Stage for IceWaterAttraction {
             })
             .filter(|o| (o.as_vec3().length() - 0.75f32.sqrt()) < self.radius)
             .collect();
-        let dims = IVec3::from_array(lat.dims.map(|d| d as i32));
-        let deltas: Vec<i64> = offsets
-            .iter()
-            .map(|o| o.x as i64 + dims.x as i64 * (o.y as i64 + dims.y as i64 * o.z as i64))
-            .collect();
+
         // Positions in the grid's order, so that the 9 rows around a particle are read as
         // contiguous memory; `acc` is in that order too.
         let xs: Vec<Vec3> = grid.sorted.iter().map(|&k| wx[k as usize]).collect();
@@ -231,7 +227,7 @@ impl Stage for IceWaterAttraction {
             .map(|slot| {
                 let xi = xs[slot];
                 let mut a = Vec3::ZERO;
-                let mut pull = |j: u32| {
+                let pull = |j: u32| {
                     let d = pos[j as usize] - xi;
                     let d2 = d.length_squared();
                     if d2 < r * r {
@@ -239,19 +235,7 @@ impl Stage for IceWaterAttraction {
                     }
                 };
                 let c = lat.cell_of_point(xi);
-                if c.cmpge(IVec3::splat(reach)).all() && (c + reach).cmplt(dims).all() {
-                    // The whole block is inside the lattice: linear offsets, no bounds tests.
-                    let base =
-                        c.x as i64 + dims.x as i64 * (c.y as i64 + dims.y as i64 * c.z as i64);
-                    for &delta in &deltas {
-                        let j = lat.get_linear((base + delta) as u32);
-                        if j != NONE {
-                            pull(j);
-                        }
-                    }
-                } else {
-                    offsets.iter().filter_map(|&o| lat.at(c + o)).for_each(pull);
-                }
+                offsets.iter().filter_map(|&o| lat.at(c + o)).for_each(pull);
                 // Four water candidates at a time, the pull summed in four lanes.
                 let centre = splat3(xi);
                 let mut lanes = [Vec4::ZERO; 3];

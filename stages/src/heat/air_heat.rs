@@ -148,6 +148,7 @@ pub enum Boundary {
 #[cfg(feature = "gpu")]
 const AIR_HEAT_WGSL: &str = concat!(
     include_str!("../support/shaders/common.wgsl"),
+    include_str!("../support/shaders/lattice.wgsl"),
     include_str!("shaders/newton_heat.wgsl")
 );
 
@@ -236,8 +237,8 @@ impl AirHeat {
 #[typetag::serde]
 impl Stage for AirHeat {
     fn bytes_per_cell(&self) -> u64 {
-        // The staircase normals' copy of the lattice map and one gradient per cell.
-        16
+        // The staircase normals: one gradient per cell of their bricks.
+        12
     }
 
     fn info(&self) -> StageInfo {

@@ -160,6 +160,7 @@ fn emitted(s: &HeatSource, dt: f64) -> f64 {
 #[cfg(feature = "gpu")]
 const PHOTONS_WGSL: &str = concat!(
     include_str!("../support/shaders/common.wgsl"),
+    include_str!("../support/shaders/lattice.wgsl"),
     include_str!("shaders/photons.wgsl")
 );
 

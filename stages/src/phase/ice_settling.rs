@@ -50,9 +50,6 @@ const DOWN: IVec3 = IVec3::NEG_Y;
 pub fn pieces(lat: &Lattice, cells: &[Option<IVec3>]) -> (Vec<Vec<usize>>, Vec<usize>) {
     let mut label = vec![usize::MAX; cells.len()];
     let mut out: Vec<Vec<usize>> = vec![];
-    let map = lat.map();
-    let [nx, ny, nz] = lat.dims.map(|d| d as i32);
-    let (sy, sz) = (nx as usize, (nx * ny) as usize);
     for seed in 0..cells.len() {
         if cells[seed].is_none() || label[seed] != usize::MAX {
             continue;
@@ -64,21 +61,13 @@ pub fn pieces(lat: &Lattice, cells: &[Option<IVec3>]) -> (Vec<Vec<usize>>, Vec<u
         while head < piece.len() {
             let c = cells[piece[head]].expect("lattice particle");
             head += 1;
-            let l = c.x as usize + sy * c.y as usize + sz * c.z as usize;
-            // The six face neighbours inside the lattice, in FACES order.
-            let near = [
-                (c.x + 1 < nx).then(|| l + 1),
-                (c.x > 0).then(|| l - 1),
-                (c.y + 1 < ny).then(|| l + sy),
-                (c.y > 0).then(|| l - sy),
-                (c.z + 1 < nz).then(|| l + sz),
-                (c.z > 0).then(|| l - sz),
-            ];
-            for n in near.into_iter().flatten() {
-                let q = map[n];
-                if q != icemelt_framework::lattice::NONE && label[q as usize] == usize::MAX {
-                    label[q as usize] = id;
-                    piece.push(q as usize);
+            // The six face neighbours, in FACES order.
+            for d in FACES {
+                if let Some(q) = lat.at(c + d) {
+                    if label[q as usize] == usize::MAX {
+                        label[q as usize] = id;
+                        piece.push(q as usize);
+                    }
                 }
             }
         }
@@ -231,16 +220,15 @@ impl Stage for IceSettling {
             .ok_or_else(|| StageError::Other("IceSettling needs the ice lattice".into()))?;
         let planes = ctx.world().planes.clone();
         let none = icemelt_framework::lattice::NONE;
-        let map = lat.map();
         self.checked = Some(lat.occupied_count());
         if let Some(mut cells) = self.last_cells.take() {
             // Only cells emptied since the last check can let ice loose (a cell filled since
             // then, which only settling does, asks for the whole check). The cells are kept
             // in particle order, which is nearly the lattice's (voxelised in linear order),
-            // so this reads its map nearly front to back.
+            // so this reads its bricks nearly in order.
             let mut removed: Vec<u32> = vec![];
             cells.retain(|&l| {
-                let gone = map[l as usize] == none;
+                let gone = lat.get_linear(l) == none;
                 if gone {
                     removed.push(l);
                 }

@@ -3,7 +3,7 @@
 //! touch that plane, not air.
 
 use icemelt_framework::glam::{IVec3, Vec3};
-use icemelt_framework::lattice::{FACES, NONE};
+use icemelt_framework::lattice::{BrickMap, Watch, FACES, NONE};
 use icemelt_framework::scene::{Facing, Plane};
 use icemelt_framework::Lattice;
 
@@ -108,11 +108,11 @@ const WEIGHTS: [i32; 13] = [
 /// configuration: equal whatever it holds.
 #[derive(Clone, Debug, Default)]
 pub struct StaircaseNormals {
-    dims: [u32; 3],
-    /// The lattice's map at the last update.
-    seen: Vec<u32>,
-    /// Per cell: the gradient, or [`UNSET`] in x until it is asked for.
-    grad: Vec<IVec3>,
+    /// The lattice's occupancy changes since the last update.
+    watch: Watch,
+    /// Per cell: the gradient, or [`UNSET`] in x until it is asked for (bricked: memory
+    /// follows the cells asked for).
+    grad: BrickMap<IVec3>,
 }
 
 /// A gradient not formed yet.
@@ -125,9 +125,6 @@ impl PartialEq for StaircaseNormals {
 }
 
 impl StaircaseNormals {
-    /// Cells compared at once (a chunk that did not change costs one slice comparison).
-    const CHUNK: usize = 256;
-
     /// Forms the gradients of the linear cells `cells` not formed yet (after
     /// [`StaircaseNormals::update`] with the same lattice), in parallel: each gathers its
     /// block, the same integer sum the updates keep.
@@ -136,7 +133,7 @@ impl StaircaseNormals {
         let mut todo: Vec<u32> = cells
             .iter()
             .copied()
-            .filter(|&l| l != NONE && self.grad[l as usize].x == UNSET)
+            .filter(|&l| l != NONE && self.grad.get(lat.coords(l)).x == UNSET)
             .collect();
         todo.sort_unstable();
         todo.dedup();
@@ -154,41 +151,26 @@ impl StaircaseNormals {
             })
             .collect();
         for (&l, g) in todo.iter().zip(sums) {
-            self.grad[l as usize] = g;
+            self.grad.set(lat.coords(l), g);
         }
     }
 
     /// Brings the gradients up to date with `lat`.
     pub fn update(&mut self, lat: &Lattice) {
-        let map = lat.map();
-        if self.dims != lat.dims || self.seen.len() != map.len() {
-            self.dims = lat.dims;
-            self.seen = map.to_vec();
-            self.grad = vec![IVec3::new(UNSET, 0, 0); map.len()];
-            return;
-        }
-        for start in (0..map.len()).step_by(Self::CHUNK) {
-            let end = (start + Self::CHUNK).min(map.len());
-            if map[start..end] == self.seen[start..end] {
-                continue;
-            }
-            for (i, &m) in map.iter().enumerate().take(end).skip(start) {
-                let (now, was) = (m != NONE, self.seen[i] != NONE);
-                if now != was {
-                    self.spread(lat.coords(i as u32), if now { 1 } else { -1 });
+        match self.watch.changes(lat) {
+            None => self.grad = BrickMap::new(lat.dims, IVec3::new(UNSET, 0, 0)),
+            Some(changes) => {
+                for (l, now) in changes {
+                    self.spread(lat.coords(l), if now { 1 } else { -1 });
                 }
             }
-            self.seen[start..end].copy_from_slice(&map[start..end]);
         }
     }
 
     /// Adds `sign` times cell `b`'s contribution to the gradients of the cells around it.
     fn spread(&mut self, b: IVec3, sign: i32) {
-        let [nx, ny, nz] = self.dims.map(|n| n as i32);
         for (d, w) in block() {
-            let a = b - d;
-            if a.x >= 0 && a.y >= 0 && a.z >= 0 && a.x < nx && a.y < ny && a.z < nz {
-                let g = &mut self.grad[(a.x + nx * (a.y + ny * a.z)) as usize];
+            if let Some(g) = self.grad.get_mut(b - d) {
                 if g.x != UNSET {
                     *g += d * (sign * w);
                 }
@@ -198,10 +180,14 @@ impl StaircaseNormals {
 
     /// [`staircase_factor`] at `c` (a cell of the lattice last passed to `update`).
     pub fn factor(&self, c: IVec3) -> f64 {
-        let [nx, ny, _] = self.dims.map(|n| n as i32);
-        let g = self.grad[(c.x + nx * (c.y + ny * c.z)) as usize];
+        let g = self.grad.get(c);
         debug_assert!(g.x != UNSET, "StaircaseNormals::prepare the cell first");
         factor_of(g)
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.grad.bytes()
     }
 }
 

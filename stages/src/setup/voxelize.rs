@@ -2,7 +2,7 @@
 //! object, on one lattice over the domain; V_init = voxel volume, m = rho_ice V.
 
 use icemelt_framework::glam::{IVec3, Vec3};
-use icemelt_framework::lattice::Lattice;
+use icemelt_framework::lattice::{Lattice, BRICK, BRICK_CELLS};
 use icemelt_framework::scene::Shape;
 use icemelt_framework::SetupPlan;
 use icemelt_framework::{
@@ -136,16 +136,25 @@ impl Stage for Voxelize {
             [dims.x as f64, dims.y as f64, dims.z as f64].map(|d| d.min(u32::MAX as f64) as u64);
         let cells: u64 = dims.iter().product();
         // Each object's bounding box in cells (the whole lattice where the file's size is not
-        // known before it is read).
-        let boxed = |size: Vec3| -> u64 {
+        // known before it is read), and in cells of the bricks that can meet it.
+        let bricks = dims.map(|d| d.div_ceil(BRICK as u64));
+        let boxed = |size: Vec3| -> (u64, u64) {
             let n = (size / h).ceil() + Vec3::ONE;
-            [n.x as f64, n.y as f64, n.z as f64]
+            let n = [n.x as f64, n.y as f64, n.z as f64];
+            let cells = n
                 .iter()
                 .zip(dims)
                 .map(|(&a, d)| (a as u64).min(d))
-                .product()
+                .product();
+            let brick_cells = n
+                .iter()
+                .zip(bricks)
+                .map(|(&a, b)| ((a as u64).div_ceil(BRICK as u64) + 1).min(b) * BRICK as u64)
+                .product();
+            (cells, brick_cells)
         };
-        let particles: u64 = scene
+        let whole = (cells, bricks.iter().product::<u64>() * BRICK_CELLS as u64);
+        let (particles, brick_cells) = scene
             .objects
             .iter()
             .map(|o| match &o.shape {
@@ -161,13 +170,15 @@ impl Stage for Voxelize {
                     fit: Fit::Longest(l),
                     ..
                 } => boxed(Vec3::splat(*l)),
-                Shape::Mesh { .. } => cells,
+                Shape::Mesh { .. } => whole,
             })
-            .fold(0u64, u64::saturating_add)
-            .min(cells);
+            .fold((0u64, 0u64), |a, b| {
+                (a.0.saturating_add(b.0), a.1.saturating_add(b.1))
+            });
         Some(SetupPlan {
             lattice: dims,
-            particles_max: particles,
+            particles_max: particles.min(whole.0),
+            brick_cells: brick_cells.min(whole.1),
             scratch_bytes: 0,
         })
     }

@@ -137,6 +137,7 @@ impl Stage for WaterBlock {
         Some(SetupPlan {
             lattice: [0; 3],
             particles_max: self.counts().iter().product(),
+            brick_cells: 0,
             scratch_bytes: 0,
         })
     }

@@ -628,8 +628,9 @@ fn compensated_sums_on_the_device_keep_their_low_bits() {
     use icemelt_framework::wgpu::BufferUsages;
     let Some(g) = gpu() else { return };
     let src = format!(
-        "{}{}",
+        "{}{}{}",
         include_str!("../../src/support/shaders/common.wgsl"),
+        include_str!("../../src/support/shaders/lattice.wgsl"),
         r#"
 @group(0) @binding(0) var<storage, read_write> out: array<f32>;
 @group(0) @binding(1) var<storage, read> lattice: array<u32>;

@@ -11,6 +11,7 @@ use icemelt_framework::{StageCtx, StageError};
 /// The WGSL kernels of [`Conduction`]'s device path.
 const CONDUCTION_WGSL: &str = concat!(
     include_str!("../../support/shaders/common.wgsl"),
+    include_str!("../../support/shaders/lattice.wgsl"),
     include_str!("../shaders/conduction.wgsl")
 );
 

@@ -1,6 +1,6 @@
 // Helpers shared by the icemelt kernels (prepended to each kernel's source). A kernel that
-// uses the lattice helpers declares `lattice: array<u32>` (particle per linear cell, NONE for
-// none); WGSL resolves module-scope names in any order.
+// uses the lattice helpers declares `lattice: array<u32>` (the bricked map of lattice.wgsl,
+// appended with this file); WGSL resolves module-scope names in any order.
 
 const NONE: u32 = 0xffffffffu;
 
@@ -69,6 +69,5 @@ fn occupant(c: vec3<i32>, dims: vec3<u32>) -> u32 {
     if (any(c < vec3<i32>(0)) || any(vec3<u32>(c) >= dims)) {
         return NONE;
     }
-    let u = vec3<u32>(c);
-    return lattice[u.x + dims.x * (u.y + dims.y * u.z)];
+    return lattice_word(vec3<u32>(c), dims);
 }

@@ -14,6 +14,7 @@ use icemelt_framework::{Lattice, StageCtx, StageError};
 /// The WGSL kernel of [`DensityField`]'s device path.
 const DENSITY_WGSL: &str = concat!(
     include_str!("../../support/shaders/common.wgsl"),
+    include_str!("../../support/shaders/lattice.wgsl"),
     include_str!("../shaders/density.wgsl")
 );
 

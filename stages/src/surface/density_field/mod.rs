@@ -14,7 +14,7 @@ mod device;
 pub use calibration::{CalibratedCache, CalibratedTable};
 
 use icemelt_framework::glam::{IVec3, Vec3};
-use icemelt_framework::lattice::{ceil_i32, floor_i32, NONE};
+use icemelt_framework::lattice::{ceil_i32, floor_i32};
 use icemelt_framework::{
     Activity, Checks, Key, Lattice, ParamDoc, ParamError, Rate, Stage, StageCtx, StageError,
     StageInfo, StageType,
@@ -241,24 +241,23 @@ impl DensityField {
         let Some(first) = marked.iter().position(|&m| m) else {
             return;
         };
-        let (map, o, step) = (lat.map(), lat.origin, lat.spacing);
+        let (o, step) = (lat.origin, lat.spacing);
         let top = IVec3::from_array(lat.dims.map(|d| d as i32)) - IVec3::ONE;
         let reach2 = (h * 1.001) * (h * 1.001);
         // Offsets from the centres of cells 0, in cells (x varies along the row, y and z not).
         let cells = |p: Vec3| (p - o) / step - Vec3::splat(0.5);
         let u = cells(point(first));
         let reach = h * 1.001 / step;
-        // The lattice rows near the grid row: (linear index of cell x = 0, half-width along
-        // x in cells), in (z, y) order.
-        let mut rows: Vec<(usize, f32)> = vec![];
+        // The lattice rows near the grid row: (y, z, half-width along x in cells), in (z, y)
+        // order.
+        let mut rows: Vec<(i32, i32, f32)> = vec![];
         for k in ceil_i32(u.z - reach).max(0)..=floor_i32(u.z + reach).min(top.z) {
             let dz = (u.z - k as f32) * step;
             for j in ceil_i32(u.y - reach).max(0)..=floor_i32(u.y + reach).min(top.y) {
                 let dy = (u.y - j as f32) * step;
                 let rest = reach2 - dy * dy - dz * dz;
                 if rest > 0.0 {
-                    let base = lat.linear(IVec3::new(0, j, k)).unwrap_or(0) as usize;
-                    rows.push((base, rest.sqrt() / step));
+                    rows.push((j, k, rest.sqrt() / step));
                 }
             }
         }
@@ -269,21 +268,15 @@ impl DensityField {
             let x = point(i);
             let ux = cells(x).x;
             let mut s = 0.0f32;
-            for &(base, half) in &rows {
-                let (i0, i1) = (ceil_i32(ux - half).max(0), floor_i32(ux + half).min(top.x));
-                if i0 > i1 {
-                    continue;
-                }
-                for &a in &map[base + i0 as usize..=base + i1 as usize] {
-                    if a == NONE {
-                        continue;
-                    }
+            for &(j, k, half) in &rows {
+                let (i0, i1) = (ceil_i32(ux - half), floor_i32(ux + half));
+                lat.for_each_in_row(j, k, i0, i1, |a| {
                     let r = x.distance(centres[a as usize]);
                     if r < h {
                         let t = weights[a as usize] * (1.0 - r / h);
                         s += t * t;
                     }
-                }
+                });
             }
             *o = s.sqrt();
         }

@@ -317,14 +317,15 @@ pub fn lattice_volume(a: f32, kernel: Cubic) -> f32 {
 /// each of [`lattice_volume`] (a uniform sampling of the solid, so its share of a kernel is a
 /// midpoint-rule integral up to the voxel faces; the water sees only the samples within its
 /// support, which are those of the surface layers), together with the scene's flat walls.
-/// Kept between steps and updated only where cells melted or settled: each call compares the
-/// lattice's occupancy (one bit per cell) with the last call's and inserts or removes just
-/// the cells that changed; the sample order is always ascending cell index, so a resumed run
+/// Kept between steps and updated only where cells melted or settled: each call asks the
+/// lattice which cells were filled or emptied since the last call (a
+/// [`Watch`](icemelt_framework::lattice::Watch) over its changed bricks) and inserts or
+/// removes just those; the sample order is always ascending cell index, so a resumed run
 /// (which rebuilds it whole) sums in the same order as an uninterrupted one.
 #[derive(Default)]
 pub struct IceBoundary {
-    /// Occupancy bits of the lattice it was built from.
-    bits: Vec<u64>,
+    /// The lattice's occupancy changes since the last update.
+    watch: icemelt_framework::lattice::Watch,
     /// Occupied cells (linear index).
     cells: std::collections::BTreeSet<u32>,
     /// What it was built for: lattice dims, origin, spacing; support; walls.
@@ -367,35 +368,26 @@ impl IceBoundary {
         kernel: Cubic,
     ) -> (&Boundary, usize) {
         let key = (lat.dims, lat.origin, lat.spacing, kernel.h, walls.clone());
-        let map = lat.map();
-        let words = map.len().div_ceil(64);
-        let fresh = self.key.as_ref() != Some(&key) || self.boundary.is_none();
-        if fresh {
-            self.bits = vec![0; words];
-            self.cells.clear();
+        if self.key.as_ref() != Some(&key) || self.boundary.is_none() {
+            self.watch = icemelt_framework::lattice::Watch::default();
             self.key = Some(key);
         }
-        let mut changed = 0usize;
-        for w in 0..words {
-            let chunk = &map[w * 64..((w + 1) * 64).min(map.len())];
-            let mut now = 0u64;
-            for (b, &p) in chunk.iter().enumerate() {
-                now |= ((p != icemelt_framework::lattice::NONE) as u64) << b;
+        let changed = match self.watch.changes(lat) {
+            None => {
+                self.cells = lat.occupied_cells().map(|(l, _)| l).collect();
+                self.cells.len()
             }
-            let mut diff = now ^ self.bits[w];
-            while diff != 0 {
-                let b = diff.trailing_zeros() as usize;
-                diff &= diff - 1;
-                let l = (w * 64 + b) as u32;
-                if now >> b & 1 == 1 {
-                    self.cells.insert(l);
-                } else {
-                    self.cells.remove(&l);
+            Some(changes) => {
+                for &(l, now) in &changes {
+                    if now {
+                        self.cells.insert(l);
+                    } else {
+                        self.cells.remove(&l);
+                    }
                 }
-                changed += 1;
+                changes.len()
             }
-            self.bits[w] = now;
-        }
+        };
         if changed > 0 || self.boundary.is_none() {
             let x: Vec<Vec3> = self
                 .cells

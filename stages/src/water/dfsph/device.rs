@@ -36,7 +36,8 @@ use crate::water::sph::{DivergenceFree, SphFluid};
 const DFSPH_WGSL: &str = concat!(
     include_str!("../../support/shaders/grid.wgsl"),
     include_str!("../shaders/dfsph.wgsl"),
-    include_str!("../shaders/water_shared.wgsl")
+    include_str!("../shaders/water_shared.wgsl"),
+    include_str!("../../support/shaders/lattice.wgsl")
 );
 
 /// Bindings each kernel of `shaders/dfsph.wgsl` uses (the grid's come from [`GRID_KERNELS`]).

@@ -10,8 +10,7 @@ fn ice_at(c: vec3<i32>) -> bool {
     if (any(c < vec3<i32>(0)) || any(vec3<u32>(c) >= P.ldims)) {
         return false;
     }
-    let u = vec3<u32>(c);
-    return lattice[u.x + P.ldims.x * (u.y + P.ldims.y * u.z)] != 0xffffffffu;
+    return lattice_word(vec3<u32>(c), P.ldims) != 0xffffffffu;
 }
 
 const FACES = array<vec3<i32>, 6>(

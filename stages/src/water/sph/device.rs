@@ -12,7 +12,8 @@ use icemelt_framework::{StageCtx, StageError};
 const SPH_WGSL: &str = concat!(
     include_str!("../../support/shaders/grid.wgsl"),
     include_str!("../shaders/sph.wgsl"),
-    include_str!("../shaders/water_shared.wgsl")
+    include_str!("../shaders/water_shared.wgsl"),
+    include_str!("../../support/shaders/lattice.wgsl")
 );
 
 /// Bindings each kernel of `shaders/sph.wgsl` uses (the grid's come from [`GRID_KERNELS`]).
