@@ -385,6 +385,52 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
                 on_cpu[k]
             );
         }
+        // The air on the sphere's true surface (`boundary: Surface`) runs on the host, with
+        // the explicit conduction on the device: the heat taken is the CPU's.
+        let sphere = |backend: &str, out: &std::path::Path| {
+            let o = run(&[
+                "run",
+                "configs/studies/references/sphere_conduction.ron",
+                "--set",
+                "frames=10",
+                "--set",
+                "stages.Conduction.scheme=Explicit",
+                "--backend",
+                backend,
+                "--out",
+                out.to_str().unwrap(),
+                "-q",
+            ]);
+            assert!(o.status.success(), "{}", stderr(&o));
+            let csv = std::fs::read_to_string(out.join("diagnostics.csv")).unwrap();
+            let head: Vec<String> = csv
+                .lines()
+                .next()
+                .unwrap()
+                .split(',')
+                .map(String::from)
+                .collect();
+            let k = head.iter().position(|h| h == "energy_absorbed_J").unwrap();
+            last_row(&csv)[k]
+        };
+        let (on_gpu, on_cpu) = (
+            sphere("gpu", &dir.path().join("sg")),
+            sphere("cpu", &dir.path().join("sc")),
+        );
+        assert!(
+            (on_gpu - on_cpu).abs() <= 1e-6 * on_cpu,
+            "{on_gpu} J, {on_cpu} J"
+        );
+        let t: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join("sg/timings.json")).unwrap(),
+        )
+        .unwrap();
+        let air = t["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["name"] == "AirHeat");
+        assert_eq!(air.unwrap()["side"], "host");
         let o = run(&["check", "configs/cube.ron", "--backend", "gpu"]);
         let text = stdout(&o);
         assert!(

@@ -318,21 +318,26 @@ fn the_cube_in_air_error_falls_as_the_lattice_is_refined() {
 
 #[test]
 fn the_sphere_conduction_error_falls_as_space_and_time_are_refined_together() {
-    // dt ~ dx^2: (2 mm, 1 substep) -> (1 mm, 4 substeps); 30 s of the 60. The whole study
-    // (docs/conduction.md): implicit 3.91e-2, 1.26e-2, 5.27e-3, 4.38e-3 at 2, 1, 0.67, 0.5 mm
-    // (orders 1.6, 1.5 by halvings: the staircase surface holds it below second order).
+    // dt ~ dx^2. The whole study (docs/conduction.md), implicit: with the air on the sphere's
+    // true surface 3.54e-2, 1.17e-2, 5.67e-3, 3.24e-3 at 2, 1, 0.67, 0.5 mm (and 2.08e-3,
+    // 1.43e-3 at 0.4, 0.33 mm: orders 1.98, 2.05); on the voxel faces 3.91e-2, 1.26e-2,
+    // 5.27e-3, 4.38e-3 (the staircase surface holds it below second order).
     let e = sweep_values(
         "configs/studies/sphere_conduction.ron",
-        Some(30),
+        None,
         &[
+            &["Surface", "Face"],
             &["Implicit"],
             &[
-                "stages.Voxelize.cell=Size(0.002); substeps=1",
-                "stages.Voxelize.cell=Size(0.001); substeps=4",
+                "stages.Voxelize.cell=Size(0.00066667); substeps=9",
+                "stages.Voxelize.cell=Size(0.0005); substeps=16",
             ],
         ],
     );
-    assert!(orders(&e)[0] > 1.4, "{e:?}");
+    let order = |a: f64, b: f64| (a / b).ln() / (4.0f64 / 3.0).ln();
+    assert!(order(e[0], e[1]) >= 1.8, "surface: {e:?}");
+    assert!(order(e[2], e[3]) < 1.0, "faces: {e:?}");
+    assert!(e[1] < 0.8 * e[3], "{e:?}");
 }
 
 #[test]

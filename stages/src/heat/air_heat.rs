@@ -18,13 +18,15 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::heat::latent::{deposit, ENERGY_ABSORBED};
+use crate::heat::surface_distance::SurfaceDistances;
 use crate::heat::surroundings::{self, Exchange, SURROUNDINGS};
 use crate::setup::exposure::StaircaseNormals;
 use crate::support::compensated;
 #[cfg(feature = "gpu")]
 use crate::support::device_tables::{material_table, numbered, opaque_zero};
 use crate::support::fields::*;
-use icemelt_framework::lattice::NONE;
+use icemelt_framework::glam::IVec3;
+use icemelt_framework::lattice::{FACES, NONE};
 
 /// Newton heat exchange between the air and the exposed faces of ice particles.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -40,6 +42,9 @@ pub struct AirHeat {
     /// The lattice's staircase normals, kept up to date between calls.
     #[serde(skip)]
     pub normals: StaircaseNormals,
+    /// Where the objects' surfaces cross the exposed faces (`boundary: Surface`).
+    #[serde(skip)]
+    pub surface: SurfaceDistances,
 }
 
 /// The exposed area of an external particle.
@@ -73,7 +78,7 @@ impl StageType for AirHeat {
         ParamDoc::new(
             "boundary",
             "-",
-            "Face (the air acts on the voxel faces, through the half cell) or Centre (at the particle, IUDN10)",
+            "Face (the air acts on the voxel faces, through the half cell), Surface (on the object's true surface, ghost-fluid distance; host only) or Centre (at the particle, IUDN10)",
         ),
     ];
 }
@@ -126,8 +131,14 @@ pub fn newton_heat_surface(
 /// surface, rather than at the particle's centre half a cell inside it (a second-order
 /// boundary: a held face is the limit `h -> inf`, `2 k / dx`).
 pub fn half_cell(h: f64, k: f64, dx: f64) -> f64 {
+    depth_share(h, k, dx / 2.0)
+}
+
+/// The share of a film coefficient `h` that reaches a cell's centre through `depth` (m) of ice:
+/// `1 / (1 + h depth / k)` ([`half_cell`] is `depth = dx / 2`).
+pub fn depth_share(h: f64, k: f64, depth: f64) -> f64 {
     if k > 0.0 {
-        1.0 / (1.0 + h * dx / (2.0 * k))
+        1.0 / (1.0 + h * depth / k)
     } else {
         0.0
     }
@@ -142,6 +153,11 @@ pub enum Boundary {
     Face,
     /// At the particle's centre (IUDN10): half a cell inside the true surface, first order.
     Centre,
+    /// On the object's true surface where its shape places it between the particle's centre
+    /// and the open neighbour's (the ghost-fluid distance `theta dx`,
+    /// [`surface_distance`](crate::heat::surface_distance)); on the voxel face where that is
+    /// not known (meshes, ice that melted inwards or settled). Computed on the host.
+    Surface,
 }
 
 /// The WGSL kernel of [`AirHeat`]'s device path.
@@ -156,7 +172,7 @@ impl AirHeat {
     /// The share of the coefficient that reaches a cold particle's centre (1 at the centre).
     fn share(&self, h: f64, k: f64, dx: f64) -> f64 {
         match self.boundary {
-            Boundary::Face => half_cell(h, k, dx),
+            Boundary::Face | Boundary::Surface => half_cell(h, k, dx),
             Boundary::Centre => 1.0,
         }
     }
@@ -242,13 +258,17 @@ impl Stage for AirHeat {
     }
 
     fn info(&self) -> StageInfo {
-        StageInfo::new("heat transfer")
-            .requires(
-                crate::setup::voxelize::LATTICE,
-                crate::setup::voxelize::LATTICE_HINT,
-            )
-            .gpu()
-            .effect("air")
+        let info = StageInfo::new("heat transfer").requires(
+            crate::setup::voxelize::LATTICE,
+            crate::setup::voxelize::LATTICE_HINT,
+        );
+        // The true surface's depths are the host's.
+        let info = if self.boundary == Boundary::Surface {
+            info
+        } else {
+            info.gpu()
+        };
+        info.effect("air")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
             .reads(&[&AIR_FACES, &MASS, &OBJECT, &PHASE])
@@ -292,7 +312,7 @@ impl Stage for AirHeat {
         #[cfg(feature = "gpu")]
         if let Some(gpu) = ctx.gpu() {
             let half = match self.boundary {
-                Boundary::Face => h * dx / 2.0,
+                Boundary::Face | Boundary::Surface => h * dx / 2.0,
                 Boundary::Centre => 0.0,
             };
             let total = self.run_device(ctx, gpu, [h * face, half], ta, dt)?;
@@ -323,6 +343,46 @@ impl Stage for AirHeat {
                     _ => 1.0,
                 })
                 .collect()
+        };
+        // Boundary `Surface`: per exposed particle, the mean share of the film that reaches
+        // its centre through its open faces, each from its own depth theta dx to the object's
+        // surface (none elsewhere).
+        let shares: Vec<f64> = if self.boundary == Boundary::Surface {
+            let lat = ctx.lattice()?.expect("checked above");
+            let (faces_col, object_col) = (ctx.read(&AIR_FACES)?, ctx.read(&OBJECT)?);
+            let (faces, object): (&[u32], &[u32]) = (&faces_col, &object_col);
+            let cells = ctx.cell_indices()?;
+            let asked: Vec<(IVec3, usize)> = (0..cells.len())
+                .filter(|&p| faces[p] > 0 && cells[p] != NONE)
+                .map(|p| (lat.coords(cells[p]), object[p] as usize))
+                .collect();
+            self.surface.prepare(lat, objects, &asked);
+            let surface = &self.surface;
+            (0..cells.len())
+                .into_par_iter()
+                .map(|p| {
+                    if faces[p] == 0 || cells[p] == NONE {
+                        return f64::NAN;
+                    }
+                    let c = lat.coords(cells[p]);
+                    let hf = h * factor[p];
+                    let k = objects[object[p] as usize].material.conductivity as f64;
+                    let (mut sum, mut n) = (0.0, 0u32);
+                    for (i, d) in FACES.iter().enumerate() {
+                        if !lat.occupied(c + *d) {
+                            sum += depth_share(hf, k, surface.theta(c, i) as f64 * dx);
+                            n += 1;
+                        }
+                    }
+                    if n > 0 {
+                        sum / n as f64
+                    } else {
+                        f64::NAN
+                    }
+                })
+                .collect()
+        } else {
+            vec![]
         };
         let (total, exchanges): (f64, Vec<Exchange>) = {
             let (faces_col, mass_col) = (ctx.read(&AIR_FACES)?, ctx.read(&MASS)?);
@@ -359,7 +419,10 @@ impl Stage for AirHeat {
                         // The film acts over the true area (the staircase's, scaled by the
                         // factor), the half cell over the voxel faces, in series.
                         let g = h * face * faces[p] as f64 * factor[p];
-                        let below = g * self.share(h * factor[p], mat.conductivity as f64, dx);
+                        let below = match shares.get(p).filter(|s| !s.is_nan()) {
+                            Some(share) => g * share,
+                            None => g * self.share(h * factor[p], mat.conductivity as f64, dx),
+                        };
                         let tt = compensated::value(*t, *tl);
                         let q = newton_heat_surface(below, g, m * c, tt, ta, tm, dt);
                         deposit(q, m, c, tm, t, tl, e);

@@ -9,4 +9,5 @@ pub mod ice_water_conduction;
 pub mod latent;
 pub mod photons;
 pub mod radiation;
+pub mod surface_distance;
 pub mod surroundings;
