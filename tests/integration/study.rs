@@ -341,17 +341,22 @@ fn the_sphere_conduction_error_falls_as_space_and_time_are_refined_together() {
 }
 
 #[test]
-fn the_stefan_front_of_the_implicit_melt_layer_beats_the_plain_enthalpy_method_at_every_cell() {
-    // The convergence run (`icemelt study configs/studies/stefan.ron`, docs/conduction.md):
-    // the plain enthalpy method (the explicit path) 6.42e-2, 3.21e-2, 1.63e-2 at 2, 1, 0.5 mm,
-    // first order (its front sits at the melting cell's centre); the implicit step's sub-cell
-    // front 9.8e-3, 1.05e-2, 6.3e-3, at a floor its 60 s step and the front's lag leave.
+fn the_stefan_front_of_the_implicit_melt_layer_converges_faster_than_the_plain_enthalpy_method() {
+    // The convergence run (`icemelt study configs/studies/stefan.ron`, docs/conduction.md),
+    // space and time refined together: the plain enthalpy method (the explicit path) 6.42e-2,
+    // 3.21e-2, 1.63e-2, 8.19e-3 at 2, 1, 0.5, 0.25 mm, first order (its front sits at the
+    // melting cell's centre); the implicit step's sub-cell front 5.54e-3, 1.98e-3, 6.47e-4,
+    // 1.88e-4 (orders 1.48, 1.61, 1.78). Here the first three of each.
     let e = sweep_values(
         "configs/studies/stefan.ron",
         None,
         &[
             &["Implicit", "Explicit"],
-            &["Size(0.002)", "Size(0.001)", "Size(0.0005)"],
+            &[
+                "stages.Voxelize.cell=Size(0.002); substeps=1",
+                "stages.Voxelize.cell=Size(0.001); substeps=4",
+                "stages.Voxelize.cell=Size(0.0005); substeps=16",
+            ],
         ],
     );
     let (implicit, explicit) = (&e[..3], &e[3..]);
@@ -359,9 +364,13 @@ fn the_stefan_front_of_the_implicit_melt_layer_beats_the_plain_enthalpy_method_a
         assert!((o - 1.0).abs() < 0.15, "explicit order {o}: {e:?}");
     }
     for (i, x) in implicit.iter().zip(explicit) {
-        assert!(*i < 0.4 * x, "{e:?}");
+        assert!(*i < 0.1 * x, "{e:?}");
     }
-    assert!(implicit[1] < 0.0115, "1 mm: {e:?}");
+    let o = orders(implicit);
+    assert!(
+        o[0] > 1.3 && o[1] > 1.5 && o[1] > o[0],
+        "implicit orders {o:?}: {e:?}"
+    );
 }
 
 #[test]

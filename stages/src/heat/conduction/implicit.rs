@@ -65,6 +65,15 @@ impl Cell {
         }
     }
 
+    /// Whether enthalpy `h` lies within `band` of region `r`.
+    fn holds(&self, r: Region, h: f64, band: f64) -> bool {
+        match r {
+            Region::Below => h < band && self.c_below > 0.0,
+            Region::Melting => h >= -band && (h <= self.melt + band || self.c_above <= 0.0),
+            Region::Above => h > self.melt - band && self.c_above > 0.0,
+        }
+    }
+
     /// Capacity and the temperature the cell's heat `h` would have with no flux, in a
     /// sensible region: `H' - h = cap (T' - t_star)`.
     fn linear(&self, r: Region) -> (f64, f64) {
@@ -553,6 +562,30 @@ fn pcg(
     })
 }
 
+/// How far a heat estimate may be from the heat it gives for the passes to stop
+/// (`Problem::heat_dependent`), as a fraction of the cell's latent plateau.
+const SETTLE: f64 = 1e-3;
+
+/// The next estimate of a fixed point `e = h(e)` from the last two (estimate, heat) pairs:
+/// the secant step on `h(e) - e`, kept between the last estimate and its heat (where the
+/// fixed point lies when `h` falls as `e` rises); the heat itself with one pair.
+fn secant(older: Option<(f64, f64)>, (e, h): (f64, f64)) -> f64 {
+    let Some((e0, h0)) = older else {
+        return h;
+    };
+    let (r0, r) = (h0 - e0, h - e);
+    if r == 0.0 || r == r0 {
+        return if r == 0.0 { e } else { 0.5 * (e + h) };
+    }
+    let next = e - r * (e - e0) / (r - r0);
+    let (lo, hi) = if e < h { (e, h) } else { (h, e) };
+    if next.is_finite() {
+        next.clamp(lo, hi)
+    } else {
+        0.5 * (e + h)
+    }
+}
+
 /// One backward-Euler step's system: the cells (`None`: not conducting) and their face
 /// links, the exchanges with their surroundings, the step `dt` (s), the conductance
 /// `g(a, slot, region_a, region_b)` (W/K) of `a`'s link in `slot` given the two cells'
@@ -565,6 +598,10 @@ pub(super) struct Problem<'a, G, X> {
     pub dt: f64,
     pub g: G,
     pub coords: X,
+    /// Whether `g` depends on its last argument, the step's heat per cell (J) as estimated
+    /// from the passes so far: the passes then go on until that estimate settles (within
+    /// 1% of each cell's latent plateau).
+    pub heat_dependent: bool,
 }
 
 /// Solves one backward-Euler step; `hierarchy` is the multigrid kept from the last solve
@@ -575,7 +612,7 @@ pub(super) fn backward_euler<G, X>(
     hierarchy: &mut Multigrid,
 ) -> Result<Outcome, NotConverged>
 where
-    G: Fn(usize, usize, Region, Region) -> f64 + Sync,
+    G: Fn(usize, usize, Region, Region, &[f64]) -> f64 + Sync,
     X: Fn(usize) -> [i32; 3] + Sync,
 {
     let Problem {
@@ -585,6 +622,7 @@ where
         dt,
         ref g,
         ref coords,
+        ..
     } = *problem;
     let n = cells.len();
     let live: Vec<bool> = (0..n)
@@ -611,13 +649,21 @@ where
     for (i, &p) in free.iter().enumerate() {
         local[p as usize] = i as u32;
     }
+    // The step's heat per cell as the conductances see it (`Problem::heat_dependent`): none
+    // (the step's start) on the first pass, the first pass's heat on the second, then a
+    // secant step per cell on `heat(e) - e` (a front cell's heat falls as its estimate rises,
+    // so the plain iteration would oscillate; the fixed point lies between an estimate and the
+    // heat it gives, and the secant step is kept there).
+    let mut estimate: Vec<f64> = vec![0.0; n];
+    let mut before: Vec<(f64, f64)> = vec![];
     loop {
         passes += 1;
         // The conductance of a's link in slot i, given the regions of this pass.
         // The conductance of a's link in slot i, given the regions of this pass, rounded to f32
         // (the matrix holds it so; the fluxes use the same value).
-        let conductance =
-            |a: usize, i: usize| g(a, i, region[a], region[links[a].to[i] as usize]) as f32 as f64;
+        let conductance = |a: usize, i: usize| {
+            g(a, i, region[a], region[links[a].to[i] as usize], &estimate) as f32 as f64
+        };
         let n_free = free.len();
         let mut a = Rows::with_len(n_free, red, dt);
         let mut b = vec![0.0; n_free];
@@ -693,13 +739,35 @@ where
         for (&p, &xi) in free.iter().zip(&x) {
             guess[p as usize] = xi;
         }
+        // A cell keeps its region while its new enthalpy lies within the solve's own error of
+        // it (the heat that a temperature error of `tolerance` in it and its neighbours would
+        // move): cells resting at their melting point would otherwise flip between below and
+        // on the plateau on the solver's rounding, pass after pass.
         let next: Vec<Region> = (0..n)
+            .into_par_iter()
             .map(|p| match cells[p] {
-                Some(c) if live[p] => c.region(c.h + heat[p]),
+                Some(c) if live[p] => {
+                    let h = c.h + heat[p];
+                    let l = &links[p];
+                    let g: f64 = (0..l.n as usize).map(|i| conductance(p, i)).sum();
+                    let band = s.tolerance * (c.c_below.max(c.c_above) + dt * g);
+                    if c.holds(region[p], h, band) {
+                        region[p]
+                    } else {
+                        c.region(h)
+                    }
+                }
                 _ => region[p],
             })
             .collect();
-        if next == region || passes >= s.max_passes {
+        let unsettled = problem.heat_dependent
+            && (0..n).into_par_iter().any(|p| match cells[p] {
+                Some(c) if live[p] && region[p] == Region::Melting && c.melt.is_finite() => {
+                    (heat[p] - estimate[p]).abs() > SETTLE * c.melt
+                }
+                _ => false,
+            });
+        if (next == region && !unsettled) || passes >= s.max_passes {
             let boundary_heat = (0..n).filter(|&a| live[a]).map(outside).sum();
             return Ok(Outcome {
                 heat,
@@ -709,6 +777,15 @@ where
             });
         }
         region = next;
+        if problem.heat_dependent {
+            let last = std::mem::take(&mut before);
+            before = estimate.iter().copied().zip(heat.iter().copied()).collect();
+            estimate
+                .par_iter_mut()
+                .zip(heat.par_iter())
+                .enumerate()
+                .for_each(|(p, (e, &h))| *e = secant(last.get(p).copied(), (*e, h)));
+        }
     }
 }
 
@@ -784,8 +861,9 @@ mod tests {
             cells,
             bounds,
             dt,
-            g: |a: usize, i: usize, _, _| links[a].g[i] as f64,
+            g: |a: usize, i: usize, _, _, _: &[f64]| links[a].g[i] as f64,
             coords: |p: usize| coords[p],
+            heat_dependent: false,
         };
         backward_euler(&problem, s, &mut Multigrid::default())
     }
@@ -885,6 +963,61 @@ mod tests {
                 .install(|| plain(&links, &coords, &cells, 20.0, true).heat)
         };
         assert_eq!(run(1), run(2));
+    }
+
+    #[test]
+    fn a_conductance_that_depends_on_the_steps_heat_is_solved_at_its_fixed_point() {
+        // A reservoir (melting point far above) beside a melting cell whose link thins as the
+        // cell takes heat, g = 1 / (1 + Q / M): the step's heat Q solves Q = dt g(Q) (T0 - TM),
+        // with T0 all but fixed: Q = M (sqrt(1 + 4 dt 10 / M) - 1) / 2.
+        let (links, coords) = block(2, 1, 1);
+        let m = 100.0;
+        let reservoir = Some(Cell {
+            tm: 1000.0,
+            h: 1e9 * (283.15 - 1000.0),
+            t: 283.15,
+            c_below: 1e9,
+            c_above: 0.0,
+            melt: f64::INFINITY,
+        });
+        let melting = Some(Cell {
+            tm: TM,
+            h: 0.0,
+            t: TM,
+            c_below: 1.0,
+            c_above: 1.0,
+            melt: 20.0,
+        });
+        let cells = vec![reservoir, melting];
+        let problem = Problem {
+            links: &links,
+            cells: &cells,
+            bounds: &Bounds::default(),
+            dt: 1.0,
+            g: |_: usize, _: usize, _, _, q: &[f64]| 1.0 / (1.0 + q[1] / m),
+            coords: |p: usize| coords[p],
+            heat_dependent: true,
+        };
+        let out = backward_euler(&problem, &settings(true), &mut Multigrid::default()).unwrap();
+        let want = m * ((1.0 + 40.0 / m).sqrt() - 1.0) / 2.0;
+        // Settled to 1e-3 of the plateau (20 J).
+        assert!(
+            (out.heat[1] - want).abs() < 0.02,
+            "{} vs {want}",
+            out.heat[1]
+        );
+        assert!(out.passes <= 6, "{} passes", out.passes);
+        assert_eq!(out.heat[0], -out.heat[1]);
+    }
+
+    #[test]
+    fn the_secant_step_stays_between_an_estimate_and_its_heat() {
+        assert_eq!(secant(None, (1.0, 3.0)), 3.0);
+        // h(e) = 4 - e: fixed point 2, found in one secant step from two pairs.
+        assert!((secant(Some((0.0, 4.0)), (4.0, 0.0)) - 2.0).abs() < 1e-12);
+        // A wild slope is kept between e and h(e).
+        let x = secant(Some((1.0, 1.0 + 1e-9)), (2.0, 3.0));
+        assert!((2.0..=3.0).contains(&x), "{x}");
     }
 
     #[test]

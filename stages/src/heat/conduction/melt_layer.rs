@@ -33,7 +33,7 @@ impl Conduction {
         problem: implicit::Problem<'_, G, X>,
     ) -> Result<Outcome, StageError>
     where
-        G: Fn(usize, usize, Region, Region) -> f64 + Sync,
+        G: Fn(usize, usize, Region, Region, &[f64]) -> f64 + Sync,
         X: Fn(usize) -> [i32; 3] + Sync,
     {
         let settings = implicit::Settings {
@@ -349,12 +349,13 @@ impl Conduction {
         // front at the melting point: `G = dx^2 / (dx / (2 k_o) + f dx / k_w)`. The plain
         // enthalpy method puts the front at the cell's centre whatever f is: a first-order
         // error in the front's position (Voller & Cross 1981).
-        let front = |m: usize, o: usize, rm: Region| -> Option<f64> {
+        let front = |m: usize, o: usize, rm: Region, last: &[f64]| -> Option<f64> {
             let (cm, co, mc) = (cells[m]?, cells[o]?, melt[m]?);
             // Melted so far: the melt PhaseTransition has moved to the voxel's water, and the
             // latent heat it has not yet.
             let total = mc.ice + mc.water;
-            let f = (mc.water + cm.h.max(0.0) / mc.latent) / total;
+            let h = cm.h + 0.5 * last[m];
+            let f = (mc.water + h.max(0.0) / mc.latent) / total;
             (rm == Region::Melting && mc.ice > 0.0 && total > 0.0 && co.t > cm.tm)
                 .then(|| f.clamp(FRONT_MIN, 1.0))
         };
@@ -364,15 +365,16 @@ impl Conduction {
             cells: &cells,
             bounds: &bounds,
             dt,
-            g: |a: usize, i: usize, ra: Region, rb: Region| {
+            g: |a: usize, i: usize, ra: Region, rb: Region, last: &[f64]| {
                 let b = links[a].to[i] as usize;
-                match (front(a, b, ra), front(b, a, rb)) {
+                match (front(a, b, ra, last), front(b, a, rb, last)) {
                     (Some(f), _) => dx / (0.5 / k(b, rb) + f / K_WATER),
                     (_, Some(f)) => dx / (0.5 / k(a, ra) + f / K_WATER),
                     _ => dx * harmonic(k(a, ra), k(b, rb)),
                 }
             },
             coords: |p: usize| lattice_cells[p].map_or([0; 3], |c| c.to_array()),
+            heat_dependent: true,
         };
         let out = self.solve(ctx, problem)?;
         let mut temp = ctx.write(&TEMPERATURE)?;

@@ -320,11 +320,12 @@ impl Stage for Conduction {
                 cells: &cells,
                 bounds: &bounds,
                 dt,
-                g: |a: usize, i: usize, _, _| links[a].g[i] as f64,
+                g: |a: usize, i: usize, _, _, _: &[f64]| links[a].g[i] as f64,
                 coords: |p: usize| match lattice_cells[p] {
                     NONE => [0; 3],
                     l => lat.coords(l).to_array(),
                 },
+                heat_dependent: false,
             };
             let out = self.solve(ctx, problem)?;
             let (object_col, mass_col) = (ctx.read(&OBJECT)?, ctx.read(&MASS)?);
