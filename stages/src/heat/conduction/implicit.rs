@@ -313,8 +313,10 @@ const COARSEST: usize = 64;
 /// Black-red pairs of half sweeps on the coarsest level.
 const COARSEST_PAIRS: usize = 16;
 /// Over-correction of the piecewise-constant coarse correction (aggregation multigrid's
-/// usual remedy for the constant interpolation's energy: Vanek, Brezina, Mandel).
-const OVERCORRECT: f64 = 1.6;
+/// usual remedy for the constant interpolation's energy: Vanek, Brezina, Mandel). 1.2 takes
+/// the fewest iterations of 1.0 to 1.6 on the cube at 32^3, 64^3 and 128^3 and the slab at
+/// 0.5 mm (at 128^3 11 per solve, 15 with 1.6).
+const OVERCORRECT: f64 = 1.2;
 
 /// Bits per axis of a packed lattice coordinate.
 const AXIS_BITS: u32 = 21;
