@@ -590,8 +590,8 @@ fn secant(older: Option<(f64, f64)>, (e, h): (f64, f64)) -> f64 {
 
 /// One backward-Euler step's system: the cells (`None`: not conducting) and their face
 /// links, the exchanges with their surroundings, the step `dt` (s), the conductance
-/// `g(a, slot, region_a, region_b)` (W/K) of `a`'s link in `slot` given the two cells'
-/// regions, and `coords(a)` its lattice cell (for the smoother's colours and the multigrid's
+/// `g(a, slot, region_a, region_b, heat)` (W/K) of `a`'s link in `slot` given the two cells'
+/// regions (and, where `heat_dependent`, the step's heat per cell as estimated so far), and `coords(a)` its lattice cell (for the smoother's colours and the multigrid's
 /// aggregates).
 pub(super) struct Problem<'a, G, X> {
     pub links: &'a [Links],
@@ -601,8 +601,8 @@ pub(super) struct Problem<'a, G, X> {
     pub g: G,
     pub coords: X,
     /// Whether `g` depends on its last argument, the step's heat per cell (J) as estimated
-    /// from the passes so far: the passes then go on until that estimate settles (within
-    /// 1% of each cell's latent plateau).
+    /// from the passes so far: the passes then go on until that estimate settles on the
+    /// melting cells (within `SETTLE` of each one's latent plateau).
     pub heat_dependent: bool,
 }
 
@@ -660,7 +660,6 @@ where
     let mut before: Vec<(f64, f64)> = vec![];
     loop {
         passes += 1;
-        // The conductance of a's link in slot i, given the regions of this pass.
         // The conductance of a's link in slot i, given the regions of this pass, rounded to f32
         // (the matrix holds it so; the fluxes use the same value).
         let conductance = |a: usize, i: usize| {
@@ -725,19 +724,23 @@ where
                 dt * g * (ts - temp[a])
             })
         };
-        let heat: Vec<f64> = (0..n)
+        // Each cell's heat, and the sum of its links' conductances times the step (J/K).
+        let (heat, links_g): (Vec<f64>, Vec<f64>) = (0..n)
             .into_par_iter()
             .map(|a| {
                 if !live[a] {
-                    return 0.0;
+                    return (0.0, 0.0);
                 }
                 let l = &links[a];
-                let inside: f64 = (0..l.n as usize)
-                    .map(|i| dt * conductance(a, i) * (temp[l.to[i] as usize] - temp[a]))
-                    .sum();
-                inside + outside(a)
+                let (mut inside, mut sum) = (0.0, 0.0);
+                for i in 0..l.n as usize {
+                    let w = dt * conductance(a, i);
+                    inside += w * (temp[l.to[i] as usize] - temp[a]);
+                    sum += w;
+                }
+                (inside + outside(a), sum)
             })
-            .collect();
+            .unzip();
         for (&p, &xi) in free.iter().zip(&x) {
             guess[p as usize] = xi;
         }
@@ -750,9 +753,7 @@ where
             .map(|p| match cells[p] {
                 Some(c) if live[p] => {
                     let h = c.h + heat[p];
-                    let l = &links[p];
-                    let g: f64 = (0..l.n as usize).map(|i| conductance(p, i)).sum();
-                    let band = s.tolerance * (c.c_below.max(c.c_above) + dt * g);
+                    let band = s.tolerance * (c.c_below.max(c.c_above) + links_g[p]);
                     if c.holds(region[p], h, band) {
                         region[p]
                     } else {
