@@ -564,6 +564,84 @@ fn a_drop_on_a_floor_spreads_and_comes_to_rest() {
     assert!(top < 2.0 * r * s, "the drop is {top} m high");
 }
 
+/// The pieces the particles at `x` make when those closer than `link` (m) are joined, largest
+/// first (union-find over all pairs).
+fn pieces(x: &[Vec3], link: f32) -> Vec<usize> {
+    fn root(p: &mut [usize], mut i: usize) -> usize {
+        while p[i] != i {
+            p[i] = p[p[i]];
+            i = p[i];
+        }
+        i
+    }
+    let mut parent: Vec<usize> = (0..x.len()).collect();
+    for i in 0..x.len() {
+        for j in i + 1..x.len() {
+            if (x[i] - x[j]).length() < link {
+                let (a, b) = (root(&mut parent, i), root(&mut parent, j));
+                parent[a] = b;
+            }
+        }
+    }
+    let mut size = vec![0usize; x.len()];
+    for i in 0..x.len() {
+        size[root(&mut parent, i)] += 1;
+    }
+    let mut out: Vec<usize> = size.into_iter().filter(|&n| n > 0).collect();
+    out.sort_unstable_by(|a, b| b.cmp(a));
+    out
+}
+
+/// A 22 mL ball of 5 mm particles collapsing onto a floor pools into one sheet, one particle
+/// thick, at the radius a real puddle of that volume has: its thickness at rest is `2 l_c
+/// sin(theta / 2)` (capillary length l_c = 2.7 mm), 2.7 to 3.8 mm for contact angles of 60 to
+/// 90 degrees, so a radius of 4.3 to 5.1 cm. It needs a kinematic viscosity of 1e-3 m^2/s:
+/// at the default 1e-4 (set by the dam break) the collapse spreads the sheet thinner than a
+/// particle and it tears into 20 to 50 beads (docs/water.md, "Sheets, not beads").
+#[test]
+fn a_viscous_drop_on_a_floor_pools_into_one_sheet_of_a_real_puddles_radius() {
+    let s = 0.005f32;
+    let (w, r) = (40.0 * s, 3.5f32);
+    let c = Vec3::new(0.5 * w, (r + 1.0) * s, 0.5 * w);
+    let x = ball(c, r, s);
+    let n = x.len();
+    let mut tank = Tank::new(x, s, w, w);
+    let d = crate::water::sph::DivergenceFree::default();
+    (tank.gamma, tank.beta) = (d.surface_tension, d.adhesion);
+    tank.nu = 1e-3;
+    tank.tol.divergence = 1e-2;
+    tank.run(3.0);
+    let volume = n as f64 * (s as f64).powi(3);
+    let radius = tank
+        .x
+        .iter()
+        .map(|p| ((p.x - c.x).powi(2) + (p.z - c.z).powi(2)).sqrt())
+        .fold(0.0f32, f32::max)
+        + 0.5 * s;
+    let puddle = |thick: f64| (volume / (std::f64::consts::PI * thick)).sqrt() as f32;
+    let (lo, hi) = (puddle(3.8e-3), puddle(2.7e-3));
+    let parts = pieces(&tank.x, 1.5 * s);
+    let top = tank.x.iter().fold(0.0f32, |a, p| a.max(p.y));
+    let mut rho: Vec<f32> = tank.rho.iter().map(|r| r / 1000.0).collect();
+    rho.sort_by(f32::total_cmp);
+    eprintln!(
+        "{n} particles ({:.1} mL): {} pieces (largest {:?}), radius {radius:.4} m (a real puddle: {lo:.4} to {hi:.4}), top {top:.4} m, density median {:.4}, ke {:.1e} J/kg",
+        volume * 1e6,
+        parts.len(),
+        &parts[..parts.len().min(3)],
+        rho[n / 2],
+        tank.kinetic_energy_per_kg()
+    );
+    assert_eq!(parts.len(), 1, "beads, not a sheet: {parts:?}");
+    assert!(top < 1.5 * s, "not one particle thick: top {top} m");
+    assert!(
+        (0.9 * lo..=1.1 * hi).contains(&radius),
+        "radius {radius} m, a real puddle's {lo} to {hi} m"
+    );
+    assert!(rho[n / 2] > 0.97, "median density {} rho_0", rho[n / 2]);
+    assert!(tank.kinetic_energy_per_kg() < 1e-5);
+}
+
 #[test]
 fn a_dam_break_front_follows_martin_and_moyce() {
     use crate::measure::water_probe::{interpolate, MARTIN_MOYCE_1125, MARTIN_MOYCE_225};
