@@ -345,9 +345,10 @@ fn the_stefan_front_of_the_implicit_melt_layer_converges_faster_than_the_plain_e
     // The convergence run (`icemelt study configs/studies/stefan.ron`, docs/conduction.md),
     // space and time refined together: the plain enthalpy method (the explicit path) 6.42e-2,
     // 3.21e-2, 1.63e-2, 8.19e-3 at 2, 1, 0.5, 0.25 mm, first order (its front sits at the
-    // melting cell's centre); the implicit step's sub-cell front with its water layer 3.98e-3,
-    // 9.07e-4, 3.21e-4, 9.60e-5 (orders 2.13, 1.50, 1.74; without the layer 5.54e-3, 1.98e-3,
-    // 6.47e-4, 1.88e-4). Here the first three of each.
+    // melting cell's centre); the implicit step's sub-cell front with its water layer 3.95e-3,
+    // 9.31e-4, 3.01e-4, 8.07e-5 (orders 2.09, 1.63, 1.90; with a straight-line layer 3.98e-3,
+    // 9.07e-4, 3.21e-4, 9.60e-5, without a layer 5.54e-3, 1.98e-3, 6.47e-4, 1.88e-4). Here the
+    // first three of each.
     let e = sweep_values(
         "configs/studies/stefan.ron",
         None,
@@ -369,12 +370,33 @@ fn the_stefan_front_of_the_implicit_melt_layer_converges_faster_than_the_plain_e
     }
     let o = orders(implicit);
     assert!(o.iter().all(|&o| o > 1.3), "implicit orders {o:?}: {e:?}");
-    // From 2 to 0.5 mm as a whole: at least 1.7 (1.82 measured).
+    // From 2 to 0.5 mm as a whole: at least 1.7 (1.86 measured).
     let whole = (implicit[0] / implicit[2]).log2() / 2.0;
     assert!(
         whole > 1.7,
         "implicit order from 2 to 0.5 mm {whole}: {e:?}"
     );
+}
+
+#[test]
+fn the_stefan_fronts_error_in_space_is_a_few_hundred_thousandths_of_its_depth() {
+    // The same reference with the time step converged (1,024 substeps a frame of 60 s), so
+    // that what is left is the error in space: 5.3e-5 at 2 mm and 4.4e-5 at 1 mm. With the
+    // water layer a straight line and the melt's first cells as plain cells it was 8.6e-4
+    // and 3.15e-4 (docs/conduction.md, "The Stefan front in space").
+    let e = sweep_values(
+        "configs/studies/stefan.ron",
+        None,
+        &[
+            &["Implicit"],
+            &[
+                "stages.Voxelize.cell=Size(0.002); substeps=1024",
+                "stages.Voxelize.cell=Size(0.001); substeps=1024",
+            ],
+        ],
+    );
+    assert!(e[0] < 8e-5 && e[1] < 6e-5, "{e:?}");
+    assert!(e[1] < e[0], "{e:?}");
 }
 
 #[test]

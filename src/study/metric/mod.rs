@@ -223,36 +223,10 @@ fn centre_offset(m: f64, dx: f64) -> f64 {
     }
 }
 
-/// The error function, by its Taylor series (|x| <= 3; beyond, +-1 to 2e-5).
-pub fn erf(x: f64) -> f64 {
-    if x.abs() > 3.0 {
-        return x.signum();
-    }
-    let (mut term, mut sum) = (x, x);
-    for n in 1..200 {
-        term *= -x * x / n as f64;
-        let add = term / (2 * n + 1) as f64;
-        sum += add;
-        if add.abs() < 1e-17 * sum.abs() {
-            break;
-        }
-    }
-    2.0 / std::f64::consts::PI.sqrt() * sum
-}
-
-/// The root of `lambda e^(lambda^2) erf(lambda) = St / sqrt(pi)` for Stefan number `st`.
+/// The root of `lambda e^(lambda^2) erf(lambda) = St / sqrt(pi)` for Stefan number `st`
+/// ([`icemelt_stages::heat::neumann::lambda`]).
 pub fn stefan_lambda(st: f64) -> f64 {
-    let f = |l: f64| l * (l * l).exp() * erf(l) - st / std::f64::consts::PI.sqrt();
-    let (mut lo, mut hi) = (0.0, 2.0);
-    for _ in 0..100 {
-        let mid = 0.5 * (lo + hi);
-        if f(mid) < 0.0 {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    0.5 * (lo + hi)
+    icemelt_stages::heat::neumann::lambda(st)
 }
 
 /// `y(t)` by linear interpolation in the increasing times `ts` (exact at a listed time);

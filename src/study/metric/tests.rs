@@ -68,8 +68,6 @@ fn the_exact_melt_curve_has_zero_error_and_a_shifted_one_its_shift() {
 fn the_stefan_root_and_fronts_match_the_method() {
     // docs/method.md, Cases with known answers: dT = 10 K, lambda = 0.2455; with rho_water in alpha, 4.40 mm at
     // 600 s and 10.78 mm at 3600 s.
-    assert!((erf(0.5) - 0.520_499_877_813_046_5).abs() < 1e-15);
-    assert!((erf(2.0) - 0.995_322_265_018_952_7).abs() < 1e-14);
     let l = stefan_lambda(4186.0 * 10.0 / 333.5e3);
     assert!((l - 0.2455).abs() < 1e-4, "{l}");
     let alpha: f64 = 0.56 / (1000.0 * 4186.0);

@@ -7,6 +7,7 @@ pub mod conduction;
 pub mod contact_heat;
 pub mod ice_water_conduction;
 pub mod latent;
+pub mod neumann;
 pub mod photons;
 pub mod radiation;
 pub mod surface_distance;

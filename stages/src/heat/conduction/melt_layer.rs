@@ -5,6 +5,7 @@ use super::implicit::{self, Bound, Bounds, Outcome, Region};
 use super::{Conduction, Links, Preconditioner, Scheme};
 use crate::heat::latent::MeltCell;
 use crate::heat::latent::ENERGY_ABSORBED;
+use crate::heat::neumann;
 use crate::heat::surroundings;
 use crate::support::compensated;
 use crate::support::constants::{C_WATER, K_WATER, RHO_WATER};
@@ -21,26 +22,97 @@ const FRONT_MIN: f64 = 1e-6;
 
 /// The water layer of a melting cell (the melt layer's front cell): its ice melts from the
 /// faces of its warm neighbours, and the water between a face and the front holds sensible
-/// heat. With the water's temperature linear from the face to the front (at the melting
-/// point), a layer of fraction `f` next to a warm neighbour `o` holds
-///
-/// `S_o(f) = C f (T_face - T_m) / 2`, `T_face - T_m = (T_o - T_m) f / (beta_o + f)`,
-/// `beta_o = k_w / (2 k_o)`
-///
-/// (the face's temperature from `o`'s half cell in series with the layer), `C` the cell's
-/// capacity as water; with several warm neighbours, their mean. At `f = 1`, `S` is
-/// `C (T_c - T_m)`, `T_c` the profile's temperature at the cell's centre: the cell melts
-/// through into the state the profile gives it, without the transient of a cell that starts
-/// at the melting point at each crossing of the front (a sawtooth in the front's error of
-/// about `c_w |grad T| dx^2 / (2 L)`).
+/// heat. A layer of fraction `f` next to a warm neighbour `o`, `T_o - T_m = d` above the
+/// melting point, holds `S_o(f) = C f d phi(f) / 2` (`C` the cell's capacity as water; with
+/// several warm neighbours, their sum with each `d` weighted by its share of the sum of the
+/// `d`s), and the face between the two passes `flux(f)` times the heat of a straight line from
+/// `o` to the front, whose depth in water is `(beta_o + f) dx`, `beta_o = k_w / (2 k_o)`.
+/// [`Shape`] gives `phi` and `flux`. At `f = 1`, `S` is the cell's sensible heat when melted
+/// through: it melts into the state the profile gives it, without the transient of a cell
+/// that starts at the melting point at each crossing of the front (a sawtooth in the front's
+/// error of about `c_w |grad T| dx^2 / (2 L)`).
 #[derive(Clone, Copy, Debug, Default)]
 struct Layer {
-    /// `C / (2 n)`, J/K.
+    /// `C / 2`, J/K.
     half: f64,
     /// Warm neighbours.
     n: usize,
-    /// Per warm neighbour: `T_o - T_m` (K) and `beta_o`.
-    warm: [(f64, f64); 6],
+    /// Per warm neighbour: its weighted `d` (K), `beta_o` and the profile's shape.
+    warm: [(f64, f64, Shape); 6],
+}
+
+/// The water's temperature profile in a melting cell's layer, from a warm neighbour to the
+/// front; `r = f / (beta + f)`, the layer's share of the depth from `o`'s centre.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+enum Shape {
+    /// A straight line: `phi = r`, `flux = 1`.
+    #[default]
+    Line,
+    /// Next to a warm solid (a neighbour that does not melt at its temperature: a plate, a
+    /// stone) the layer is all the water between the solid and the ice, and its profile is
+    /// Neumann's ([`neumann::profile`]) for `St = c_w d / L`: `phi = 2 heat r`, `flux =
+    /// flux`, and `beta` is `flux k_w / (2 k_o)`. A straight line there lets in St / 6 too
+    /// little heat while the front crosses the first cell: a lag of St / 12 of a cell.
+    Neumann { flux: f64, heat: f64 },
+    /// Next to water: the profile curves as the front requires. At the front the water
+    /// stays at `T_m`, so `dT/dt + v dT/dx = 0` there, and with the Stefan condition `rho L v
+    /// = -k dT/dx`, `d2T/dx2 = (c_w / L) (dT/dx)^2`: the profile `theta = a x + (c_w / (2 L))
+    /// a^2 x^2` from the front, through `d` at `o`'s centre. With `sigma = 2 c_w d / L` and
+    /// `A = 2 (sqrt(1 + sigma) - 1) / sigma` (the front's gradient over the straight
+    /// line's): `phi = A r + sigma A^2 r^2 / 6`, `flux = A (1 + sigma A r / 2)`. The straight
+    /// line is right at `f = 1/2` only: it lets in `sigma (1/2 - f) / 2` too much heat early
+    /// in a crossing and too little late, and holds too much heat at the end (a lead, then a
+    /// lag, of the first order in the cell).
+    Curved { sigma: f64 },
+}
+
+impl Shape {
+    /// The curved profile of a water neighbour `d` kelvin above `T_m` (latent heat `latent`,
+    /// J/kg).
+    fn curved(d: f64, latent: f64) -> Shape {
+        Shape::Curved {
+            sigma: 2.0 * C_WATER * d.max(0.0) / latent,
+        }
+    }
+
+    /// `A` of [`Shape::Curved`].
+    fn gradient(sigma: f64) -> f64 {
+        if sigma < 1e-9 {
+            1.0 - 0.25 * sigma
+        } else {
+            2.0 * ((1.0 + sigma).sqrt() - 1.0) / sigma
+        }
+    }
+
+    /// `(phi, d phi / d f)` at layer fraction `f` for `beta` `b`.
+    fn phi(&self, f: f64, b: f64) -> (f64, f64) {
+        let r = f / (b + f);
+        let dr = b / ((b + f) * (b + f));
+        match *self {
+            Shape::Line => (r, dr),
+            Shape::Neumann { heat, .. } => (2.0 * heat * r, 2.0 * heat * dr),
+            Shape::Curved { sigma } => {
+                let a = Self::gradient(sigma);
+                (
+                    a * r + sigma * a * a * r * r / 6.0,
+                    (a + sigma * a * a * r / 3.0) * dr,
+                )
+            }
+        }
+    }
+
+    /// The face's heat over the straight line's at layer fraction `f` for `beta` `b`.
+    fn flux(&self, f: f64, b: f64) -> f64 {
+        let r = f / (b + f);
+        match *self {
+            Shape::Line => 1.0,
+            Shape::Neumann { flux, .. } => flux,
+            Shape::Curved { sigma } => {
+                let a = Self::gradient(sigma);
+                a * (1.0 + 0.5 * sigma * a * r)
+            }
+        }
+    }
 }
 
 impl Layer {
@@ -48,7 +120,7 @@ impl Layer {
     fn heat(&self, f: f64) -> f64 {
         let sum: f64 = self.warm[..self.n]
             .iter()
-            .map(|&(d, b)| d * f * f / (b + f))
+            .map(|&(d, b, shape)| d * f * shape.phi(f, b).0)
             .sum();
         self.half * sum
     }
@@ -57,7 +129,10 @@ impl Layer {
     fn slope(&self, f: f64) -> f64 {
         let sum: f64 = self.warm[..self.n]
             .iter()
-            .map(|&(d, b)| d * f * (f + 2.0 * b) / ((b + f) * (b + f)))
+            .map(|&(d, b, shape)| {
+                let (phi, dphi) = shape.phi(f, b);
+                d * (phi + f * dphi)
+            })
             .sum();
         self.half * sum
     }
@@ -425,11 +500,24 @@ impl Conduction {
         let warm = |o: usize, m: usize| {
             !plateau[o] && matches!((start[o], melt[m]), (Some((t, _, _)), Some(cm)) if t > cm.tm)
         };
-        // A warm neighbour's conductivity: the water's once it holds no ice or is above its
-        // melting point, its material's below it (a reservoir).
-        let k_warm = |o: usize| match (melt[o], start[o]) {
-            (Some(c), Some((t, _, _))) if c.ice > 0.0 && t <= c.tm => k_ice[o],
-            _ => K_WATER,
+        // A solid neighbour: one with ice (or another material that melts) below its melting
+        // point at the step's start. A warm neighbour conducts as its material when solid, as
+        // water otherwise.
+        let solid = |o: usize| matches!((melt[o], start[o]), (Some(c), Some((t, _, _))) if c.ice > 0.0 && t <= c.tm);
+        let k_warm = |o: usize| if solid(o) { k_ice[o] } else { K_WATER };
+        let lattice_cells = ctx.cells()?;
+        // The shape of the layer's profile next to warm neighbour o of melting cell m, at the
+        // temperatures `temps`.
+        let shape = |m: usize, o: usize, temps: &dyn Fn(usize) -> Option<f64>| {
+            let (Some(mc), Some(to)) = (melt[m], temps(o)) else {
+                return Shape::Line;
+            };
+            let d = (to - mc.tm).max(0.0);
+            if solid(o) {
+                let (flux, heat) = neumann::profile(C_WATER * d / mc.latent);
+                return Shape::Neumann { flux, heat };
+            }
+            Shape::curved(d, mc.latent)
         };
         // The water layer of each cell with ice and warm neighbours at the given temperatures
         // (`Layer`); its heat when melted through ends the cell's plateau.
@@ -442,7 +530,12 @@ impl Conduction {
             for &o in &ls.to[..ls.n as usize] {
                 let o = o as usize;
                 if let (true, Some(to)) = (warm(o, m), temps(o)) {
-                    l.warm[l.n] = ((to - mc.tm).max(0.0), 0.5 * K_WATER / k_warm(o));
+                    let shape = shape(m, o, temps);
+                    let beta = match shape {
+                        Shape::Neumann { flux, .. } => flux * 0.5 * K_WATER / k_warm(o),
+                        _ => 0.5 * K_WATER / k_warm(o),
+                    };
+                    l.warm[l.n] = ((to - mc.tm).max(0.0), beta, shape);
                     l.n += 1;
                 }
             }
@@ -501,7 +594,44 @@ impl Conduction {
             let e = 0.5 * (e_start + e_end);
             Some(((mc.water + e.max(0.0) / mc.latent) / total).clamp(FRONT_MIN, 1.0))
         };
-        let lattice_cells = ctx.cells()?;
+        // The initial melt layer on a warm solid: water cell w on solid face o's side, with
+        // only water between it and a melting cell along the axis, the front `s` from the
+        // face. Its profile is Neumann's (the inner solution of a melt that started at the
+        // face), whose mean over w is not its value at w's centre: the half cell from the
+        // face to w's centre passes `R(z)` times what the straight line does, `R(z) = z^2 /
+        // (sqrt(pi) z erf(z) + e^(-z^2) - 1)`, `z = lambda dx / s` (1 + z^2 / 6 + ...: 1% at
+        // s = dx, 0.03% at 5.5 dx). Without it the face lets in too little heat while the melt
+        // is a few cells deep, a lag of about 1% of a cell that stays: first order in the cell.
+        let water = |p: usize| melt[p].is_some() && !solid(p) && !plateau[p];
+        let initial = |w: usize, o: usize| -> Option<f64> {
+            if !solid(o) || !water(w) {
+                return None;
+            }
+            let dir = lattice_cells[w]? - lattice_cells[o]?;
+            let (mut here, mut cells_deep) = (w, 1.0);
+            for _ in 0..16 {
+                let want = lattice_cells[here]? + dir;
+                let l = &links[here];
+                let next = l.to[..l.n as usize]
+                    .iter()
+                    .map(|&q| q as usize)
+                    .find(|&q| lattice_cells[q] == Some(want))?;
+                if water(next) {
+                    (here, cells_deep) = (next, cells_deep + 1.0);
+                    continue;
+                }
+                let (mc, (t_o, _, _), (_, _, e)) = (melt[next]?, start[o]?, start[next]?);
+                if !plateau[next] || t_o <= mc.tm {
+                    return None;
+                }
+                let total = mc.ice + mc.water;
+                let f = ((mc.water + e.max(0.0) / mc.latent) / total).clamp(0.0, 1.0);
+                let lambda = neumann::lambda(C_WATER * (t_o - mc.tm) / mc.latent);
+                let z = lambda / (cells_deep + f);
+                return Some(neumann::half_cell(z));
+            }
+            None
+        };
         let problem = implicit::Problem {
             links,
             cells: &cells,
@@ -509,10 +639,24 @@ impl Conduction {
             dt,
             g: |a: usize, i: usize, ra: Region, rb: Region, last: &[f64]| {
                 let b = links[a].to[i] as usize;
+                // The face passes what the layer's profile lets through (at the warm
+                // neighbour's temperature at the step's start).
+                let through = |m: usize, o: usize, f: f64| {
+                    let ko = k(o, if m == a { rb } else { ra });
+                    let sh = shape(m, o, &|q| start[q].map(|s| s.0));
+                    match sh {
+                        Shape::Neumann { flux, .. } => dx / (0.5 / ko + f / (K_WATER * flux)),
+                        _ => sh.flux(f, 0.5 * K_WATER / ko) * dx / (0.5 / ko + f / K_WATER),
+                    }
+                };
                 match (front(a, b, ra, last), front(b, a, rb, last)) {
-                    (Some(f), _) => dx / (0.5 / k(b, rb) + f / K_WATER),
-                    (_, Some(f)) => dx / (0.5 / k(a, ra) + f / K_WATER),
-                    _ => dx * harmonic(k(a, ra), k(b, rb)),
+                    (Some(f), _) => through(a, b, f),
+                    (_, Some(f)) => through(b, a, f),
+                    _ => match (initial(a, b), initial(b, a)) {
+                        (Some(r), _) => dx / (0.5 / k(b, rb) + 0.5 / (K_WATER * r)),
+                        (_, Some(r)) => dx / (0.5 / k(a, ra) + 0.5 / (K_WATER * r)),
+                        _ => dx * harmonic(k(a, ra), k(b, rb)),
+                    },
                 }
             },
             coords: |p: usize| lattice_cells[p].map_or([0; 3], |c| c.to_array()),
@@ -571,7 +715,7 @@ mod tests {
             n: 1,
             ..Layer::default()
         };
-        l.warm[0] = (d, 0.5);
+        l.warm[0] = (d, 0.5, Shape::Line);
         l
     }
 
@@ -592,6 +736,61 @@ mod tests {
         let (f, h) = (0.4, 1e-6);
         let fd = (l.heat(f + h) - l.heat(f - h)) / (2.0 * h);
         assert!((l.slope(f) - fd).abs() < 1e-6 * fd, "{} {fd}", l.slope(f));
+    }
+
+    #[test]
+    fn each_shape_s_slope_is_the_derivative_of_its_heat() {
+        let neu = neumann::profile(0.3);
+        let shapes = [
+            Shape::Line,
+            Shape::Neumann {
+                flux: neu.0,
+                heat: neu.1,
+            },
+            Shape::curved(8.0, 333.5e3),
+        ];
+        for shape in shapes {
+            let c = cell(1e-3, 0.0);
+            let mut l = one(&c, 6.0);
+            l.warm[0].2 = shape;
+            for f in [0.05, 0.4, 0.9] {
+                let h = 1e-6;
+                let fd = (l.heat(f + h) - l.heat(f - h)) / (2.0 * h);
+                assert!((l.slope(f) - fd).abs() < 1e-6 * fd, "{shape:?} at {f}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_curved_layer_is_the_parabola_the_stefan_condition_gives() {
+        // theta(x) = a x + (c / (2 L)) a^2 x^2 from the front, through d at the warm
+        // neighbour's centre, (beta + f) dx away: its heat over [0, f dx] and its slope at
+        // the face, against the shape's phi and flux.
+        let (latent, d, beta) = (333.5e3, 30.0, 0.5);
+        let kappa = C_WATER / (2.0 * latent);
+        let shape = Shape::curved(d, latent);
+        for f in [0.1, 0.5, 0.9] {
+            let depth = beta + f; // in cells
+            let a = ((1.0 + 4.0 * kappa * d).sqrt() - 1.0) / (2.0 * kappa * depth);
+            let theta = |x: f64| a * x + kappa * a * a * x * x;
+            assert!((theta(depth) - d).abs() < 1e-9 * d);
+            let n = 10000;
+            let heat = (0..n)
+                .map(|i| theta((i as f64 + 0.5) / n as f64 * f))
+                .sum::<f64>()
+                * f
+                / n as f64;
+            // S = C f d phi / 2 with C = 1 per cell: heat over the cell = f d phi / 2.
+            let (phi, _) = shape.phi(f, beta);
+            assert!((heat - f * d * phi / 2.0).abs() < 1e-6 * heat, "f {f}");
+            let slope = a + 2.0 * kappa * a * a * f;
+            assert!(
+                (slope * depth / d - shape.flux(f, beta)).abs() < 1e-9,
+                "f {f}"
+            );
+        }
+        // A straight line's flux is right at the middle of a crossing only.
+        assert!((shape.flux(0.5, beta) - 1.0).abs() < 1e-12);
     }
 
     #[test]
