@@ -522,17 +522,25 @@ fn a_drop_oscillates_at_rayleighs_frequency() {
     );
 }
 
-#[test]
-fn a_drop_on_a_floor_spreads_and_comes_to_rest() {
+/// A ball of 3.5 spacings' radius (179 particles of 5 mm, 22 mL) a spacing above the floor of
+/// a 20 cm tank, with the solver's default tension and adhesion and kinematic viscosity `nu`
+/// (m^2/s): the tank, the ball's centre, the particle spacing and its radius in spacings.
+fn drop_on_a_floor(nu: f32) -> (Tank, Vec3, f32, f32) {
     let s = 0.005f32;
     let (w, r) = (40.0 * s, 3.5f32);
     let c = Vec3::new(0.5 * w, (r + 1.0) * s, 0.5 * w);
-    let x = ball(c, r, s);
-    let n = x.len();
-    let mut tank = Tank::new(x, s, w, w);
+    let mut tank = Tank::new(ball(c, r, s), s, w, w);
     let d = crate::water::sph::DivergenceFree::default();
-    (tank.nu, tank.gamma, tank.beta) = (d.kinematic_viscosity, d.surface_tension, d.adhesion);
+    (tank.nu, tank.gamma, tank.beta) = (nu, d.surface_tension, d.adhesion);
     tank.tol.divergence = 1e-2;
+    (tank, c, s, r)
+}
+
+#[test]
+fn a_drop_on_a_floor_spreads_and_comes_to_rest() {
+    let nu = crate::water::sph::DivergenceFree::default().kinematic_viscosity;
+    let (mut tank, c, s, r) = drop_on_a_floor(nu);
+    let n = tank.x.len();
     let radius = |t: &Tank| {
         t.x.iter()
             .map(|p| ((p.x - c.x).powi(2) + (p.z - c.z).powi(2)).sqrt())
@@ -600,16 +608,8 @@ fn pieces(x: &[Vec3], link: f32) -> Vec<usize> {
 /// particle and it tears into 20 to 50 beads (docs/water.md, "Sheets, not beads").
 #[test]
 fn a_viscous_drop_on_a_floor_pools_into_one_sheet_of_a_real_puddles_radius() {
-    let s = 0.005f32;
-    let (w, r) = (40.0 * s, 3.5f32);
-    let c = Vec3::new(0.5 * w, (r + 1.0) * s, 0.5 * w);
-    let x = ball(c, r, s);
-    let n = x.len();
-    let mut tank = Tank::new(x, s, w, w);
-    let d = crate::water::sph::DivergenceFree::default();
-    (tank.gamma, tank.beta) = (d.surface_tension, d.adhesion);
-    tank.nu = 1e-3;
-    tank.tol.divergence = 1e-2;
+    let (mut tank, c, s, _) = drop_on_a_floor(1e-3);
+    let n = tank.x.len();
     tank.run(3.0);
     let volume = n as f64 * (s as f64).powi(3);
     let radius = tank
