@@ -632,6 +632,27 @@ impl Conduction {
             }
             None
         };
+        // Per link slot of each cell, fixed over the step (the solve's passes read them):
+        // the layer's shape towards a warm neighbour (at the step's start temperatures) and
+        // the initial melt layer's half cell.
+        let at_start = |q: usize| start[q].map(|s| s.0);
+        let per_link: Vec<[(Option<Shape>, Option<f64>); 6]> = (0..n)
+            .into_par_iter()
+            .map(|m| {
+                let mut row = [(None, None); 6];
+                let l = &links[m];
+                for (i, &o) in l.to[..l.n as usize].iter().enumerate() {
+                    let o = o as usize;
+                    let layered = melt[m].is_some_and(|c| c.ice > 0.0) && warm(o, m);
+                    row[i] = (layered.then(|| shape(m, o, &at_start)), initial(m, o));
+                }
+                row
+            })
+            .collect();
+        let slot = |m: usize, o: usize| {
+            let l = &links[m];
+            l.to[..l.n as usize].iter().position(|&q| q as usize == o)
+        };
         let problem = implicit::Problem {
             links,
             cells: &cells,
@@ -639,11 +660,14 @@ impl Conduction {
             dt,
             g: |a: usize, i: usize, ra: Region, rb: Region, last: &[f64]| {
                 let b = links[a].to[i] as usize;
+                let (ia, ib) = (Some(i), slot(b, a));
                 // The face passes what the layer's profile lets through (at the warm
                 // neighbour's temperature at the step's start).
                 let through = |m: usize, o: usize, f: f64| {
                     let ko = k(o, if m == a { rb } else { ra });
-                    let sh = shape(m, o, &|q| start[q].map(|s| s.0));
+                    let sh = (if m == a { ia } else { ib })
+                        .and_then(|j| per_link[m][j].0)
+                        .unwrap_or_else(|| shape(m, o, &at_start));
                     match sh {
                         Shape::Neumann { flux, .. } => dx / (0.5 / ko + f / (K_WATER * flux)),
                         _ => sh.flux(f, 0.5 * K_WATER / ko) * dx / (0.5 / ko + f / K_WATER),
@@ -652,7 +676,7 @@ impl Conduction {
                 match (front(a, b, ra, last), front(b, a, rb, last)) {
                     (Some(f), _) => through(a, b, f),
                     (_, Some(f)) => through(b, a, f),
-                    _ => match (initial(a, b), initial(b, a)) {
+                    _ => match (per_link[a][i].1, ib.and_then(|j| per_link[b][j].1)) {
                         (Some(r), _) => dx / (0.5 / k(b, rb) + 0.5 / (K_WATER * r)),
                         (_, Some(r)) => dx / (0.5 / k(a, ra) + 0.5 / (K_WATER * r)),
                         _ => dx * harmonic(k(a, ra), k(b, rb)),
