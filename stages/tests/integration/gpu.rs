@@ -233,7 +233,7 @@ const SPLASH: &str = r#"(
 )"#;
 
 /// The pressure models the SPH tests run: name, SphFluid parameters.
-const MODELS: [(&str, &str); 3] = [
+const MODELS: [(&str, &str); 4] = [
     (
         "weakly compressible",
         ", params: (pressure: WeaklyCompressible)",
@@ -242,6 +242,10 @@ const MODELS: [(&str, &str); 3] = [
     (
         "divergence-free (XSPH, no tension)",
         ", params: (pressure: DivergenceFree((xsph: 0.2, surface_tension: 0.0)))",
+    ),
+    (
+        "divergence-free (contact friction)",
+        ", params: (pressure: DivergenceFree((contact_friction: 20.0)))",
     ),
 ];
 

@@ -59,7 +59,7 @@ const DFSPH_KERNELS: [(&str, &[u32]); 23] = [
     ("df_normals", &[0, 8, 12, 30, 34, 35, 40]),
     (
         "other",
-        &[0, 8, 9, 10, 11, 12, 20, 30, 34, 35, 36, 37, 38, 39, 40],
+        &[0, 8, 9, 10, 11, 12, 15, 20, 30, 34, 35, 36, 37, 38, 39, 40],
     ),
     ("add_dv", &[0, 9, 10]),
     ("xsph", &[0, 8, 9, 10, 12, 30, 34, 35]),
@@ -172,11 +172,11 @@ fn substeps(
             f(d.density_tolerance),
             f(d.divergence_tolerance),
             f(dt_total),
-            f(0.0),
+            f(d.contact_friction),
         ]
         .concat(),
         v3(scene.gravity),
-        f(0.0).to_vec(),
+        f(crate::water::dfsph::lattice_neighbours(sph.support) as f32).to_vec(),
     ]
     .concat();
     let wall_rows: Vec<[f32; 4]> = walls

@@ -14,7 +14,8 @@
 //!    divergence tolerance;
 //! 3. the other accelerations (gravity, what interaction stages left, the Monaghan viscosity
 //!    `10 nu sum_j (m_j / rho_j) (v_ij . x_ij) / (|x_ij|^2 + 0.01 h^2) grad W_ij`) and the
-//!    predicted velocities;
+//!    predicted velocities; on water touching the solid in a film at most a monolayer thick,
+//!    the contact-line friction `v <- v / (1 + dt k w)` ([`film_weight`]);
 //! 4. the constant-density solve: the same iterations on `k_i = (max(rho*_i, 1) - 1) a_i /
 //!    dt^2` with the predicted density `rho*_i = rho_i / rho_0 + dt D rho_i / rho_0`, until the
 //!    mean relative density error is below the density tolerance (two iterations at least;
@@ -41,7 +42,7 @@ pub(crate) mod tests;
 pub(crate) use boundary::half_space_table;
 pub use boundary::{lattice_volume, Boundary, IceBoundary, Wall};
 pub use kernel::Cubic;
-pub use solver::{densities, max_step, substep, Fluid, Step};
+pub use solver::{densities, film_weight, lattice_neighbours, max_step, substep, Fluid, Step};
 pub(crate) use solver::{Totals, GUARD};
 
 use icemelt_framework::glam::Vec3;
@@ -178,6 +179,8 @@ pub fn run(
         gamma: d.surface_tension,
         beta: d.adhesion,
         xsph: d.xsph,
+        friction: d.contact_friction,
+        full: lattice_neighbours(sph.support),
         tol: Tolerances {
             density: d.density_tolerance,
             divergence: d.divergence_tolerance,

@@ -49,6 +49,11 @@ pub struct Step<'a> {
     /// substep (an average of the neighbours' velocities, stable at any step for `c <= 1`);
     /// 0 for none.
     pub xsph: f32,
+    /// Contact-line friction k, 1/s ([`film_weight`]); 0 for none.
+    pub friction: f32,
+    /// The water particles a full neighbourhood holds ([`lattice_neighbours`] of the
+    /// support in spacings).
+    pub full: u32,
     /// Tolerances.
     pub tol: Tolerances,
     /// Boundary samples.
@@ -75,6 +80,48 @@ pub fn max_step(cfl: f32, spacing: f32, vmax: f32, h: f32, nu: f32, g: f32) -> f
         dt = dt.min(h * h / (80.0 * nu));
     }
     dt
+}
+
+/// How thin a particle's film is, 0 to 1, from `n`, the water particles within its support
+/// (itself included), and `full`, the particles a full neighbourhood holds
+/// ([`lattice_neighbours`]): 1 at `n <= (FILM_FULL - FILM_SPAN) full` (a monolayer with gaps),
+/// falling linearly to 0 at `FILM_FULL full`. At a support of 2 spacings a full neighbourhood
+/// holds 27, a flat monolayer 9 (weight 0.67), the bottom layer of a two-layer sheet 18
+/// (weight 0).
+///
+/// The contact-line friction `v <- v / (1 + dt k w)` acts on water within the support of
+/// the solid with this weight. It stands in for the wall stress of a film thinner than the
+/// particles resolve: a real puddle rests 2.7-3.8 mm thick, under a 5 mm spacing, so its
+/// half-Poiseuille drag `3 nu / delta^2` (0.12 1/s for water) cannot act through the
+/// resolved viscosity. With it at 20 1/s a 22 mL drop at the default viscosity pools into one
+/// sheet instead of 20-50 beads, and the dam break's front lags Martin & Moyce by 3-4 points
+/// more (docs/water.md).
+pub fn film_weight(n: u32, full: u32) -> f32 {
+    let full = full as f32;
+    ((FILM_FULL * full - n as f32) / (FILM_SPAN * full)).clamp(0.0, 1.0)
+}
+
+/// See [`film_weight`]: 11 and 3 of 27 (measured on the drop and the dam break, docs/water.md).
+const FILM_FULL: f32 = 11.0 / 27.0;
+/// See [`film_weight`].
+const FILM_SPAN: f32 = 3.0 / 27.0;
+
+/// The points of a cubic lattice of unit spacing within `support` of one of them, itself
+/// included: the water particles a full neighbourhood holds (27 at a support of 2).
+pub fn lattice_neighbours(support: f32) -> u32 {
+    let n = support.ceil() as i32;
+    let h2 = support * support;
+    let mut count = 0;
+    for i in -n..=n {
+        for j in -n..=n {
+            for k in -n..=n {
+                if ((i * i + j * j + k * k) as f32) < h2 {
+                    count += 1;
+                }
+            }
+        }
+    }
+    count
 }
 
 /// See [`max_step`].
@@ -316,6 +363,18 @@ pub fn substep(
         .collect();
     for (v, a) in f.v.iter_mut().zip(&other) {
         *v += *a * dt;
+    }
+    if s.friction > 0.0 {
+        // Contact-line friction on the film touching the solid, implicit (stable at any dt).
+        for (i, v) in f.v.iter_mut().enumerate() {
+            if lists.wall_of(i).is_empty() && wall_grad[i] == Vec3::ZERO {
+                continue;
+            }
+            let w = film_weight(lists.fluid_of(i).len() as u32 + 1, s.full);
+            if w > 0.0 {
+                *v /= 1.0 + dt * s.friction * w;
+            }
+        }
     }
     if s.xsph > 0.0 {
         let v = &*f.v;

@@ -56,6 +56,8 @@ pub(crate) struct Tank {
     pub nu: f32,
     pub gamma: f32,
     pub beta: f32,
+    /// Contact-line friction, 1/s.
+    pub friction: f32,
     pub tol: Tolerances,
     /// Gravity, m/s^2 (down).
     pub g: f32,
@@ -94,6 +96,7 @@ impl Tank {
             nu: 0.01,
             gamma: 0.0,
             beta: 0.0,
+            friction: 0.0,
             tol: Tolerances {
                 density: 1e-3,
                 divergence: 1e-3,
@@ -132,6 +135,8 @@ impl Tank {
             gamma: self.gamma,
             beta: self.beta,
             xsph: 0.0,
+            friction: self.friction,
+            full: super::lattice_neighbours(2.0),
             tol: self.tol,
             boundary: &boundary,
             lo,
@@ -526,8 +531,13 @@ fn a_drop_oscillates_at_rayleighs_frequency() {
 /// a 20 cm tank, with the solver's default tension and adhesion and kinematic viscosity `nu`
 /// (m^2/s): the tank, the ball's centre, the particle spacing and its radius in spacings.
 fn drop_on_a_floor(nu: f32) -> (Tank, Vec3, f32, f32) {
+    drop_of_radius(nu, 3.5)
+}
+
+/// [`drop_on_a_floor`] with a ball of `r` spacings.
+fn drop_of_radius(nu: f32, r: f32) -> (Tank, Vec3, f32, f32) {
     let s = 0.005f32;
-    let (w, r) = (40.0 * s, 3.5f32);
+    let w = 40.0 * s;
     let c = Vec3::new(0.5 * w, (r + 1.0) * s, 0.5 * w);
     let mut tank = Tank::new(ball(c, r, s), s, w, w);
     let d = crate::water::sph::DivergenceFree::default();
@@ -642,14 +652,77 @@ fn a_viscous_drop_on_a_floor_pools_into_one_sheet_of_a_real_puddles_radius() {
     assert!(tank.kinetic_energy_per_kg() < 1e-5);
 }
 
+/// At the default viscosity, a free drop tears into beads as it spreads (20-50 pieces; the
+/// sheet runs out thinner than one spacing). With the contact-line friction it pools into one
+/// sheet, one particle thick, at rest; its radius is 10-20% above a real puddle's (a
+/// monolayer of 5 mm particles is thicker than a 2.7-3.8 mm puddle). Two drop sizes, since
+/// the tearing is chaotic.
+#[test]
+fn a_drop_at_the_default_viscosity_with_contact_friction_pools_into_one_sheet() {
+    let nu = crate::water::sph::DivergenceFree::default().kinematic_viscosity;
+    for r in [3.5f32, 3.0] {
+        let (mut tank, c, s, _) = drop_of_radius(nu, r);
+        tank.friction = FRICTION;
+        let n = tank.x.len();
+        tank.run(3.0);
+        let volume = n as f64 * (s as f64).powi(3);
+        let radius = tank
+            .x
+            .iter()
+            .map(|p| ((p.x - c.x).powi(2) + (p.z - c.z).powi(2)).sqrt())
+            .fold(0.0f32, f32::max)
+            + 0.5 * s;
+        let puddle = |thick: f64| (volume / (std::f64::consts::PI * thick)).sqrt() as f32;
+        let (lo, hi) = (puddle(3.8e-3), puddle(2.7e-3));
+        let parts = pieces(&tank.x, 1.5 * s);
+        let top = tank.x.iter().fold(0.0f32, |a, p| a.max(p.y));
+        eprintln!(
+            "{n} particles ({:.1} mL): {} pieces (largest {:?}), radius {radius:.4} m (a real puddle: {lo:.4} to {hi:.4}), top {top:.4} m, ke {:.1e} J/kg",
+            volume * 1e6,
+            parts.len(),
+            &parts[..parts.len().min(3)],
+            tank.kinetic_energy_per_kg()
+        );
+        assert_eq!(
+            parts.len(),
+            1,
+            "{n} particles: beads, not a sheet: {parts:?}"
+        );
+        assert!(top < 1.5 * s, "not one particle thick: top {top} m");
+        assert!(
+            (0.9 * lo..=1.3 * hi).contains(&radius),
+            "radius {radius} m, a real puddle's {lo} to {hi} m"
+        );
+        assert!(tank.kinetic_energy_per_kg() < 1e-5);
+    }
+}
+
 #[test]
 fn a_dam_break_front_follows_martin_and_moyce() {
+    dam_break_against_martin_and_moyce(0.0);
+}
+
+/// The contact-line friction of `FRICTION` slows the dam break's tongue (one or two particles
+/// thick at this spacing) but keeps its front inside the experiment's bound.
+#[test]
+fn a_dam_break_with_contact_friction_still_follows_martin_and_moyce() {
+    dam_break_against_martin_and_moyce(FRICTION);
+}
+
+/// The contact-line friction the docs measure, 1/s.
+const FRICTION: f32 = 20.0;
+
+/// A 10 x 20 x 4 particle dam of width `a` = 2.25 in breaking along a floor, with the solver's
+/// defaults and contact-line friction `friction` (1/s): the front, at eight times up to
+/// `T = t sqrt(2 g / a)` = 3.3, stays within 10% of the range of Martin & Moyce's two series.
+fn dam_break_against_martin_and_moyce(friction: f32) {
     use crate::measure::water_probe::{interpolate, MARTIN_MOYCE_1125, MARTIN_MOYCE_225};
     let a = 0.05715f32;
     let s = a / 10.0;
     let mut tank = Tank::block((10, 20, 4), s, 5.0 * a, 4.17 * s);
     // The solver's defaults (kinematic viscosity 1e-4 m^2/s, divergence tolerance 1%).
     (tank.nu, tank.tol.divergence) = (1e-4, 1e-2);
+    tank.friction = friction;
     let scale = (2.0 * 9.81 / a).sqrt();
     let mut worst = 0.0f32;
     for &tt in &[0.85f32, 1.2, 1.6, 2.0, 2.3, 2.55, 2.95, 3.3] {
@@ -673,7 +746,9 @@ fn a_dam_break_front_follows_martin_and_moyce() {
             0.0
         };
         worst = worst.max(off.abs());
-        eprintln!("T {tt}: Z {z:.3}, experiment {known:?}, outside by {off:+.3}");
+        eprintln!(
+            "friction {friction}: T {tt}: Z {z:.3}, experiment {known:?}, outside by {off:+.3}"
+        );
     }
     assert!(worst < 0.1, "front off the experiments by {worst}");
 }

@@ -16,9 +16,14 @@ struct Params {
     lorigin: vec3<f32>, lspacing: f32,
     rho0: f32, kw: f32, spacing: f32, restitution: f32, // kg/m^3, 8 / (pi h^3), m, -
     nu: f32, gamma: f32, beta: f32, xsph: f32,
-    tol_density: f32, tol_divergence: f32, dt_total: f32, pad0: f32,
-    gravity: vec3<f32>, pad1: f32,
+    tol_density: f32, tol_divergence: f32, dt_total: f32, friction: f32, // -, -, s, 1/s
+    gravity: vec3<f32>, full: f32,       // m/s^2; water particles in a full neighbourhood
 }
+
+// The CPU's film_weight: a film's weight falls from 1 to 0 between these shares of a full
+// neighbourhood (FILM_FULL - FILM_SPAN and FILM_FULL).
+const FILM_FULL: f32 = 0.4074074;  // 11 / 27
+const FILM_SPAN: f32 = 0.11111111; // 3 / 27
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> water: array<u32>;          // store index of water k
@@ -584,6 +589,8 @@ fn other(@builtin(global_invocation_id) id: vec3<u32>) {
     var adhesion = vec3<f32>(0.0);
     var visc = vec3<f32>(0.0);
     var viscb = vec3<f32>(0.0);
+    var fluid_n = 1u;   // water within the support, itself included
+    var solid_n = 0u;   // boundary samples within the support
     let scale = ADHESION_SCALE / (P.h * P.h * P.h);
     for (var dz = -1; dz <= 1; dz++) {
         for (var dy = -1; dy <= 1; dy++) {
@@ -602,6 +609,7 @@ fn other(@builtin(global_invocation_id) id: vec3<u32>) {
                     }
                     let r = sqrt(r2);
                     let mj = xw[j].w;
+                    fluid_n++;
                     if (P.gamma > 0.0) {
                         let kij = 2.0 * P.rho0 / (rho[i] + rho[j]);
                         var t = normals[i].xyz - normals[j].xyz;
@@ -624,6 +632,7 @@ fn other(@builtin(global_invocation_id) id: vec3<u32>) {
                         continue;
                     }
                     let r = sqrt(r2);
+                    solid_n++;
                     if (P.beta > 0.0 && r > 1e-9 * P.h) {
                         adhesion += xib * (b.w * scale * adhesion_shape(r / P.h) / r);
                     }
@@ -645,7 +654,15 @@ fn other(@builtin(global_invocation_id) id: vec3<u32>) {
     if (P.nu > 0.0) {
         a += (visc + viscb + wall_drag(x, v)) * (10.0 * P.nu);
     }
-    aw[i] = vec4<f32>(a * step_dt.x, 0.0);
+    let dt = step_dt.x;
+    var after = v + a * dt;
+    // Contact-line friction on a film touching the solid (the CPU's `film_weight`).
+    let touching = solid_n > 0u || any(wgrad[i].xyz != vec3<f32>(0.0));
+    if (P.friction > 0.0 && touching) {
+        let w = clamp((FILM_FULL * P.full - f32(fluid_n)) / (FILM_SPAN * P.full), 0.0, 1.0);
+        after = after / (1.0 + dt * P.friction * w);
+    }
+    aw[i] = vec4<f32>(after - v, 0.0);
 }
 
 @compute @workgroup_size(64)

@@ -83,6 +83,12 @@ pub struct DivergenceFree {
     /// the fraction c towards its neighbours' kernel average; stable at any step, so the
     /// step is limited by the velocity CFL only. 0 turns it off.
     pub xsph: f32,
+    /// Contact-line friction k, 1/s: a water particle within the support of the solid (ice
+    /// samples, floors, walls) whose neighbourhood is at most a monolayer is slowed as
+    /// `v <- v / (1 + dt k w)`, `w` rising from 0 at 41% of a full neighbourhood to 1 at 30%
+    /// ([`crate::water::dfsph::film_weight`]). A stand-in for the wall stress of a film
+    /// thinner than one spacing (docs/water.md); 0 turns it off.
+    pub contact_friction: f32,
 }
 
 impl Default for DivergenceFree {
@@ -95,6 +101,7 @@ impl Default for DivergenceFree {
             surface_tension: 0.1,
             adhesion: 0.01,
             xsph: 0.0,
+            contact_friction: 0.0,
         }
     }
 }
@@ -133,6 +140,7 @@ impl StageType for SphFluid {
         ParamDoc::new("pressure.DivergenceFree.surface_tension", "m^4/(kg s^2)", "surface tension gamma of Akinci et al. (2013), cohesion and curvature; 0 = off (docs/water.md: 0.1 is water's at 5-6 mm spacing only)").range(0.0, 10.0),
         ParamDoc::new("pressure.DivergenceFree.adhesion", "m^4/(kg s^2)", "adhesion beta of Akinci et al. (2013), towards the ice and the walls; 0 = off").range(0.0, 10.0),
         ParamDoc::new("pressure.DivergenceFree.xsph", "-", "XSPH velocity smoothing c: the share each velocity moves towards its neighbours' average per substep; 0 = off").range(0.0, 1.0),
+        ParamDoc::new("pressure.DivergenceFree.contact_friction", "1/s", "contact-line friction k on water touching the solid in a film at most one particle thick, v <- v / (1 + dt k w); a stand-in (docs/water.md: 20 keeps a free puddle one sheet); 0 = off").range(0.0, 1000.0),
     ];
 }
 
@@ -225,6 +233,11 @@ impl Stage for SphFluid {
                 Self::PARAMS,
                 "pressure.DivergenceFree.adhesion",
                 d.adhesion as f64,
+            );
+            c.param(
+                Self::PARAMS,
+                "pressure.DivergenceFree.contact_friction",
+                d.contact_friction as f64,
             );
         }
         c.finish()
