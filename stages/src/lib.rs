@@ -8,6 +8,7 @@
 pub mod baseline;
 pub mod heat;
 pub mod measure;
+pub mod mpm;
 pub mod phase;
 pub mod render;
 pub mod setup;
@@ -43,6 +44,10 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<measure::water_probe::WaterProbe>(Origin::Builtin)?;
     r.register::<render::povray_export::PovrayExport>(Origin::Builtin)?;
     r.register::<render::ray_tracer::RayTracer>(Origin::Builtin)?;
+
+    r.register::<mpm::seed::MpmSeed>(Origin::Builtin)?;
+    r.register::<mpm::motion::MpmMotion>(Origin::Builtin)?;
+    r.register::<mpm::heat::MpmHeat>(Origin::Builtin)?;
 
     Ok(())
 }

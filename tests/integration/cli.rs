@@ -240,7 +240,10 @@ fn every_shipped_scene_checks() {
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|| root().join("../shared/models"));
     let mut n = 0;
-    for entry in std::fs::read_dir(root().join("configs")).unwrap() {
+    let entries = ["configs", "configs/mpm"]
+        .iter()
+        .flat_map(|d| std::fs::read_dir(root().join(d)).unwrap());
+    for entry in entries {
         let p = entry.unwrap().path();
         if p.extension().is_some_and(|e| e == "ron") {
             let text = std::fs::read_to_string(&p).unwrap();

@@ -247,7 +247,7 @@ impl Stage for Voxelize {
 }
 
 /// Lattice cells whose centres lie inside an object.
-fn object_cells(
+pub(crate) fn object_cells(
     lat: &Lattice,
     obj: &icemelt_framework::scene::Object,
     paths: &icemelt_framework::Paths,

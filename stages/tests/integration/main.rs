@@ -4,6 +4,7 @@ mod conduction;
 #[cfg(feature = "gpu")]
 mod gpu;
 mod melt_rate;
+mod mpm;
 mod parsers;
 mod radiation;
 mod render;
