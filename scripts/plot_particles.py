@@ -43,7 +43,7 @@ def main():
                         label=f"ice ({(phase == 0).sum()})")
         ax.set_aspect("equal")
         ax.set_title(f.split("/")[-1], fontsize=9)
-        ax.legend(fontsize=7, loc="upper right")
+        ax.legend(fontsize=7, loc="lower right" if x[:, 1].max() - x[:, 1].min() < 0.3 * (x[:, 0].max() - x[:, 0].min()) else "upper right")
         ax.set_xlabel("x (m)")
     axes[0][0].set_ylabel("y (m)")
     fig.tight_layout()

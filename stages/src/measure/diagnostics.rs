@@ -80,7 +80,11 @@ impl Diagnostics {
             let tp = compensated::value(temp[p], temp_lo[p]);
             t.t_range = (t.t_range.0.min(tp), t.t_range.1.max(tp));
             if phase[p] == ICE {
-                let mat = &objects[object[p] as usize].material;
+                // Ice frozen from water in a scene without objects (MPM) has water's ice.
+                let fallback = icemelt_framework::scene::Material::default();
+                let mat = objects
+                    .get(object[p] as usize)
+                    .map_or(&fallback, |o| &o.material);
                 t.ice_particles += 1;
                 let v = compensated::value(volume[p], volume_lo[p]);
                 t.ice_m3 += v;

@@ -10,8 +10,10 @@
 //! 2. the implicit step `C_i (T'_i - T_i) / dt = sum_j G_ij (T'_j - T'_i) + H_i (T_air - T'_i)`
 //!    over the nodes with capacity, `G_ij = dx k_ij` between face neighbours (harmonic mean of
 //!    the conductivities), and the air's exchange `H_i = h dx^2` per face of a filled node
-//!    (`phi >= 1/2`) towards an empty one (`phi < 1/2`) that lies in the domain, above every
-//!    floor and below every ceiling (floors, ceilings and domain walls are insulating).
+//!    (`phi >= 1/2`) towards an empty one (`phi < 1/2`) in the open; from each node's face
+//!    towards a floor, table or ceiling with a `temperature`, its contact exchange
+//!    `h_c min(phi_i, 1) dx^2 (T_plane - T'_i)`; the domain's walls and adiabatic planes insulate (a neighbour node within half
+//!    a cell of a wall or plane counts as beyond it).
 //!    Conjugate gradients, Jacobi-preconditioned, in f64, to a relative residual of
 //!    `tolerance`;
 //! 3. grid to particle: each particle receives `dQ_p = m_p c_p sum_i w_ip (T'_i - T_i)`,
@@ -394,22 +396,28 @@ impl Stage for MpmHeat {
         let mut links = vec![];
         let air = &world.air;
         let h_air = air.coefficient as f64 * (dx as f64).powi(2);
-        let open_air = |p: Vec3| -> bool {
-            if p.cmplt(world.domain.min).any() || p.cmpgt(world.domain.max).any() {
-                return false;
-            }
-            !world.planes.iter().any(|pl| {
+        let half = 0.5 * dx;
+        // The plane whose solid side holds `p`, `margin` (m) counted as solid.
+        let plane_at = |p: Vec3, margin: f32| {
+            world.planes.iter().find(|pl| {
                 let inside = pl
                     .rect
                     .is_none_or(|(a, b)| p.x >= a.x && p.x <= b.x && p.z >= a.y && p.z <= b.y);
                 inside
                     && match pl.facing {
-                        Facing::Up => p.y < pl.height,
-                        Facing::Down => p.y > pl.height,
+                        Facing::Up => p.y < pl.height + margin,
+                        Facing::Down => p.y > pl.height - margin,
                     }
             })
         };
-        let mut exposed_area = 0.0f64;
+        // Whether a node's neighbour at `p` is in the open air (not within half a cell of a
+        // plane or the domain's walls).
+        let open = |p: Vec3| -> bool {
+            plane_at(p, half).is_none()
+                && !(p.cmplt(world.domain.min + Vec3::splat(half)).any()
+                    || p.cmpgt(world.domain.max - Vec3::splat(half)).any())
+        };
+        let (mut exposed_area, mut contact_area) = (0.0f64, 0.0f64);
         for (u, &l) in nodes.iter().enumerate() {
             let [i, j, kk] = coords[l];
             for axis in 0..3 {
@@ -436,12 +444,43 @@ impl Stage for MpmHeat {
                             }
                         }
                     }
-                    if self.air && filled(l) && !nl.is_some_and(filled) {
-                        let p = grid.node(c[0] as usize, c[1] as usize, c[2] as usize);
-                        if c.iter().all(|&q| q >= 0) && open_air(p) {
-                            diag[u] += h_air / 1.0;
+                    if !c.iter().all(|&q| q >= 0) {
+                        continue;
+                    }
+                    let p = grid.node(c[0] as usize, c[1] as usize, c[2] as usize);
+                    let face = (dx as f64).powi(2);
+                    let here = grid.node(i, j, kk);
+                    if open(p) {
+                        if self.air && filled(l) && !nl.is_some_and(filled) {
+                            diag[u] += h_air;
                             b[u] += h_air * air.temperature as f64;
-                            exposed_area += (dx as f64).powi(2);
+                            exposed_area += face;
+                        }
+                    }
+                    // Contact: from the lowest node layer not inside a plane with a
+                    // temperature, through its face towards the plane. Its area is the face's
+                    // times how full the node one further from the plane is (a node on the
+                    // plane is half in the solid, and the water rests off it by part of a
+                    // cell; at the domain's walls a node is half in the domain): the area
+                    // under a layer counts whole.
+                    let strict = 0.25 * dx;
+                    if let (Some(pl), None) = (plane_at(p, -strict), plane_at(here, -strict)) {
+                        if let Some(t) = pl.temperature {
+                            let h = pl.contact_coefficient as f64;
+                            let up = [i as i64, j as i64, kk as i64];
+                            let mut o = up;
+                            o[axis] -= dir;
+                            let full =
+                                if (0..3).all(|a| o[a] >= lo[a] as i64 && o[a] <= hi[a] as i64) {
+                                    sums[bins.local(o[0] as usize, o[1] as usize, o[2] as usize)].2
+                                        / cell
+                                } else {
+                                    0.0
+                                };
+                            let a = face * (2.0 * sums[l].2 / cell).max(full).min(1.0);
+                            diag[u] += h * a;
+                            b[u] += h * a * t as f64;
+                            contact_area += a;
                         }
                     }
                 }
@@ -548,6 +587,7 @@ impl Stage for MpmHeat {
         ctx.record_sum("mpm_melted", melted as f64);
         ctx.record_sum("mpm_frozen", frozen as f64);
         ctx.record_max("mpm_exposed_area_m2", exposed_area);
+        ctx.record_max("mpm_contact_area_m2", contact_area);
         Ok(())
     }
 }

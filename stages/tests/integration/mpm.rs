@@ -247,3 +247,74 @@ fn a_run_is_the_same_on_one_and_two_threads() {
     let (a, b) = (run(1), run(2));
     assert!(a == b, "one and two threads differ");
 }
+
+/// A 7.5 mm layer of 5 C water on a plate at -20 C (contact 200 W/(m^2 K)), 2.5 mm particles,
+/// 800 s of heat.
+const REFREEZE: &str = r#"(
+    frames: 50, frame_time: 0.0333333, substeps: 1, thermal_speedup: 480.0,
+    domain: (min: (0.0, 0.0, 0.0), max: (0.03, 0.02, 0.03)),
+    objects: [],
+    planes: [(height: 0.0, temperature: Some(253.15), contact_coefficient: 200.0)],
+    air: (temperature: 278.15, coefficient: 10.0),
+    effects: ["mpm_motion", "mpm_heat", "drops"],
+    stages: [
+        (type: "WaterBlock", params: (min: (0.0, 0.0, 0.0), max: (0.03, 0.0075, 0.03), spacing: 0.0025, temperature: 278.15)),
+        (type: "MpmHeat"),
+        (type: "MpmMotion"),
+        (type: "Diagnostics"),
+    ],
+)"#;
+
+#[test]
+fn water_on_a_cold_plate_freezes_and_releases_the_latent_heat_it_should() {
+    let mut s = sim(REFREEZE);
+    let (mut absorbed, mut balance, mut converted) = (0.0, 0.0, 0.0);
+    let (mut ice, mut contact) = (0.0, 0.0);
+    for _ in 0..50 {
+        let r = s.step().unwrap();
+        absorbed = r.get("energy_absorbed_J").unwrap();
+        balance = r.get("energy_balance_J").unwrap();
+        converted = r.get("latent_converted_J").unwrap();
+        ice = r.get("ice_particles").unwrap();
+        contact = r.get("mpm_contact_area_m2").unwrap();
+    }
+    let m = 1000.0f64 * 0.0025f64.powi(3);
+    let p = particles(&s);
+    let n = p.x.len() as f64;
+    eprintln!(
+        "{ice} of {n} particles frozen, latent {converted:.3} J, absorbed {absorbed:.3} J, balance {balance:.2e} J, contact area {contact:.3e} m^2"
+    );
+    // The plate's contact is its area under the water (the nodes at the walls by their fill).
+    assert!(
+        (contact / (0.03 * 0.03) - 1.0).abs() < 0.05,
+        "contact area {contact}"
+    );
+    // Part of the layer froze, from the plate up.
+    assert!(ice > 0.1 * n && ice < n, "{ice} of {n} frozen");
+    // Frozen from the plate up: the ice lies lower than the water on average (the layer is
+    // 1.5 cells thick, so the front is not resolved within it).
+    let mean_y = |phase: u32| {
+        let ys: Vec<f32> = (0..p.x.len())
+            .filter(|&i| p.phase[i] == phase)
+            .map(|i| p.x[i].y)
+            .collect();
+        ys.iter().sum::<f32>() / ys.len() as f32
+    };
+    let (ice_y, water_y) = (mean_y(0), mean_y(1));
+    eprintln!("mean height: ice {ice_y} m, water {water_y} m");
+    assert!(ice_y < water_y, "ice at {ice_y} m, water at {water_y} m");
+    // Each frozen particle released m L, booked as converted latent heat; the heat drawn out
+    // (negative absorbed) is the water's sensible heat and that latent heat; the balance closes.
+    assert!(
+        (converted + ice * m * 333.5e3).abs() < 1e-6 * converted.abs(),
+        "converted {converted} J for {ice} frozen particles"
+    );
+    assert!(
+        absorbed < converted,
+        "absorbed {absorbed} J, latent {converted} J"
+    );
+    assert!(
+        balance.abs() <= 1e-6 * absorbed.abs(),
+        "balance {balance} of {absorbed} J"
+    );
+}
