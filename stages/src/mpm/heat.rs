@@ -450,12 +450,10 @@ impl Stage for MpmHeat {
                     let p = grid.node(c[0] as usize, c[1] as usize, c[2] as usize);
                     let face = (dx as f64).powi(2);
                     let here = grid.node(i, j, kk);
-                    if open(p) {
-                        if self.air && filled(l) && !nl.is_some_and(filled) {
-                            diag[u] += h_air;
-                            b[u] += h_air * air.temperature as f64;
-                            exposed_area += face;
-                        }
+                    if open(p) && self.air && filled(l) && !nl.is_some_and(filled) {
+                        diag[u] += h_air;
+                        b[u] += h_air * air.temperature as f64;
+                        exposed_area += face;
                     }
                     // Contact: from the lowest node layer not inside a plane with a
                     // temperature, through its face towards the plane. Its area is the face's
