@@ -301,11 +301,7 @@ impl Stage for MpmHeat {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        if ctx.is_empty() {
-            Activity::Skip("no particles")
-        } else {
-            Activity::Run
-        }
+        when_particles(ctx)
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {

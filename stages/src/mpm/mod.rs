@@ -23,7 +23,7 @@ pub mod seed;
 mod tests;
 
 use icemelt_framework::glam::{Mat3, Vec3};
-use icemelt_framework::Field;
+use icemelt_framework::{Activity, Field, StageCtx, StageError};
 use rayon::prelude::*;
 
 use crate::support::constants::RHO_WATER;
@@ -72,6 +72,57 @@ pub const VOLUME_RATIO: Field<f32> = Field::f32(
     "MPM water: volume ratio J = V / V0 (density rho_water / J)",
     1.0,
 );
+
+/// An MPM stage's activity: it skips a store without particles.
+pub fn when_particles(ctx: &StageCtx<'_>) -> Activity {
+    if ctx.is_empty() {
+        Activity::Skip("no particles")
+    } else {
+        Activity::Run
+    }
+}
+
+/// The 3 x 3 matrices held as three column fields (`F` or `C`); an all-zero matrix (a
+/// particle laid down without one) reads as `empty`.
+pub fn read_columns(
+    ctx: &StageCtx<'_>,
+    cols: [&Field<Vec3>; 3],
+    empty: Mat3,
+) -> Result<Vec<Mat3>, StageError> {
+    let (a, b, c) = (ctx.read(cols[0])?, ctx.read(cols[1])?, ctx.read(cols[2])?);
+    Ok((0..a.len())
+        .map(|p| {
+            let m = Mat3::from_cols(a[p], b[p], c[p]);
+            if m == Mat3::ZERO {
+                empty
+            } else {
+                m
+            }
+        })
+        .collect())
+}
+
+/// Writes `m` into three column fields.
+pub fn write_columns(
+    ctx: &mut StageCtx<'_>,
+    cols: [&Field<Vec3>; 3],
+    m: &[Mat3],
+) -> Result<(), StageError> {
+    let (mut a, mut b, mut c) = (
+        ctx.write(cols[0])?,
+        ctx.write(cols[1])?,
+        ctx.write(cols[2])?,
+    );
+    for (p, m) in m.iter().enumerate() {
+        (a[p], b[p], c[p]) = (m.x_axis, m.y_axis, m.z_axis);
+    }
+    Ok(())
+}
+
+/// The deformation gradient's columns.
+pub const DEFORMATION: [&Field<Vec3>; 3] = [&DEFORMATION_X, &DEFORMATION_Y, &DEFORMATION_Z];
+/// The affine velocity's columns.
+pub const AFFINE: [&Field<Vec3>; 3] = [&AFFINE_X, &AFFINE_Y, &AFFINE_Z];
 
 /// A particle's rest volume, m^3: its mass over its phase's density.
 pub fn rest_volume(mass: f32, phase: u32, ice_density: f32) -> f32 {

@@ -429,11 +429,7 @@ impl Stage for MpmMotion {
     }
 
     fn activity(&self, ctx: &StageCtx<'_>) -> Activity {
-        if ctx.is_empty() {
-            Activity::Skip("no particles")
-        } else {
-            Activity::Run
-        }
+        when_particles(ctx)
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
@@ -447,16 +443,6 @@ impl Stage for MpmMotion {
                 ctx.read(&PHASE)?,
                 ctx.read(&OBJECT)?,
             );
-            let (fx, fy, fz) = (
-                ctx.read(&DEFORMATION_X)?,
-                ctx.read(&DEFORMATION_Y)?,
-                ctx.read(&DEFORMATION_Z)?,
-            );
-            let (cx, cy, cz) = (
-                ctx.read(&AFFINE_X)?,
-                ctx.read(&AFFINE_Y)?,
-                ctx.read(&AFFINE_Z)?,
-            );
             let j = ctx.read(&VOLUME_RATIO)?;
             let n = x.len();
             State {
@@ -467,20 +453,9 @@ impl Stage for MpmMotion {
                     .map(|p| rest_volume(m[p], ph[p], ice_density(objects, ob[p])))
                     .collect(),
                 ice: ph.iter().map(|&p| p == ICE).collect(),
-                f: (0..n)
-                    .map(|p| {
-                        // A particle that has never moved holds zeros (the field's default).
-                        let f = Mat3::from_cols(fx[p], fy[p], fz[p]);
-                        if f == Mat3::ZERO {
-                            Mat3::IDENTITY
-                        } else {
-                            f
-                        }
-                    })
-                    .collect(),
-                c: (0..n)
-                    .map(|p| Mat3::from_cols(cx[p], cy[p], cz[p]))
-                    .collect(),
+                // A particle laid down without F (water) reads as at rest.
+                f: read_columns(ctx, DEFORMATION, Mat3::IDENTITY)?,
+                c: read_columns(ctx, AFFINE, Mat3::ZERO)?,
                 j: j.to_vec(),
             }
         };
@@ -535,26 +510,8 @@ impl Stage for MpmMotion {
             x.copy_from_slice(&s.x);
         }
         ctx.write(&VELOCITY)?.copy_from_slice(&s.v);
-        {
-            let (mut fx, mut fy, mut fz) = (
-                ctx.write(&DEFORMATION_X)?,
-                ctx.write(&DEFORMATION_Y)?,
-                ctx.write(&DEFORMATION_Z)?,
-            );
-            for (p, f) in s.f.iter().enumerate() {
-                (fx[p], fy[p], fz[p]) = (f.x_axis, f.y_axis, f.z_axis);
-            }
-        }
-        {
-            let (mut cx, mut cy, mut cz) = (
-                ctx.write(&AFFINE_X)?,
-                ctx.write(&AFFINE_Y)?,
-                ctx.write(&AFFINE_Z)?,
-            );
-            for (p, c) in s.c.iter().enumerate() {
-                (cx[p], cy[p], cz[p]) = (c.x_axis, c.y_axis, c.z_axis);
-            }
-        }
+        write_columns(ctx, DEFORMATION, &s.f)?;
+        write_columns(ctx, AFFINE, &s.c)?;
         ctx.write(&VOLUME_RATIO)?.copy_from_slice(&s.j);
         {
             let (mut rho, mut pr) = (ctx.write(&DENSITY)?, ctx.write(&PRESSURE)?);

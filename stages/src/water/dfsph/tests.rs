@@ -582,6 +582,36 @@ fn a_drop_on_a_floor_spreads_and_comes_to_rest() {
     assert!(top < 2.0 * r * s, "the drop is {top} m high");
 }
 
+/// A puddle's measures after a run: its radius about the drop's centre `c` (the farthest
+/// particle's far side, m), the radius a real puddle of its volume has at 3.8 and 2.7 mm
+/// thickness (contact angles 90 and 60 degrees), its pieces (links under 1.5 spacings) and its
+/// top, m.
+struct Puddle {
+    radius: f32,
+    real: (f32, f32),
+    parts: Vec<usize>,
+    top: f32,
+    volume: f64,
+}
+
+fn puddle(tank: &Tank, c: Vec3, s: f32) -> Puddle {
+    let volume = tank.x.len() as f64 * (s as f64).powi(3);
+    let radius = tank
+        .x
+        .iter()
+        .map(|p| ((p.x - c.x).powi(2) + (p.z - c.z).powi(2)).sqrt())
+        .fold(0.0f32, f32::max)
+        + 0.5 * s;
+    let real = |thick: f64| (volume / (std::f64::consts::PI * thick)).sqrt() as f32;
+    Puddle {
+        radius,
+        real: (real(3.8e-3), real(2.7e-3)),
+        parts: pieces(&tank.x, 1.5 * s),
+        top: tank.x.iter().fold(0.0f32, |a, p| a.max(p.y)),
+        volume,
+    }
+}
+
 /// The pieces the particles at `x` make when those closer than `link` (m) are joined, largest
 /// first (union-find over all pairs).
 fn pieces(x: &[Vec3], link: f32) -> Vec<usize> {
@@ -621,17 +651,13 @@ fn a_viscous_drop_on_a_floor_pools_into_one_sheet_of_a_real_puddles_radius() {
     let (mut tank, c, s, _) = drop_on_a_floor(1e-3);
     let n = tank.x.len();
     tank.run(3.0);
-    let volume = n as f64 * (s as f64).powi(3);
-    let radius = tank
-        .x
-        .iter()
-        .map(|p| ((p.x - c.x).powi(2) + (p.z - c.z).powi(2)).sqrt())
-        .fold(0.0f32, f32::max)
-        + 0.5 * s;
-    let puddle = |thick: f64| (volume / (std::f64::consts::PI * thick)).sqrt() as f32;
-    let (lo, hi) = (puddle(3.8e-3), puddle(2.7e-3));
-    let parts = pieces(&tank.x, 1.5 * s);
-    let top = tank.x.iter().fold(0.0f32, |a, p| a.max(p.y));
+    let Puddle {
+        radius,
+        real: (lo, hi),
+        parts,
+        top,
+        volume,
+    } = puddle(&tank, c, s);
     let mut rho: Vec<f32> = tank.rho.iter().map(|r| r / 1000.0).collect();
     rho.sort_by(f32::total_cmp);
     eprintln!(
@@ -665,17 +691,13 @@ fn a_drop_at_the_default_viscosity_with_contact_friction_pools_into_one_sheet() 
         tank.friction = FRICTION;
         let n = tank.x.len();
         tank.run(3.0);
-        let volume = n as f64 * (s as f64).powi(3);
-        let radius = tank
-            .x
-            .iter()
-            .map(|p| ((p.x - c.x).powi(2) + (p.z - c.z).powi(2)).sqrt())
-            .fold(0.0f32, f32::max)
-            + 0.5 * s;
-        let puddle = |thick: f64| (volume / (std::f64::consts::PI * thick)).sqrt() as f32;
-        let (lo, hi) = (puddle(3.8e-3), puddle(2.7e-3));
-        let parts = pieces(&tank.x, 1.5 * s);
-        let top = tank.x.iter().fold(0.0f32, |a, p| a.max(p.y));
+        let Puddle {
+            radius,
+            real: (lo, hi),
+            parts,
+            top,
+            volume,
+        } = puddle(&tank, c, s);
         eprintln!(
             "{n} particles ({:.1} mL): {} pieces (largest {:?}), radius {radius:.4} m (a real puddle: {lo:.4} to {hi:.4}), top {top:.4} m, ke {:.1e} J/kg",
             volume * 1e6,
