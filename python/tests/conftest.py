@@ -81,8 +81,9 @@ def small_scene(tmp_path):
 
 @pytest.fixture(scope="session")
 def hair_dryer_plugin() -> str:
-    """The Rust hair-dryer plugin, built in release like the wheel (ICEMELT_HAIR_DRYER, else
-    built here with cargo)."""
+    """The Rust hair-dryer plugin: ICEMELT_HAIR_DRYER (the Rust test suite passes the one it
+    built), else built here with cargo in release. A debug build loads as well: the plugin
+    check compares the rustc and framework versions, not the profile."""
     env = os.environ.get("ICEMELT_HAIR_DRYER")
     if env:
         return env

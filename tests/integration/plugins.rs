@@ -10,8 +10,13 @@ use icemelt::framework::glam::Vec3;
 use icemelt::SceneSource;
 
 /// Builds the plugin crates once (`cargo test` does not build a cdylib member by itself), in
-/// the workspace's target directory so the framework is not compiled twice; returns the
-/// directory of the libraries.
+/// the workspace's target directory; returns the directory of the libraries.
+///
+/// It builds the whole workspace's libraries and tests, not just the plugins: cargo unifies
+/// features over the packages and targets it is asked for, so only this selection resolves
+/// the framework and the stages exactly as `cargo test --workspace` did. Everything but the
+/// plugin libraries is then already fresh (seconds); `-p` with the plugins alone would
+/// compile the framework and the stages a second time (minutes on two cores).
 fn plugin_dir() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
@@ -22,16 +27,9 @@ fn plugin_dir() -> &'static Path {
             .args([
                 "build",
                 "--quiet",
-                "-p",
-                "icemelt-plugin-hair-dryer",
-                "-p",
-                "icemelt-fixture-panicking",
-                "-p",
-                "icemelt-fixture-wrong-interface",
-                "-p",
-                "icemelt-fixture-not-a-plugin",
-                "-p",
-                "icemelt-fixture-plain-integer",
+                "--workspace",
+                "--lib",
+                "--tests",
                 "--target-dir",
             ])
             .arg(&target)
@@ -42,7 +40,8 @@ fn plugin_dir() -> &'static Path {
     })
 }
 
-fn lib(name: &str) -> PathBuf {
+/// The path of the plugin library `name` (file stem without the platform prefix), built once.
+pub(crate) fn lib(name: &str) -> PathBuf {
     plugin_dir().join(format!(
         "{}{name}{}",
         std::env::consts::DLL_PREFIX,

@@ -44,6 +44,12 @@ fn the_python_suite_passes_on_the_package_built_from_this_checkout() {
             "python/tests",
         ])
         .env("ICEMELT_CLI", env!("CARGO_BIN_EXE_icemelt"))
+        // The plugin this binary's plugin tests built (debug): the suite would otherwise
+        // build it again in release, which compiles the stages once more.
+        .env(
+            "ICEMELT_HAIR_DRYER",
+            crate::plugins::lib("icemelt_plugin_hair_dryer"),
+        )
         .status()
         .expect("python3 runs");
     assert!(status.success(), "the Python suite failed (output above)");
