@@ -25,6 +25,17 @@ pub struct PaperRow {
     pub triangles: f64,
     /// ms per frame: heat transfer, phase transition, virtual-water transfer, motion, MC, total.
     pub ms: [f64; 6],
+    /// Whether our scene builds a surface (the paper's MC construction) to be timed: the
+    /// lattice strategies' scenes do; the MPM scenes have no surface stage yet.
+    pub surface: bool,
+}
+
+impl PaperRow {
+    /// The name `--only` selects it by: the scene file without `.ron`, `/` as `_` (`cube`,
+    /// `mpm_cube`).
+    pub fn key(&self) -> String {
+        self.scene.trim_end_matches(".ron").replace('/', "_")
+    }
 }
 
 /// The paper's Table 2 (the dragon row is run on the armadillo at the dragon's particle count).
@@ -36,6 +47,7 @@ pub const TABLE_2: [PaperRow; 4] = [
         water: 3348.5,
         triangles: 9190.6,
         ms: [12.24, 1.01, 0.57, 23.16, 29.54, 66.52],
+        surface: true,
     },
     PaperRow {
         name: "Sphere",
@@ -44,6 +56,7 @@ pub const TABLE_2: [PaperRow; 4] = [
         water: 3795.6,
         triangles: 6770.7,
         ms: [6.43, 0.98, 0.38, 15.99, 21.94, 45.72],
+        surface: true,
     },
     PaperRow {
         name: "Bunny",
@@ -52,6 +65,7 @@ pub const TABLE_2: [PaperRow; 4] = [
         water: 6211.6,
         triangles: 25777.0,
         ms: [33.25, 1.40, 1.15, 54.62, 124.54, 214.96],
+        surface: true,
     },
     PaperRow {
         name: "Dragon (armadillo)",
@@ -60,8 +74,33 @@ pub const TABLE_2: [PaperRow; 4] = [
         water: 17390.1,
         triangles: 35161.0,
         ms: [144.58, 3.87, 4.14, 263.81, 268.86, 685.26],
+        surface: true,
     },
 ];
+
+/// The MPM strategy (`configs/mpm/`) on the paper's cube and sphere, beside the same rows of
+/// Table 2. Its stages report as heat transfer (`MpmHeat`) and motion of particles
+/// (`MpmMotion`); it has no phase-transition, virtual-water or surface column, so its total is
+/// heat and motion only.
+pub const MPM_ROWS: [PaperRow; 2] = [
+    PaperRow {
+        name: "Cube (MPM)",
+        scene: "mpm/cube.ron",
+        surface: false,
+        ..TABLE_2[0]
+    },
+    PaperRow {
+        name: "Sphere (MPM)",
+        scene: "mpm/sphere.ron",
+        surface: false,
+        ..TABLE_2[1]
+    },
+];
+
+/// Every benchmark row: Table 2's four, then the MPM strategy's two.
+pub fn rows() -> impl Iterator<Item = &'static PaperRow> {
+    TABLE_2.iter().chain(MPM_ROWS.iter())
+}
 
 /// Our report groups, in the order of the paper's columns.
 pub const GROUPS: [&str; 5] = [
@@ -98,9 +137,14 @@ pub fn run_on(
 ) -> Result<BenchRow, Error> {
     let registry = crate::registry();
     // The surface on every frame as in the paper (MC construction), but no file written.
+    let outputs = if row.surface {
+        r#"outputs=["surface_stats"]"#
+    } else {
+        "outputs=[]"
+    };
     let overrides = vec![
         format!("frames={frames}"),
-        r#"outputs=["surface_stats"]"#.to_string(),
+        outputs.to_string(),
         "output_every=1".to_string(),
     ];
     let mut sim = crate::prepare(

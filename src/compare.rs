@@ -1,7 +1,8 @@
-//! `icemelt compare A.ron B.ron`: runs two scenes with the same seed and reports them side by
-//! side: per-stage time, particle counts, mass and energy totals, and the paper's Fig. 6 claims
-//! as numbers (where the water appears, how smoothly the ice shrinks, how many water particles
-//! each method needs). Writes `compare.md`, `compare.json` and `compare.png`.
+//! `icemelt compare A.ron B.ron [C.ron ...]`: runs two or more scenes with the same seed and
+//! reports them side by side: per-stage time, particle counts, mass and energy totals, and the
+//! paper's Fig. 6 claims as numbers (where the water appears, how smoothly the ice shrinks, how
+//! many water particles each method needs). Writes `compare.md`, `compare.json` and
+//! `compare.png`. The sides are labelled A, B, C, ... in the order given; ratios are to A.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -240,11 +241,23 @@ pub struct Side {
 /// The whole comparison.
 #[derive(Clone, Debug, Serialize)]
 pub struct Comparison {
-    /// First scene.
-    pub a: Side,
-    /// Second scene.
-    pub b: Side,
+    /// The scenes in the order given (A, B, C, ...); at least two.
+    pub sides: Vec<Side>,
 }
+
+impl Comparison {
+    /// The label of side `i`: A, B, ..., Z, then S27, S28, ...
+    pub fn label(i: usize) -> String {
+        if i < 26 {
+            char::from(b'A' + i as u8).to_string()
+        } else {
+            format!("S{}", i + 1)
+        }
+    }
+}
+
+/// The least number of scenes a comparison takes.
+pub const LEAST_SCENES: usize = 2;
 
 /// Settings of a comparison.
 #[derive(Clone, Debug)]
@@ -253,7 +266,7 @@ pub struct CompareOptions {
     pub overrides: Vec<String>,
     /// Seed for both (default: the first scene's).
     pub seed: Option<u64>,
-    /// Directory for the two run directories and the report.
+    /// Directory for the run directories and the report.
     pub out_dir: PathBuf,
     /// Worker threads (for the manifests).
     pub threads: usize,
@@ -289,54 +302,65 @@ fn run_side(
     })
 }
 
-/// Runs both scenes with one seed and writes the report. Both are loaded and set up before
-/// either runs, so a bad second scene writes nothing.
+/// Runs the scenes with one seed and writes the report. All are loaded and set up before any
+/// runs, so a bad later scene writes nothing. Each run goes into a subdirectory named after its
+/// scene (`a_<name>`, `b_<name>`, ... when two scenes share a name).
 pub fn compare(
-    a: &Path,
-    b: &Path,
+    scenes: &[PathBuf],
     opts: &CompareOptions,
     progress: &mut dyn FnMut(&str, u32, u32),
 ) -> Result<Comparison, Error> {
+    if scenes.len() < LEAST_SCENES {
+        return Err(crate::framework::error::SceneError::Value {
+            file: "<compare>".into(),
+            field: "scenes".into(),
+            message: format!(
+                "compare takes at least {LEAST_SCENES} scenes, got {}",
+                scenes.len()
+            ),
+        }
+        .into());
+    }
     let registry = crate::registry();
     let seed = match opts.seed {
         Some(s) => s,
         None => {
-            crate::load(&SceneSource::File(a.into()), &opts.overrides, &registry)?
-                .scene
-                .seed
+            crate::load(
+                &SceneSource::File(scenes[0].clone()),
+                &opts.overrides,
+                &registry,
+            )?
+            .scene
+            .seed
         }
     };
     let mut overrides = opts.overrides.clone();
     overrides.push(format!("seed={seed}"));
-    let sim_a = crate::prepare(&SceneSource::File(a.into()), &overrides, &registry)?;
-    let sim_b = crate::prepare(&SceneSource::File(b.into()), &overrides, &registry)?;
-    let (name_a, name_b) = (sim_a.scene.name.clone(), sim_b.scene.name.clone());
-    let (dir_a, dir_b) = if name_a == name_b {
-        (format!("a_{name_a}"), format!("b_{name_b}"))
-    } else {
-        (name_a, name_b)
-    };
+    let sims = scenes
+        .iter()
+        .map(|p| crate::prepare(&SceneSource::File(p.clone()), &overrides, &registry))
+        .collect::<Result<Vec<_>, _>>()?;
+    let names: Vec<String> = sims.iter().map(|s| s.scene.name.clone()).collect();
+    let shared = |n: &String| names.iter().filter(|m| *m == n).count() > 1;
     let parent = RunDir::claim(&opts.out_dir)?;
-    let side_a = run_side(
-        sim_a,
-        &overrides,
-        &parent,
-        &opts.out_dir.join(dir_a),
-        opts.threads,
-        progress,
-    )?;
-    let side_b = run_side(
-        sim_b,
-        &overrides,
-        &parent,
-        &opts.out_dir.join(dir_b),
-        opts.threads,
-        progress,
-    )?;
-    let cmp = Comparison {
-        a: side_a,
-        b: side_b,
-    };
+    let mut sides = Vec::with_capacity(sims.len());
+    for (i, sim) in sims.into_iter().enumerate() {
+        let name = &names[i];
+        let dir = if shared(name) {
+            format!("{}_{name}", Comparison::label(i).to_lowercase())
+        } else {
+            name.clone()
+        };
+        sides.push(run_side(
+            sim,
+            &overrides,
+            &parent,
+            &opts.out_dir.join(dir),
+            opts.threads,
+            progress,
+        )?);
+    }
+    let cmp = Comparison { sides };
     write_report(&cmp, &parent)?;
     Ok(cmp)
 }
@@ -396,127 +420,146 @@ fn ratio(b: f64, a: f64) -> String {
 
 /// The side-by-side report as Markdown; `plot` says how the plot came out.
 pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
-    let (a, b) = (&cmp.a, &cmp.b);
-    let (pa, pb) = (&a.physics, &b.physics);
+    let sides = &cmp.sides;
+    let labels: Vec<String> = (0..sides.len()).map(Comparison::label).collect();
+    let ps: Vec<&Physics> = sides.iter().map(|x| &x.physics).collect();
     let mut s = String::new();
-    let _ = writeln!(s, "# {} vs {}\n", a.scene, b.scene);
+    let names: Vec<&str> = sides.iter().map(|x| x.scene.as_str()).collect();
+    let _ = writeln!(s, "# {}\n", names.join(" vs "));
+    let frames: Vec<String> = sides.iter().map(|x| x.frames.to_string()).collect();
     let _ = writeln!(
         s,
-        "Same seed ({}), {} and {} frames. A = `{}`, B = `{}`. Runs: `{}`, `{}`.\n",
-        a.seed,
-        a.frames,
-        b.frames,
-        a.scene_file,
-        b.scene_file,
-        a.run_dir.display(),
-        b.run_dir.display()
+        "Same seed ({}), {} frames.\n",
+        sides[0].seed,
+        frames.join(", ")
     );
-    let _ = writeln!(s, "## Where the water appears (Fig. 6)\n");
-    let _ = writeln!(s, "| | A: {} | B: {} |", a.scene, b.scene);
-    let _ = writeln!(s, "|---|---:|---:|");
-    let row = |s: &mut String, name: &str, x: String, y: String| {
-        let _ = writeln!(s, "| {name} | {x} | {y} |");
+    let _ = writeln!(s, "| side | scene | file | run |\n|---|---|---|---|");
+    for (l, x) in labels.iter().zip(sides) {
+        let _ = writeln!(
+            s,
+            "| {l} | {} | `{}` | `{}` |",
+            x.scene,
+            x.scene_file,
+            x.run_dir.display()
+        );
+    }
+    s.push('\n');
+    // A table header: the first column's title, then one column per side (and, with
+    // `ratios`, one per side after A: its value over A's).
+    let header = |s: &mut String, first: &str, named: bool, ratios: bool| {
+        let mut h = if first.is_empty() {
+            String::from("\n| |")
+        } else {
+            format!("\n| {first} |")
+        };
+        let mut rule = String::from("|---|");
+        for (l, x) in labels.iter().zip(sides) {
+            if named {
+                let _ = write!(h, " {l}: {} |", x.scene);
+            } else {
+                let _ = write!(h, " {l} |");
+            }
+            rule.push_str("---:|");
+        }
+        if ratios {
+            for l in &labels[1..] {
+                let _ = write!(h, " {l} / A |");
+                rule.push_str("---:|");
+            }
+        }
+        let _ = writeln!(s, "{h}\n{rule}");
     };
+    let row = |s: &mut String, name: &str, cells: Vec<String>| {
+        let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
+    };
+    let each = |f: &dyn Fn(&Physics) -> String| ps.iter().map(|p| f(p)).collect::<Vec<_>>();
     let pct = |x: f64| percent(x, 1);
+    let _ = writeln!(s, "## Where the water appears (Fig. 6)");
+    header(&mut s, "", true, false);
     row(
         &mut s,
         "water particles born",
-        format!("{:.0}", pa.water_born),
-        format!("{:.0}", pb.water_born),
+        each(&|p| format!("{:.0}", p.water_born)),
     );
     row(
         &mut s,
         "born within one voxel of the floor",
-        pct(pa.share_born_at_floor),
-        pct(pb.share_born_at_floor),
+        each(&|p| pct(p.share_born_at_floor)),
     );
     row(
         &mut s,
         "born on the faces above it",
-        pct(1.0 - pa.share_born_at_floor),
-        pct(1.0 - pb.share_born_at_floor),
+        each(&|p| pct(1.0 - p.share_born_at_floor)),
     );
-    let _ = writeln!(s, "\n## How smoothly the ice shrinks\n");
-    let _ = writeln!(s, "| | A | B |\n|---|---:|---:|");
-    row(
-        &mut s,
-        "ice melted",
-        pct(pa.melted_fraction),
-        pct(pb.melted_fraction),
-    );
+    let _ = writeln!(s, "\n## How smoothly the ice shrinks");
+    header(&mut s, "", false, false);
+    row(&mut s, "ice melted", each(&|p| pct(p.melted_fraction)));
     row(
         &mut s,
         "largest one-frame loss (of initial volume)",
-        percent(pa.largest_frame_loss, 3),
-        percent(pb.largest_frame_loss, 3),
+        each(&|p| percent(p.largest_frame_loss, 3)),
     );
     row(
         &mut s,
         "mean loss per melting frame",
-        percent(pa.mean_frame_loss, 3),
-        percent(pb.mean_frame_loss, 3),
+        each(&|p| percent(p.mean_frame_loss, 3)),
     );
     row(
         &mut s,
         "largest / mean (1 = even)",
-        number(pa.loss_burstiness, 1),
-        number(pb.loss_burstiness, 1),
+        each(&|p| number(p.loss_burstiness, 1)),
     );
     row(
         &mut s,
         "frames losing ice",
-        pa.frames_losing_ice.to_string(),
-        pb.frames_losing_ice.to_string(),
+        each(&|p| p.frames_losing_ice.to_string()),
     );
-    let _ = writeln!(s, "\n## Particles and what they cost\n");
-    let _ = writeln!(s, "| | A | B | B / A |\n|---|---:|---:|---:|");
-    let row3 = |s: &mut String, name: &str, x: f64, y: f64, prec: usize| {
-        let _ = writeln!(s, "| {name} | {x:.prec$} | {y:.prec$} | {} |", ratio(y, x));
+    let _ = writeln!(s, "\n## Particles and what they cost");
+    header(&mut s, "", false, true);
+    let with_ratios = |s: &mut String, name: &str, xs: Vec<f64>, prec: usize| {
+        let mut cells: Vec<String> = xs.iter().map(|x| format!("{x:.prec$}")).collect();
+        cells.extend(xs[1..].iter().map(|&y| ratio(y, xs[0])));
+        row(s, name, cells);
     };
-    row3(
+    let of = |f: &dyn Fn(&Side) -> f64| sides.iter().map(f).collect::<Vec<_>>();
+    with_ratios(
         &mut s,
         "ice particles at the start",
-        pa.ice_particles_initial,
-        pb.ice_particles_initial,
+        of(&|x| x.physics.ice_particles_initial),
         0,
     );
-    row3(
+    with_ratios(
         &mut s,
         "ice particles at the end",
-        pa.ice_particles_final,
-        pb.ice_particles_final,
+        of(&|x| x.physics.ice_particles_final),
         0,
     );
-    row3(
+    with_ratios(
         &mut s,
         "water particles, mean",
-        pa.water_particles_mean,
-        pb.water_particles_mean,
+        of(&|x| x.physics.water_particles_mean),
         1,
     );
-    row3(
+    with_ratios(
         &mut s,
         "water particles, peak",
-        pa.water_particles_peak,
-        pb.water_particles_peak,
+        of(&|x| x.physics.water_particles_peak),
         0,
     );
-    row3(
+    with_ratios(
         &mut s,
         "water particles at the end",
-        pa.water_particles_final,
-        pb.water_particles_final,
+        of(&|x| x.physics.water_particles_final),
         0,
     );
-    row3(
+    with_ratios(
         &mut s,
         "simulation ms per frame",
-        a.timing.simulation_ms_per_frame,
-        b.timing.simulation_ms_per_frame,
+        of(&|x| x.timing.simulation_ms_per_frame),
         2,
     );
-    let mut groups: Vec<String> = a.timing.groups_ms.iter().map(|g| g.0.clone()).collect();
-    for g in &b.timing.groups_ms {
+    let mut groups: Vec<String> = vec![];
+    for g in sides.iter().flat_map(|x| &x.timing.groups_ms) {
         if !groups.contains(&g.0) {
             groups.push(g.0.clone());
         }
@@ -529,46 +572,47 @@ pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
             .unwrap_or(0.0)
     };
     for g in groups.iter().filter(|g| g.as_str() != "output") {
-        row3(
+        with_ratios(
             &mut s,
             &format!("  {g}, ms per frame"),
-            gms(&a.timing, g),
-            gms(&b.timing, g),
+            of(&|x| gms(&x.timing, g)),
             2,
         );
     }
-    let _ = writeln!(s, "\n## Conservation\n");
-    let _ = writeln!(s, "| | A | B |\n|---|---:|---:|");
+    let _ = writeln!(s, "\n## Conservation");
+    header(&mut s, "", false, false);
     row(
         &mut s,
         "total mass, kg (start -> end)",
-        format!("{:.6} -> {:.6}", pa.mass_initial_kg, pa.mass_final_kg),
-        format!("{:.6} -> {:.6}", pb.mass_initial_kg, pb.mass_final_kg),
+        each(&|p| format!("{:.6} -> {:.6}", p.mass_initial_kg, p.mass_final_kg)),
     );
     row(
         &mut s,
         "largest relative mass drift",
-        scientific(pa.mass_drift_max),
-        scientific(pb.mass_drift_max),
+        each(&|p| scientific(p.mass_drift_max)),
     );
     row(
         &mut s,
         "heat absorbed / stored, J",
-        format!("{:.1} / {:.1}", pa.energy_absorbed_j, pa.energy_stored_j),
-        format!("{:.1} / {:.1}", pb.energy_absorbed_j, pb.energy_stored_j),
+        each(&|p| format!("{:.1} / {:.1}", p.energy_absorbed_j, p.energy_stored_j)),
     );
     row(
         &mut s,
         "largest |stored - absorbed| / absorbed",
-        scientific(pa.energy_balance_max),
-        scientific(pb.energy_balance_max),
+        each(&|p| scientific(p.energy_balance_max)),
     );
-    let _ = writeln!(s, "\n## Per stage (ms per frame, mean / median)\n");
-    let _ = writeln!(s, "| stage | group | A | B |\n|---|---|---:|---:|");
-    let mut names: Vec<(String, String)> = vec![];
-    for st in a.timing.stages.iter().chain(&b.timing.stages) {
-        if !names.iter().any(|(n, _)| *n == st.stage) {
-            names.push((st.stage.clone(), st.group.clone()));
+    let _ = writeln!(s, "\n## Per stage (ms per frame, mean / median)");
+    let mut h = String::from("\n| stage | group |");
+    let mut rule = String::from("|---|---|");
+    for l in &labels {
+        let _ = write!(h, " {l} |");
+        rule.push_str("---:|");
+    }
+    let _ = writeln!(s, "{h}\n{rule}");
+    let mut stages: Vec<(String, String)> = vec![];
+    for st in sides.iter().flat_map(|x| &x.timing.stages) {
+        if !stages.iter().any(|(n, _)| *n == st.stage) {
+            stages.push((st.stage.clone(), st.group.clone()));
         }
     }
     let cell = |t: &Timing, n: &str| {
@@ -578,13 +622,9 @@ pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
             .map(|x| format!("{:.3} / {:.3}", x.mean_ms, x.median_ms))
             .unwrap_or_else(|| "-".into())
     };
-    for (n, g) in &names {
-        let _ = writeln!(
-            s,
-            "| {n} | {g} | {} | {} |",
-            cell(&a.timing, n),
-            cell(&b.timing, n)
-        );
+    for (n, g) in &stages {
+        let cells: Vec<String> = sides.iter().map(|x| cell(&x.timing, n)).collect();
+        let _ = writeln!(s, "| {n} | {g} | {} |", cells.join(" | "));
     }
     let _ = writeln!(s, "\n## Plot\n");
     match plot {
@@ -592,11 +632,17 @@ pub fn markdown(cmp: &Comparison, plot: crate::plot::Plotted) -> String {
             let _ = writeln!(s, "![ice volume and water particles](compare.png)");
         }
         crate::plot::Plotted::NoFont => {
+            let colours: Vec<String> = labels
+                .iter()
+                .zip(crate::plot::PALETTE_NAMES.iter().cycle())
+                .map(|(l, c)| format!("{l} {c}"))
+                .collect();
             let _ = writeln!(
                 s,
                 "![ice volume and water particles](compare.png)\n\nNo TrueType font was found \
                  (set ICEMELT_FONT to a .ttf file), so the plot has no labels: top, ice volume \
-                 (fraction of initial) against time; bottom, water particles; A blue, B red."
+                 (fraction of initial) against time; bottom, water particles; {}.",
+                colours.join(", ")
             );
         }
     }

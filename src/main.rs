@@ -59,7 +59,7 @@ enum Command {
         #[arg(long)]
         markdown: bool,
     },
-    /// Run two scenes with the same seed and write a side-by-side report (Markdown, JSON, PNG).
+    /// Run two or more scenes with the same seed and write a side-by-side report (Markdown, JSON, PNG).
     Compare(CompareArgs),
     /// Sweep knobs over a scene, measure each point's error and time, and write a table and
     /// an error-against-time plot with the Pareto front (see configs/studies/).
@@ -72,7 +72,7 @@ enum Command {
         /// Run the paper's 1000 frames.
         #[arg(long)]
         full: bool,
-        /// Only these benchmarks (cube, sphere, bunny, armadillo), comma-separated.
+        /// Only these benchmarks (cube, sphere, bunny, armadillo, mpm_cube, mpm_sphere), comma-separated.
         #[arg(long, value_delimiter = ',')]
         only: Vec<String>,
         /// Directory of the benchmark scenes.
@@ -102,20 +102,20 @@ enum Command {
 
 #[derive(clap::Args)]
 struct CompareArgs {
-    /// First scene (RON), e.g. the paper's method.
-    a: PathBuf,
-    /// Second scene (RON), e.g. its [IUDN10] twin.
-    b: PathBuf,
-    /// Number of frames for both (overrides the scenes' `frames`).
+    /// Two or more scenes (RON), e.g. the paper's method, its [IUDN10] twin and the MPM
+    /// strategy; labelled A, B, C, ... in this order, ratios to A.
+    #[arg(required = true, num_args = 2.., value_name = "SCENE")]
+    scenes: Vec<PathBuf>,
+    /// Number of frames for all (overrides the scenes' `frames`).
     #[arg(long)]
     frames: Option<u32>,
-    /// Seed for both (default: the first scene's).
+    /// Seed for all (default: the first scene's).
     #[arg(long)]
     seed: Option<u64>,
-    /// Report directory (default out/compare/<a>_vs_<b>); the two runs go in subdirectories.
+    /// Report directory (default out/compare/<a>_vs_<b>[_vs_<c>...]); the runs go in subdirectories.
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Override a value in both scenes: key.path=value (value in RON), repeatable.
+    /// Override a value in every scene: key.path=value (value in RON), repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
     /// Worker threads (default: all cores).
@@ -265,12 +265,34 @@ fn bench_scaling(
     Ok(())
 }
 
+/// Refuses a `--only` name that is none of `rows` (bad input: exit 2), naming those accepted.
+fn check_only<'a>(
+    only: &[String],
+    rows: impl Iterator<Item = &'a icemelt::bench::PaperRow>,
+) -> Result<()> {
+    let known: Vec<String> = rows.map(|r| r.key()).collect();
+    if let Some(bad) = only.iter().find(|o| !known.contains(o)) {
+        return Err(
+            SimError::from(icemelt::framework::error::SceneError::Value {
+                file: "bench".into(),
+                field: "--only".into(),
+                message: format!(
+                    "unknown benchmark '{bad}' (accepted here: {})",
+                    known.join(", ")
+                ),
+            })
+            .into(),
+        );
+    }
+    Ok(())
+}
+
 fn bench(frames: u32, only: Vec<String>, configs: PathBuf, json: Option<PathBuf>) -> Result<()> {
     let mut rows = vec![];
     let mut records = vec![];
-    for row in icemelt::bench::TABLE_2.iter() {
-        let key = row.scene.trim_end_matches(".ron");
-        if !only.is_empty() && !only.iter().any(|o| o == key) {
+    check_only(&only, icemelt::bench::rows())?;
+    for row in icemelt::bench::rows() {
+        if !only.is_empty() && !only.contains(&row.key()) {
             continue;
         }
         eprintln!("bench: {} ({frames} frames)", row.scene);
@@ -299,6 +321,7 @@ fn bench_backends(
     json: Option<PathBuf>,
 ) -> Result<()> {
     use icemelt::framework::gpu::{Backend, Gpu};
+    check_only(&only, icemelt::bench::TABLE_2.iter())?;
     let gpu =
         std::sync::Arc::new(Gpu::open(Backend::Gpu)?.context("--cpu-vs-gpu needs a GPU adapter")?);
     let mut text = format!(
@@ -308,8 +331,7 @@ fn bench_backends(
     );
     let mut records = vec![];
     for row in icemelt::bench::TABLE_2.iter() {
-        let key = row.scene.trim_end_matches(".ron");
-        if !only.is_empty() && !only.iter().any(|o| o == key) {
+        if !only.is_empty() && !only.contains(&row.key()) {
             continue;
         }
         eprintln!("bench: {} ({frames} frames, CPU then GPU)", row.scene);
@@ -341,9 +363,9 @@ fn bench_backends(
 
 fn bench_render(frames: u32, renders: u32, only: Vec<String>, configs: PathBuf) -> Result<()> {
     let mut rows = vec![];
+    check_only(&only, icemelt::bench::TABLE_2.iter())?;
     for (i, row) in icemelt::bench::TABLE_2.iter().enumerate() {
-        let key = row.scene.trim_end_matches(".ron");
-        if !only.is_empty() && !only.iter().any(|o| o == key) {
+        if !only.is_empty() && !only.contains(&row.key()) {
             continue;
         }
         eprintln!("bench: {} ({frames} frames, {renders} rendered)", row.scene);
@@ -366,7 +388,8 @@ fn compare(args: CompareArgs) -> Result<()> {
             .unwrap_or_default()
     };
     let out = args.out.clone().unwrap_or_else(|| {
-        PathBuf::from("out/compare").join(format!("{}_vs_{}", stem(&args.a), stem(&args.b)))
+        let stems: Vec<String> = args.scenes.iter().map(stem).collect();
+        PathBuf::from("out/compare").join(stems.join("_vs_"))
     });
     let opts = icemelt::compare::CompareOptions {
         overrides,
@@ -377,7 +400,7 @@ fn compare(args: CompareArgs) -> Result<()> {
     let quiet = args.quiet;
     let mut last = (String::new(), 0u32);
     let cmp = pool.install(|| {
-        icemelt::compare::compare(&args.a, &args.b, &opts, &mut |scene, frame, frames| {
+        icemelt::compare::compare(&args.scenes, &opts, &mut |scene, frame, frames| {
             let step = (frames / 10).max(1);
             if !quiet
                 && (frame % step == 0 || frame == frames)
@@ -389,7 +412,7 @@ fn compare(args: CompareArgs) -> Result<()> {
         })
     })?;
     if !quiet {
-        for side in [&cmp.a, &cmp.b] {
+        for side in &cmp.sides {
             let p = &side.physics;
             let floor = if p.share_born_at_floor.is_finite() {
                 format!(

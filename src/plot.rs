@@ -87,16 +87,37 @@ fn publish(
 
 type Series<'a> = (&'a str, &'a [Sample], RGBColor);
 
+/// The comparison's line colours, side A first (matplotlib's "tab10"), repeating after ten.
+pub const PALETTE: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// The names of [`PALETTE`]'s colours, for a report whose plot has no legend.
+pub const PALETTE_NAMES: [&str; 10] = [
+    "blue", "red", "green", "orange", "purple", "brown", "pink", "grey", "olive", "cyan",
+];
+
 /// Draws the two panels into `path` (a file of run directory `run`).
 pub fn ice_and_water(cmp: &Comparison, path: &Path, run: &RunDir) -> Result<Plotted, Error> {
     let text = font();
     const SIZE: (u32, u32) = (900, 700);
     let mut rgb = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
     let fail = |e: &dyn std::fmt::Display| draw_error(path, e);
-    let series: [Series<'_>; 2] = [
-        (&cmp.a.scene, &cmp.a.series, RGBColor(31, 119, 180)),
-        (&cmp.b.scene, &cmp.b.series, RGBColor(214, 39, 40)),
-    ];
+    let series: Vec<Series<'_>> = cmp
+        .sides
+        .iter()
+        .zip(PALETTE.iter().cycle())
+        .map(|(x, &c)| (x.scene.as_str(), x.series.as_slice(), c))
+        .collect();
     {
         let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
         root.fill(&WHITE).map_err(|e| fail(&e))?;

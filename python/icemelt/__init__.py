@@ -17,7 +17,7 @@ import numbers
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
@@ -367,39 +367,58 @@ def resume(
 
 @dataclass(frozen=True)
 class Comparison:
-    """Two scenes run with one seed (``icemelt compare``): each side's physics (``a["physics"]``:
-    water born at the floor, largest frame loss, ...), timing and per-frame ``series``, and the
-    report directory (``compare.md``, ``compare.json``, ``compare.png``)."""
+    """Two or more scenes run with one seed (``icemelt compare``): ``sides``, in the order given
+    (labelled A, B, C, ...), each with its physics (``sides[0]["physics"]``: water born at the
+    floor, largest frame loss, ...), timing and per-frame ``series``; and the report directory
+    (``compare.md``, ``compare.json``, ``compare.png``). ``a`` and ``b`` are the first two."""
 
-    a: Dict[str, Any]
-    b: Dict[str, Any]
+    sides: List[Dict[str, Any]]
     out: Path
 
-    def series(self, side: str, key: str) -> np.ndarray:
+    @property
+    def a(self) -> Dict[str, Any]:
+        return self.sides[0]
+
+    @property
+    def b(self) -> Dict[str, Any]:
+        return self.sides[1]
+
+    def side(self, which: Union[str, int]) -> Dict[str, Any]:
+        """A side by its label ("a", "B", ...) or its index."""
+        if isinstance(which, str):
+            if len(which) != 1 or not which.isalpha():
+                raise KeyError(f"side {which!r}: a label is one letter, a, b, c, ...")
+            which = ord(which.lower()) - ord("a")
+        if not 0 <= which < len(self.sides):
+            raise KeyError(f"side {which}: this comparison has {len(self.sides)} sides")
+        return self.sides[which]
+
+    def series(self, side: Union[str, int], key: str) -> np.ndarray:
         """One quantity of a side's per-frame samples (frame 0 first), as numpy."""
-        s = {"a": self.a, "b": self.b}[side]["series"]
+        s = self.side(side)["series"]
         return np.array([np.nan if r.get(key) is None else r[key] for r in s], dtype=float)
 
 
 def compare(
-    a: PathLike,
-    b: PathLike,
+    *scenes: PathLike,
     out: Optional[PathLike] = None,
     set: Union[Mapping[str, Any], Iterable[str], None] = None,
     frames: Optional[int] = None,
     seed: Optional[int] = None,
     threads: Optional[int] = None,
 ) -> Comparison:
-    """Runs two scenes with one seed and writes the report, as ``icemelt compare A B`` (default
-    ``out/compare/<a>_vs_<b>``)."""
+    """Runs two or more scenes with one seed and writes the report, as ``icemelt compare A B
+    [C ...]`` (default ``out/compare/<a>_vs_<b>[_vs_<c>...]``)."""
+    if len(scenes) < 2:
+        raise ValueError(f"compare takes at least 2 scenes, got {len(scenes)}")
     overrides = _overrides(set)
     if frames is not None:
         overrides.append(f"frames={int(frames)}")
     if out is None:
-        out = Path("out/compare") / f"{Path(a).stem}_vs_{Path(b).stem}"
-    text = _native.compare(os.fspath(a), os.fspath(b), os.fspath(out), overrides, seed, _threads(threads))
+        out = Path("out/compare") / "_vs_".join(Path(p).stem for p in scenes)
+    text = _native.compare([os.fspath(p) for p in scenes], os.fspath(out), overrides, seed, _threads(threads))
     d = json.loads(text)
-    return Comparison(d["a"], d["b"], Path(out))
+    return Comparison(d["sides"], Path(out))
 
 
 @dataclass(frozen=True)

@@ -601,14 +601,13 @@ impl PySimulation {
     }
 }
 
-/// `icemelt compare A B`: runs both scenes with one seed into `out` (two run directories and
-/// `compare.md`, `compare.json`, `compare.png`); returns the comparison as JSON.
+/// `icemelt compare A B [C ...]`: runs the scenes with one seed into `out` (one run directory
+/// each and `compare.md`, `compare.json`, `compare.png`); returns the comparison as JSON.
 #[pyfunction]
-#[pyo3(signature = (a, b, out, overrides, seed, threads))]
+#[pyo3(signature = (scenes, out, overrides, seed, threads))]
 fn compare(
     py: Python<'_>,
-    a: PathBuf,
-    b: PathBuf,
+    scenes: Vec<PathBuf>,
     out: PathBuf,
     overrides: Vec<String>,
     seed: Option<u64>,
@@ -622,7 +621,7 @@ fn compare(
         threads,
     };
     let cmp = py
-        .detach(|| pool.install(|| icemelt::compare::compare(&a, &b, &opts, &mut |_, _, _| {})))
+        .detach(|| pool.install(|| icemelt::compare::compare(&scenes, &opts, &mut |_, _, _| {})))
         .map_err(py_err)?;
     serde_json::to_string(&cmp).map_err(|e| RunError::new_err(e.to_string()))
 }

@@ -82,7 +82,8 @@ pub struct Knob {
     /// Scene path as for `--set` (e.g. `stages.Voxelize.cell`); `scene` to swap the scene
     /// file itself (values are paths relative to the study file); or `set` for values that
     /// each set several paths at once (`"substeps=4; stages.Voxelize.cell=Size(0.001)"`), to
-    /// refine coupled knobs together.
+    /// refine coupled knobs together; an item `scene=PATH` there swaps the scene file, so one
+    /// value can pick a strategy and its own resolution knob.
     pub key: String,
     /// Values in RON, e.g. `"Cells(16)"`, `"0.5"`.
     pub values: Vec<String>,
@@ -251,12 +252,14 @@ fn setup(study: &Study, dir: &Path, p: &Point) -> (PathBuf, Vec<String>) {
         if k.key == "scene" {
             scene = dir.join(v);
         } else if k.key == "set" {
-            overrides.extend(
-                v.split(';')
-                    .map(str::trim)
-                    .filter(|x| !x.is_empty())
-                    .map(String::from),
-            );
+            for item in v.split(';').map(str::trim).filter(|x| !x.is_empty()) {
+                // `scene=PATH` swaps the scene within a set: a point that changes the
+                // strategy and the knob that refines it together (`method.ron`).
+                match item.strip_prefix("scene=") {
+                    Some(path) => scene = dir.join(path.trim()),
+                    None => overrides.push(item.to_string()),
+                }
+            }
         } else {
             overrides.push(format!("{}={v}", k.key));
         }

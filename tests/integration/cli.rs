@@ -464,6 +464,32 @@ fn backend_gpu_runs_a_whole_scene_on_an_adapter_or_says_there_is_none() {
 }
 
 #[test]
+fn bench_refuses_an_unknown_benchmark_naming_those_it_accepts() {
+    let o = run(&["bench", "--only", "cube,dragon", "--frames", "1"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("unknown benchmark 'dragon' (accepted here: cube, sphere, bunny, armadillo, mpm_cube, mpm_sphere)"),
+        "{}",
+        stderr(&o)
+    );
+    // The device comparison has no MPM rows (no device path).
+    let o = run(&[
+        "bench",
+        "--cpu-vs-gpu",
+        "--only",
+        "mpm_cube",
+        "--frames",
+        "1",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("unknown benchmark 'mpm_cube'"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
 fn bench_scaling_prints_time_and_memory_per_particle_for_each_grid() {
     let d = tempfile::tempdir().unwrap();
     let json = d.path().join("scaling.json");

@@ -105,8 +105,7 @@ fn small_cube_overrides(frames: u32) -> Vec<String> {
 }
 
 fn run_compare(
-    a: &str,
-    b: &str,
+    scenes: &[&str],
     overrides: Vec<String>,
     seed: Option<u64>,
     out: &Path,
@@ -118,21 +117,20 @@ fn run_compare(
         out_dir: out.to_path_buf(),
         threads: 1,
     };
-    compare(&configs.join(a), &configs.join(b), &opts, &mut |_, _, _| {})
-        .unwrap_or_else(|e| panic!("compare {a} {b}: {e}"))
+    let files: Vec<PathBuf> = scenes.iter().map(|f| configs.join(f)).collect();
+    compare(&files, &opts, &mut |_, _, _| {}).unwrap_or_else(|e| panic!("compare {scenes:?}: {e}"))
 }
 
 #[test]
 fn on_the_floor_virtual_water_appears_at_the_ring_and_the_baseline_on_the_faces() {
     let dir = tempfile::tempdir().unwrap();
     let cmp = run_compare(
-        "cube.ron",
-        "cube_iudn10.ron",
+        &["cube.ron", "cube_iudn10.ron"],
         small_cube_overrides(200),
         None,
         dir.path(),
     );
-    let (vw, base) = (&cmp.a.physics, &cmp.b.physics);
+    let (vw, base) = (&cmp.sides[0].physics, &cmp.sides[1].physics);
     // Calibration (200 frames, these overrides): virtual water 100% of ~900 births at the
     // floor ring, the baseline 2% of ~600. The virtual water's Drip outlets only let water
     // leave where the voxel's bottom is open or on the floor, so on a cube resting on the
@@ -212,8 +210,8 @@ fn on_the_floor_virtual_water_appears_at_the_ring_and_the_baseline_on_the_faces(
     let json: Json =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("compare.json")).unwrap())
             .unwrap();
-    assert_eq!(json["b"]["physics"]["water_born"], base.water_born);
-    assert_eq!(json["a"]["series"].as_array().unwrap().len(), 201);
+    assert_eq!(json["sides"][1]["physics"]["water_born"], base.water_born);
+    assert_eq!(json["sides"][0]["series"].as_array().unwrap().len(), 201);
 }
 
 /// The five cubes under a radiant panel (photons drawn from the seed), coarsened to 5 mm.
@@ -233,11 +231,11 @@ fn the_same_seed_gives_the_same_report_and_another_seed_another() {
         tempfile::tempdir().unwrap(),
         tempfile::tempdir().unwrap(),
     );
-    let (a, b) = ("five_cubes.ron", "five_cubes_iudn10.ron");
-    let one = run_compare(a, b, five_cubes_overrides(), Some(7), d1.path());
-    let two = run_compare(a, b, five_cubes_overrides(), Some(7), d2.path());
-    let other = run_compare(a, b, five_cubes_overrides(), Some(8), d3.path());
-    for (x, y) in [(&one.a, &two.a), (&one.b, &two.b)] {
+    let scenes = ["five_cubes.ron", "five_cubes_iudn10.ron"];
+    let one = run_compare(&scenes, five_cubes_overrides(), Some(7), d1.path());
+    let two = run_compare(&scenes, five_cubes_overrides(), Some(7), d2.path());
+    let other = run_compare(&scenes, five_cubes_overrides(), Some(8), d3.path());
+    for (x, y) in one.sides.iter().zip(&two.sides) {
         assert_eq!(x.seed, 7);
         assert_eq!(
             x.physics, y.physics,
@@ -246,9 +244,9 @@ fn the_same_seed_gives_the_same_report_and_another_seed_another() {
         );
         assert_eq!(x.series, y.series, "{}: same seed, other series", x.scene);
     }
-    assert!(one.a.physics.energy_absorbed_j > 0.0);
+    assert!(one.sides[0].physics.energy_absorbed_j > 0.0);
     assert_ne!(
-        one.a.series, other.a.series,
+        one.sides[0].series, other.sides[0].series,
         "the photons should depend on the seed"
     );
 }
@@ -277,6 +275,47 @@ fn compare_on_the_command_line_writes_the_report_and_refuses_bad_input() {
     for f in ["compare.md", "compare.json", "compare.png"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
+    // Three scenes, the third the MPM strategy: one report, a column and a run each.
+    let out3 = dir.path().join("cmp3");
+    let o = crate::common::run(&[
+        "compare",
+        "configs/cube.ron",
+        "configs/cube_iudn10.ron",
+        "configs/mpm/cube.ron",
+        "--frames",
+        "2",
+        "--set",
+        "outputs=[]",
+        "--threads",
+        "1",
+        "--out",
+        out3.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    let md = std::fs::read_to_string(out3.join("compare.md")).unwrap();
+    assert!(
+        md.contains("| | A: cube | B: cube_iudn10 | C: mpm_cube |"),
+        "{md}"
+    );
+    assert!(md.contains("| B / A | C / A |"), "{md}");
+    assert!(md.contains("| MpmMotion | "), "{md}");
+    let json: Json =
+        serde_json::from_str(&std::fs::read_to_string(out3.join("compare.json")).unwrap()).unwrap();
+    let sides = json["sides"].as_array().unwrap();
+    assert_eq!(sides.len(), 3);
+    for (side, run) in sides.iter().zip(["cube", "cube_iudn10", "mpm_cube"]) {
+        assert_eq!(side["scene"], run);
+        assert_eq!(side["series"].as_array().unwrap().len(), 3);
+        assert!(out3.join(run).join("diagnostics.csv").is_file(), "{run}");
+    }
+    // One scene is not a comparison: exit 2, saying how many it takes.
+    let o = crate::common::run(&["compare", "configs/cube.ron"]);
+    assert_eq!(o.status.code(), Some(2), "{}", crate::common::stderr(&o));
+    assert!(
+        crate::common::stderr(&o).contains("<SCENE> <SCENE>..."),
+        "{}",
+        crate::common::stderr(&o)
+    );
     // A bad second scene: exit 2, its name in the message, nothing written.
     let (_d, bad) =
         crate::common::scene_file("(name: \"x\", frames: 10, stages: [(type: \"Nope\")])");

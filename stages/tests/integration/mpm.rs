@@ -225,7 +225,10 @@ fn a_run_is_the_same_on_one_and_two_threads() {
             .unwrap()
             .install(|| {
                 let text = FLOAT
-                    .replace("frames: 45", "frames: 3")
+                    .replace(
+                        "frames: 60, frame_time: 0.0333333, substeps: 1,",
+                        "frames: 3, frame_time: 0.0333333, substeps: 1,",
+                    )
                     .replace(
                         "(type: \"MpmMotion\"),",
                         "(type: \"MpmMotion\"), (type: \"MpmHeat\"),",
@@ -235,6 +238,10 @@ fn a_run_is_the_same_on_one_and_two_threads() {
                         "effects: [\"mpm_motion\", \"drops\", \"mpm_heat\"]",
                     )
                     .replace("temperature: 273.15)),", "temperature: 293.15)),");
+                assert!(
+                    text.contains("frames: 3,") && text.contains("(type: \"MpmHeat\")"),
+                    "the scene was not edited"
+                );
                 let mut s = sim(&text);
                 for _ in 0..3 {
                     s.step().unwrap();
