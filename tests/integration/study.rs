@@ -489,3 +489,39 @@ fn mass_and_energy_are_conserved_to_round_off_in_every_method_and_source() {
     );
     assert!(energy.iter().all(|&e| e < 1e-6), "{energy:?}");
 }
+
+#[test]
+fn the_method_study_runs_all_three_strategies_and_virtual_water_is_the_most_accurate() {
+    // Each point's `set` value swaps the scene (`scene=`) and sets that strategy's own
+    // resolution knob. Measured (docs/studies.md): [IUDN10] 2.97e-1, 1.69e-1, 9.17e-2; virtual
+    // water 3.15e-2, 7.27e-3, 2.39e-3; MPM 8.69e-2, 1.24e-1, 1.15e-1 at 4, 2, 1 mm.
+    let path = root().join("configs/studies/method.ron");
+    let s = study::load(&path).unwrap();
+    let points = study::points(&s);
+    assert_eq!(points.len(), 9);
+    let r = study::run(&s, path.parent().unwrap(), &points, 1, 2, &|_, _| {}).unwrap();
+    let e: Vec<f64> = r.iter().map(|p| p.error).collect();
+    let n: Vec<usize> = r.iter().map(|p| p.particles).collect();
+    // The same particle counts in every strategy: 125, 1,000, 8,000.
+    assert_eq!(
+        n,
+        [125, 1000, 8000, 125, 1000, 8000, 125, 1000, 8000],
+        "{n:?}"
+    );
+    let (iudn10, vw, mpm) = (&e[0..3], &e[3..6], &e[6..9]);
+    assert!(vw.windows(2).all(|w| w[1] < w[0] / 2.0), "{vw:?}");
+    assert!(iudn10.windows(2).all(|w| w[1] < w[0]), "{iudn10:?}");
+    for i in 0..3 {
+        assert!(vw[i] < iudn10[i] / 5.0 && vw[i] < mpm[i], "{e:?}");
+    }
+    // MPM's heat-only melt stays on the ice and holds the first surface, so it does not
+    // converge to this curve; it stays within 15% of the volume (docs/mpm.md).
+    assert!(mpm.iter().all(|&x| x.is_finite() && x < 0.15), "{mpm:?}");
+    // The MPM points ran the MPM heat stage: their scene was swapped.
+    assert!(
+        r[6..9]
+            .iter()
+            .all(|p| p.stage_ms.iter().any(|(s, _)| s == "MpmHeat")),
+        "the MPM points did not run MpmHeat"
+    );
+}

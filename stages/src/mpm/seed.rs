@@ -50,8 +50,9 @@ impl MpmSeed {
 #[typetag::serde]
 impl Stage for MpmSeed {
     fn info(&self) -> StageInfo {
+        // No effect: like `Voxelize`, the particles are there for whatever the scene does
+        // with them (a heat-only reference runs without `mpm_motion`).
         StageInfo::new("setup")
-            .effect("mpm_motion")
             .rate(Rate::Setup)
             .fields(&[
                 &POSITION,
