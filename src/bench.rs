@@ -26,7 +26,7 @@ pub struct PaperRow {
     /// ms per frame: heat transfer, phase transition, virtual-water transfer, motion, MC, total.
     pub ms: [f64; 6],
     /// Whether our scene builds a surface (the paper's MC construction) to be timed: the
-    /// lattice strategies' scenes do; the MPM scenes have no surface stage yet.
+    /// lattice strategies' by marching cubes over Eq. 4, the MPM scenes by `ParticleSurface`.
     pub surface: bool,
 }
 
@@ -80,19 +80,19 @@ pub const TABLE_2: [PaperRow; 4] = [
 
 /// The MPM strategy (`configs/mpm/`) on the paper's cube and sphere, beside the same rows of
 /// Table 2. Its stages report as heat transfer (`MpmHeat`) and motion of particles
-/// (`MpmMotion`); it has no phase-transition, virtual-water or surface column, so its total is
-/// heat and motion only.
+/// (`MpmMotion`), and its ice surface (`ParticleSurface`, the ice particles' colour field) as
+/// MC construction; it has no phase-transition or virtual-water column.
 pub const MPM_ROWS: [PaperRow; 2] = [
     PaperRow {
         name: "Cube (MPM)",
         scene: "mpm/cube.ron",
-        surface: false,
+        surface: true,
         ..TABLE_2[0]
     },
     PaperRow {
         name: "Sphere (MPM)",
         scene: "mpm/sphere.ron",
-        surface: false,
+        surface: true,
         ..TABLE_2[1]
     },
 ];

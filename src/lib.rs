@@ -12,6 +12,7 @@ pub mod bench;
 pub mod compare;
 pub mod plot;
 pub mod study;
+pub mod surface;
 
 pub use icemelt_framework as framework;
 pub use icemelt_stages as stages;

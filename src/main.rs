@@ -61,6 +61,10 @@ enum Command {
     },
     /// Run two or more scenes with the same seed and write a side-by-side report (Markdown, JSON, PNG).
     Compare(CompareArgs),
+    /// Reconstruct the surface of one phase of a particle file (.vtp) as the ParticleSurface
+    /// stage does, timed; optionally write the mesh (OBJ) and the particles as binary XYZ for
+    /// splashsurf (docs/surfaces.md).
+    Surface(SurfaceArgs),
     /// Sweep knobs over a scene, measure each point's error and time, and write a table and
     /// an error-against-time plot with the Pareto front (see configs/studies/).
     Study(StudyArgs),
@@ -98,6 +102,37 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_values_t = [16u32, 32, 64, 128])]
         grids: Vec<u32>,
     },
+}
+
+#[derive(clap::Args)]
+struct SurfaceArgs {
+    /// Particle file (.vtp), e.g. a run's particles/particles_00300.vtp.
+    particles: PathBuf,
+    /// Which particles: water or ice.
+    #[arg(long, default_value = "water", value_parser = ["water", "ice"])]
+    phase: String,
+    /// Particle radius, m (default: half the cube root of the median particle volume).
+    #[arg(long)]
+    particle_radius: Option<f32>,
+    /// Smoothing length in radii (the kernel's support is twice this).
+    #[arg(long, default_value_t = 2.0)]
+    smoothing_length: f32,
+    /// Grid cube edge in radii.
+    #[arg(long, default_value_t = 0.5)]
+    cube_size: f32,
+    /// Iso-level of the colour field.
+    #[arg(long, default_value_t = 0.6)]
+    threshold: f32,
+    /// Reconstructions to time (the median is printed).
+    #[arg(long, default_value_t = 5)]
+    repeat: usize,
+    /// Write the mesh here (Wavefront OBJ; an existing file is not replaced).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Write the particles of the phase here as binary f32 XYZ, splashsurf's input (an
+    /// existing file is not replaced).
+    #[arg(long)]
+    xyz: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -215,6 +250,7 @@ fn dispatch(command: Option<Command>) -> Result<()> {
         Some(Command::Run(args)) => run(args),
         Some(Command::Check { scene, set }) => check(scene, set),
         Some(Command::Compare(args)) => compare(args),
+        Some(Command::Surface(args)) => surface(args),
         Some(Command::Study(args)) => study(args),
         Some(Command::Bench {
             frames,
@@ -266,6 +302,58 @@ fn bench_scaling(
 }
 
 /// Refuses a `--only` name that is none of `rows` (bad input: exit 2), naming those accepted.
+fn surface(a: SurfaceArgs) -> Result<()> {
+    use icemelt::stages::surface::particle_surface::{ParticleSurface, Phases};
+    let stage = ParticleSurface {
+        phases: Phases::Water,
+        particle_radius: a.particle_radius.unwrap_or(0.0),
+        smoothing_length: a.smoothing_length,
+        cube_size: a.cube_size,
+        threshold: a.threshold,
+    };
+    if let Err(errors) = icemelt::framework::Stage::validate(&stage) {
+        let message = errors
+            .iter()
+            .map(|e| e.to_string())
+            .collect::<Vec<_>>()
+            .join("; ");
+        return Err(
+            SimError::from(icemelt::framework::error::SceneError::Value {
+                file: "surface".into(),
+                field: "parameters".into(),
+                message,
+            })
+            .into(),
+        );
+    }
+    let job = icemelt::surface::SurfaceJob {
+        particles: a.particles,
+        phase: if a.phase == "ice" { 0 } else { 1 },
+        stage,
+        repeat: a.repeat,
+        out: a.out,
+        xyz: a.xyz,
+    };
+    let r = icemelt::surface::run(&job)?;
+    let p = r.reconstruction;
+    println!(
+        "{} particles, radius {} m, smoothing length {}, cube size {}, threshold {}",
+        r.particles, p.radius, p.smoothing_length, p.cube_size, p.threshold
+    );
+    println!(
+        "{} triangles, {} vertices, volume {:.6e} m^3",
+        r.triangles, r.vertices, r.volume
+    );
+    let all: Vec<String> = r.ms.iter().map(|m| format!("{m:.2}")).collect();
+    println!(
+        "reconstruction: median {:.2} ms of {} ({} ms)",
+        r.median_ms(),
+        r.ms.len(),
+        all.join(", ")
+    );
+    Ok(())
+}
+
 fn check_only<'a>(
     only: &[String],
     rows: impl Iterator<Item = &'a icemelt::bench::PaperRow>,

@@ -70,6 +70,52 @@ impl Collection {
     }
 }
 
+/// The points of a PolyData file (`.vtp`, as [`VtkParticles`] writes them) and its
+/// one-component point arrays, by name, as f64.
+#[derive(Clone, Debug, Default)]
+pub struct VtpPoints {
+    /// Point positions.
+    pub positions: Vec<glam::Vec3>,
+    /// Scalar point arrays by name (vectors are left out).
+    pub scalars: std::collections::BTreeMap<String, Vec<f64>>,
+}
+
+/// Reads a `.vtp` file's first piece: its points and scalar point arrays. The message of an
+/// error names the file and what is wrong.
+pub fn read_vtp(path: &Path) -> Result<VtpPoints, String> {
+    let what = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let vtk = Vtk::import(path).map_err(|e| what(&e))?;
+    let DataSet::PolyData { pieces, .. } = vtk.data else {
+        return Err(what(&"not a PolyData file (.vtp)"));
+    };
+    let piece = pieces
+        .into_iter()
+        .next()
+        .ok_or_else(|| what(&"no piece"))?
+        .into_loaded_piece_data(Some(path))
+        .map_err(|e| what(&e))?;
+    let xyz: Vec<f64> = piece
+        .points
+        .cast_into::<f64>()
+        .ok_or_else(|| what(&"the points are not numbers"))?;
+    let positions = xyz
+        .chunks_exact(3)
+        .map(|p| glam::Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32))
+        .collect::<Vec<_>>();
+    let mut scalars = std::collections::BTreeMap::new();
+    for a in piece.data.point {
+        // One value per point: a scalar (however the file tags its element type).
+        if let Attribute::DataArray(DataArray { name, data, .. }) = a {
+            if let Some(v) = data.cast_into::<f64>() {
+                if v.len() == positions.len() {
+                    scalars.insert(name, v);
+                }
+            }
+        }
+    }
+    Ok(VtpPoints { positions, scalars })
+}
+
 fn encode_vtp(path: &Path, piece: PolyDataPiece) -> Result<Vec<u8>, StageError> {
     let vtk = Vtk {
         version: Version::new_xml(1, 0),

@@ -40,6 +40,7 @@ pub fn register(r: &mut Registry) -> Result<(), RegistryError> {
     r.register::<phase::water_absorption::WaterAbsorption>(Origin::Builtin)?;
     r.register::<surface::density_field::DensityField>(Origin::Builtin)?;
     r.register::<surface::marching_cubes::MarchingCubes>(Origin::Builtin)?;
+    r.register::<surface::particle_surface::ParticleSurface>(Origin::Builtin)?;
     r.register::<measure::diagnostics::Diagnostics>(Origin::Builtin)?;
     r.register::<measure::water_probe::WaterProbe>(Origin::Builtin)?;
     r.register::<render::povray_export::PovrayExport>(Origin::Builtin)?;

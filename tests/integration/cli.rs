@@ -526,6 +526,81 @@ fn bench_scaling_prints_time_and_memory_per_particle_for_each_grid() {
     }
 }
 
+#[test]
+fn surface_reconstructs_a_runs_particles_and_refuses_what_it_cannot_do() {
+    // A resting column of 1,600 water particles of 1 cm, one frame, as a run writes it.
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("run");
+    let o = run(&[
+        "run",
+        "configs/studies/references/water_column.ron",
+        "--frames",
+        "1",
+        "--set",
+        "outputs=[\"particles_vtk\"]",
+        "--set",
+        "output_every=1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let vtp = out.join("particles/particles_00001.vtp");
+    let (xyz, obj) = (d.path().join("water.xyz"), d.path().join("water.obj"));
+    let args = |extra: &[&str]| {
+        let mut a = vec!["surface", vtp.to_str().unwrap(), "--repeat", "2"];
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    let o = args(&[
+        "--xyz",
+        xyz.to_str().unwrap(),
+        "--out",
+        obj.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(text.contains("1600 particles, radius 0.005 m"), "{text}");
+    assert!(text.contains("median"), "{text}");
+    // splashsurf's input: three little-endian f32 per particle.
+    assert_eq!(std::fs::metadata(&xyz).unwrap().len(), 1600 * 12);
+    let mesh = std::fs::read_to_string(&obj).unwrap();
+    assert!(mesh.lines().filter(|l| l.starts_with("f ")).count() > 1000);
+    // The enclosed volume: the particles' 1.6 L within 10% (the iso-surface of a flat
+    // lattice face stands a little over half a spacing off its outer particles: 1.70 L).
+    let volume: f64 = text
+        .split("volume ")
+        .nth(1)
+        .and_then(|v| v.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!((volume / 1.6e-3 - 1.0).abs() < 0.1, "{volume} m^3");
+    // It does not replace a file, and it names what is missing.
+    let again = args(&["--xyz", xyz.to_str().unwrap()]);
+    assert_eq!(again.status.code(), Some(2));
+    assert!(
+        stderr(&again).contains("--xyz") && stderr(&again).contains("exists"),
+        "{}",
+        stderr(&again)
+    );
+    let ice = args(&["--phase", "ice"]);
+    assert_eq!(ice.status.code(), Some(2));
+    assert!(
+        stderr(&ice).contains("no particles of phase 0"),
+        "{}",
+        stderr(&ice)
+    );
+    let missing = run(&["surface", d.path().join("none.vtp").to_str().unwrap()]);
+    assert_eq!(missing.status.code(), Some(2));
+    assert!(
+        stderr(&missing).contains("none.vtp"),
+        "{}",
+        stderr(&missing)
+    );
+    let range = args(&["--cube-size", "0.01"]);
+    assert_eq!(range.status.code(), Some(2));
+    assert!(stderr(&range).contains("cube_size"), "{}", stderr(&range));
+}
+
 /// The relative links of a Markdown text: `[text](target)` and `src="target"`, without
 /// web and mail links.
 fn relative_links(text: &str) -> Vec<String> {

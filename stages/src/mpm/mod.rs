@@ -73,6 +73,15 @@ pub const VOLUME_RATIO: Field<f32> = Field::f32(
     1.0,
 );
 
+/// Plastic volume ratio `J_P = det F_P` of an MPM ice particle (1: no plastic flow), with
+/// `MpmMotion.plasticity: Snow`.
+pub const PLASTIC_J: Field<f32> = Field::f32(
+    "mpm_jp",
+    "-",
+    "MPM ice: plastic volume ratio J_P = det F_P (1: no plastic flow)",
+    1.0,
+);
+
 /// An MPM stage's activity: it skips a store without particles.
 pub fn when_particles(ctx: &StageCtx<'_>) -> Activity {
     if ctx.is_empty() {
@@ -349,4 +358,71 @@ pub fn polar_rotation(f: Mat3) -> Mat3 {
 
 fn frob(m: Mat3) -> f32 {
     (m.x_axis.length_squared() + m.y_axis.length_squared() + m.z_axis.length_squared()).sqrt()
+}
+
+/// The singular value decomposition `F = U diag(sigma) V^T` of a 3 x 3 matrix, with `U` and
+/// `V` rotations (a reflection goes into the smallest singular value's sign, as the
+/// fixed-corotated model expects): the eigenvectors of `F^T F` by cyclic Jacobi sweeps in f64,
+/// then `U = F V diag(sigma)^-1`, completed to a rotation where a singular value vanishes.
+pub fn svd3(f: Mat3) -> (Mat3, Vec3, Mat3) {
+    let fd = f.as_dmat3();
+    let mut a = fd.transpose() * fd;
+    let mut v = icemelt_framework::glam::DMat3::IDENTITY;
+    for _ in 0..12 {
+        let off = a.x_axis.y.powi(2) + a.x_axis.z.powi(2) + a.y_axis.z.powi(2);
+        if off < 1e-30 * (a.x_axis.x.powi(2) + a.y_axis.y.powi(2) + a.z_axis.z.powi(2)) {
+            break;
+        }
+        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
+            let apq = a.col(q)[p];
+            if apq.abs() < 1e-300 {
+                continue;
+            }
+            let (app, aqq) = (a.col(p)[p], a.col(q)[q]);
+            let theta = (aqq - app) / (2.0 * apq);
+            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let t = if theta == 0.0 { 1.0 } else { t };
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let sn = t * c;
+            let mut r = icemelt_framework::glam::DMat3::IDENTITY;
+            r.col_mut(p)[p] = c;
+            r.col_mut(q)[q] = c;
+            r.col_mut(q)[p] = sn;
+            r.col_mut(p)[q] = -sn;
+            a = r.transpose() * a * r;
+            v *= r;
+        }
+    }
+    // Singular values in descending order.
+    let mut order = [0usize, 1, 2];
+    let eig = [a.x_axis.x, a.y_axis.y, a.z_axis.z];
+    order.sort_by(|&i, &j| eig[j].total_cmp(&eig[i]));
+    let mut vs = icemelt_framework::glam::DMat3::from_cols(
+        v.col(order[0]),
+        v.col(order[1]),
+        v.col(order[2]),
+    );
+    if vs.determinant() < 0.0 {
+        vs.z_axis = -vs.z_axis;
+    }
+    let mut sigma = [0.0f64; 3];
+    let mut u = icemelt_framework::glam::DMat3::ZERO;
+    for (k, s) in sigma.iter_mut().enumerate() {
+        let fv = fd * vs.col(k);
+        *s = fv.length();
+        *u.col_mut(k) = if *s > 1e-12 { fv / *s } else { fv };
+    }
+    // Where a singular value vanishes, complete U from the others.
+    if sigma[2] <= 1e-12 {
+        u.z_axis = u.x_axis.cross(u.y_axis).normalize_or_zero();
+    }
+    if u.determinant() < 0.0 {
+        u.z_axis = -u.z_axis;
+        sigma[2] = -sigma[2];
+    }
+    (
+        u.as_mat3(),
+        Vec3::new(sigma[0] as f32, sigma[1] as f32, sigma[2] as f32),
+        vs.as_mat3(),
+    )
 }

@@ -17,8 +17,14 @@
 //!    `C_p = (4 / dx^2) sum_i w_ip v_i (x_i - x_p)^T`, `x_p += dt v_p`,
 //!    `F_p <- (I + dt C_p) F_p` (ice), `J_p <- (1 + dt tr C_p) J_p` (water).
 //!
+//! With `plasticity: Snow` (Stomakhin et al. 2013), `F = F_E F_P`: after each substep the
+//! singular values of `F_E` are clamped to `[1 - theta_c, 1 + theta_s]`, the rest goes into
+//! `J_P = det F_P` (field `mpm_jp`), and the Lame parameters above are times
+//! `exp(xi (1 - J_P))`.
+//!
 //! The substep is the CFL limit `cfl dx / (|v|_max + c)` with `c` the faster of the ice's
-//! elastic wave speed `sqrt((lambda + 2 mu) / rho_ice)` and the water's sound speed.
+//! elastic wave speed `sqrt((lambda + 2 mu) / rho_ice)` (times the root of the largest
+//! hardening factor) and the water's sound speed.
 //!
 //! What it keeps: mass exactly (particles carry it and are neither made nor removed); linear
 //! momentum in the transfers (APIC), up to the boundaries and gravity; angular momentum in the
@@ -59,6 +65,68 @@ pub struct MpmMotion {
     pub cfl: f32,
     /// Most substeps per call; beyond, the step fails naming this.
     pub max_substeps: u32,
+    /// How the ice yields: elastic only, or with snow-style plasticity (for cracking).
+    pub plasticity: Plasticity,
+}
+
+/// How the MPM ice yields.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Plasticity {
+    /// Elastic only: the fixed-corotated stress of the whole F.
+    Elastic,
+    /// The plasticity of Stomakhin et al. (2013), "A material point method for snow
+    /// simulation": `F = F_E F_P`; after each substep the singular values of `F_E` are
+    /// clamped to `[1 - critical_compression, 1 + critical_stretch]` and what is cut goes into
+    /// `F_P`, tracked as `J_P = det F_P`; the Lame parameters harden as
+    /// `exp(hardening (1 - J_P))`. Ice stretched past the bound flows instead of storing the
+    /// stress, so a loaded piece cracks and compacted ice stiffens.
+    Snow(Snow),
+}
+
+/// Parameters of [`Plasticity::Snow`] (defaults: Stomakhin et al. 2013's snow).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Snow {
+    /// theta_c: the largest compression the elastic part keeps, 1 - sigma.
+    pub critical_compression: f32,
+    /// theta_s: the largest stretch the elastic part keeps, sigma - 1.
+    pub critical_stretch: f32,
+    /// xi: the hardening exponent.
+    pub hardening: f32,
+}
+
+impl Default for Snow {
+    fn default() -> Self {
+        Snow {
+            critical_compression: 2.5e-2,
+            critical_stretch: 7.5e-3,
+            hardening: 10.0,
+        }
+    }
+}
+
+/// The largest hardening factor `exp(xi (1 - J_P))` (the substep's wave speed grows with its
+/// square root).
+pub const MAX_HARDENING: f32 = 1e4;
+
+impl Snow {
+    /// The hardening factor of the Lame parameters at `J_P`.
+    pub fn hardening_factor(&self, jp: f32) -> f32 {
+        (self.hardening * (1.0 - jp)).exp().min(MAX_HARDENING)
+    }
+
+    /// The return mapping: `F_E` with its singular values clamped to the elastic range and
+    /// `J_P` times what was cut (`F_E F_P` is kept: `det F_E J_P` does not change).
+    pub fn project(&self, f: Mat3, jp: f32) -> (Mat3, f32) {
+        let (lo, hi) = (1.0 - self.critical_compression, 1.0 + self.critical_stretch);
+        let (u, sigma, v) = svd3(f);
+        let clamped = sigma.clamp(Vec3::splat(lo), Vec3::splat(hi));
+        if clamped == sigma {
+            return (f, jp);
+        }
+        let cut = (sigma.x * sigma.y * sigma.z) / (clamped.x * clamped.y * clamped.z);
+        (u * Mat3::from_diagonal(clamped) * v.transpose(), jp * cut)
+    }
 }
 
 impl Default for MpmMotion {
@@ -73,6 +141,7 @@ impl Default for MpmMotion {
             friction: 0.3,
             cfl: 0.4,
             max_substeps: 100_000,
+            plasticity: Plasticity::Elastic,
         }
     }
 }
@@ -91,6 +160,10 @@ impl StageType for MpmMotion {
         ParamDoc::new("friction", "-", "Coulomb friction at the walls and planes").range(0.0, 10.0),
         ParamDoc::new("cfl", "-", "CFL number: dt = cfl dx / (|v|max + c)").range(1e-3, 1.0),
         ParamDoc::new("max_substeps", "-", "most substeps per call").range(1.0, 1e7),
+        ParamDoc::new("plasticity", "-", "Elastic, or Snow((...)): Stomakhin et al. 2013's plasticity (singular values of F_E clamped, hardening), for cracking"),
+        ParamDoc::new("plasticity.Snow.critical_compression", "-", "theta_c: largest elastic compression 1 - sigma").range(1e-5, 0.9),
+        ParamDoc::new("plasticity.Snow.critical_stretch", "-", "theta_s: largest elastic stretch sigma - 1").range(1e-5, 10.0),
+        ParamDoc::new("plasticity.Snow.hardening", "-", "xi: Lame parameters times exp(xi (1 - J_P)), at most 1e4").range(0.0, 100.0),
     ];
 }
 
@@ -112,10 +185,13 @@ impl MpmMotion {
 
     /// The fastest wave, m/s: the ice's P wave or the water's sound.
     pub fn wave_speed(&self, ice_density: f32) -> f32 {
+        self.ice_wave_speed(ice_density).max(self.sound_speed)
+    }
+
+    /// The ice's P wave `sqrt((lambda + 2 mu) / rho_ice)`, m/s (unhardened).
+    pub fn ice_wave_speed(&self, ice_density: f32) -> f32 {
         let (mu, lambda) = self.lame();
-        ((lambda + 2.0 * mu) / ice_density)
-            .sqrt()
-            .max(self.sound_speed)
+        ((lambda + 2.0 * mu) / ice_density).sqrt()
     }
 }
 
@@ -130,6 +206,8 @@ pub struct State {
     pub f: Vec<Mat3>,
     pub c: Vec<Mat3>,
     pub j: Vec<f32>,
+    /// Plastic volume ratio J_P of the ice (1 without plasticity).
+    pub jp: Vec<f32>,
 }
 
 /// The walls and planes of a scene as grid boundary conditions.
@@ -243,6 +321,8 @@ pub struct Material {
     pub mu_w: f32,
     /// Relaxation time of J, s.
     pub relax: f32,
+    /// The ice's plasticity, if any.
+    pub snow: Option<Snow>,
 }
 
 /// One substep of length `dt` on `grid` (see the module doc); returns the fastest particle
@@ -268,8 +348,9 @@ pub fn substep(
                 let f = s.f[p];
                 let r = polar_rotation(f);
                 let j = f.determinant();
-                (f - r) * f.transpose() * (2.0 * mat.mu)
-                    + Mat3::IDENTITY * (mat.lambda * (j - 1.0) * j)
+                let hard = mat.snow.map_or(1.0, |sn| sn.hardening_factor(s.jp[p]));
+                (f - r) * f.transpose() * (2.0 * mat.mu * hard)
+                    + Mat3::IDENTITY * (mat.lambda * hard * (j - 1.0) * j)
             } else {
                 let c = s.c[p];
                 Mat3::IDENTITY * (mat.k * (s.j[p].min(1.0) - 1.0))
@@ -359,6 +440,14 @@ pub fn substep(
         }
         vmax = vmax.max(u.length());
     }
+    if let Some(snow) = mat.snow {
+        s.f.par_iter_mut()
+            .zip(s.jp.par_iter_mut())
+            .zip(s.ice.par_iter())
+            .with_min_len(256)
+            .filter(|(_, &ice)| ice)
+            .for_each(|((f, jp), _)| (*f, *jp) = snow.project(*f, *jp));
+    }
     vmax
 }
 
@@ -379,7 +468,7 @@ pub(crate) fn ice_density(objects: &[icemelt_framework::scene::Object], object: 
 #[typetag::serde]
 impl Stage for MpmMotion {
     fn info(&self) -> StageInfo {
-        StageInfo::new("motion of particles")
+        let info = StageInfo::new("motion of particles")
             .effect("mpm_motion")
             .rate(Rate::Substep)
             .read_key(Key::Particles)
@@ -407,7 +496,12 @@ impl Stage for MpmMotion {
                 &AFFINE_Z,
                 &VOLUME_RATIO,
             ])
-            .writes(&[&DENSITY, &PRESSURE])
+            .writes(&[&DENSITY, &PRESSURE]);
+        if matches!(self.plasticity, Plasticity::Snow(_)) {
+            info.fields(&[&PLASTIC_J]).updates(&[&PLASTIC_J])
+        } else {
+            info
+        }
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -425,6 +519,23 @@ impl Stage for MpmMotion {
         c.param(Self::PARAMS, "friction", self.friction as f64);
         c.param(Self::PARAMS, "cfl", self.cfl as f64);
         c.param(Self::PARAMS, "max_substeps", self.max_substeps as f64);
+        if let Plasticity::Snow(sn) = &self.plasticity {
+            c.param(
+                Self::PARAMS,
+                "plasticity.Snow.critical_compression",
+                sn.critical_compression as f64,
+            );
+            c.param(
+                Self::PARAMS,
+                "plasticity.Snow.critical_stretch",
+                sn.critical_stretch as f64,
+            );
+            c.param(
+                Self::PARAMS,
+                "plasticity.Snow.hardening",
+                sn.hardening as f64,
+            );
+        }
         c.finish()
     }
 
@@ -433,6 +544,10 @@ impl Stage for MpmMotion {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
+        let snow = match &self.plasticity {
+            Plasticity::Snow(sn) => Some(*sn),
+            Plasticity::Elastic => None,
+        };
         let world = ctx.world();
         let objects = &world.objects;
         let mut s = {
@@ -457,6 +572,11 @@ impl Stage for MpmMotion {
                 f: read_columns(ctx, DEFORMATION, Mat3::IDENTITY)?,
                 c: read_columns(ctx, AFFINE, Mat3::ZERO)?,
                 j: j.to_vec(),
+                jp: if snow.is_some() {
+                    ctx.read(&PLASTIC_J)?.to_vec()
+                } else {
+                    vec![1.0; n]
+                },
             }
         };
         let rho_ice = objects.first().map_or(917.0, |o| o.material.density);
@@ -470,6 +590,7 @@ impl Stage for MpmMotion {
             k: RHO_WATER as f32 * self.sound_speed * self.sound_speed,
             mu_w: RHO_WATER as f32 * self.viscosity,
             relax: self.relaxation,
+            snow,
         };
         let bounds = Bounds {
             min: world.domain.min,
@@ -484,6 +605,17 @@ impl Stage for MpmMotion {
         let mut fastest = vmax;
         while t < total {
             let left = total - t;
+            // Hardened ice carries faster waves: the P wave times the root of the largest
+            // hardening factor.
+            let c = match snow {
+                Some(sn) => {
+                    let hard = (0..s.x.len())
+                        .filter(|&p| s.ice[p])
+                        .fold(1.0f32, |a, p| a.max(sn.hardening_factor(s.jp[p])));
+                    (self.ice_wave_speed(rho_ice) * hard.sqrt()).max(c)
+                }
+                None => c,
+            };
             let longest = cfl_step(self.cfl, dx, vmax, c);
             let dt = left / (left / longest).ceil().max(1.0);
             if !(dt > 0.0 && dt.is_finite()) {
@@ -513,6 +645,9 @@ impl Stage for MpmMotion {
         write_columns(ctx, DEFORMATION, &s.f)?;
         write_columns(ctx, AFFINE, &s.c)?;
         ctx.write(&VOLUME_RATIO)?.copy_from_slice(&s.j);
+        if snow.is_some() {
+            ctx.write(&PLASTIC_J)?.copy_from_slice(&s.jp);
+        }
         {
             let (mut rho, mut pr) = (ctx.write(&DENSITY)?, ctx.write(&PRESSURE)?);
             for p in 0..s.x.len() {

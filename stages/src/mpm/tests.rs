@@ -145,3 +145,58 @@ fn water_cooled_below_the_melting_point_freezes_and_releases_its_latent_heat() {
     assert_eq!((half.phase, c), (WATER, 0.0));
     assert!((half.t - p.tm).abs() < 1e-12 && (half.e + 0.5 * m * p.latent).abs() < 1e-9);
 }
+
+#[test]
+fn the_svd_rebuilds_f_with_rotations_and_ordered_singular_values() {
+    let q = Quat::from_axis_angle(Vec3::new(1.0, 2.0, 0.5).normalize(), 0.7);
+    let p = Quat::from_axis_angle(Vec3::new(-0.3, 0.2, 1.0).normalize(), 1.9);
+    let cases = [
+        Mat3::IDENTITY,
+        Mat3::from_quat(q),
+        Mat3::from_quat(q) * Mat3::from_diagonal(Vec3::new(1.1, 0.95, 0.9)) * Mat3::from_quat(p),
+        // A reflection: its sign goes into the smallest singular value.
+        Mat3::from_diagonal(Vec3::new(1.0, 1.0, -0.8)) * Mat3::from_quat(p),
+        // Two equal singular values, and a flattened one.
+        Mat3::from_quat(p) * Mat3::from_diagonal(Vec3::new(1.2, 1.2, 0.01)),
+        Mat3::from_cols(
+            Vec3::new(1.0, 0.3, 0.0),
+            Vec3::new(0.1, 0.9, 0.2),
+            Vec3::new(0.0, -0.2, 1.05),
+        ),
+    ];
+    for f in cases {
+        let (u, s, v) = svd3(f);
+        let back = u * Mat3::from_diagonal(s) * v.transpose();
+        assert!(frob(back - f) < 1e-5 * frob(f).max(1.0), "{f} -> {back}");
+        assert!((u.determinant() - 1.0).abs() < 1e-5 && (v.determinant() - 1.0).abs() < 1e-5);
+        assert!(s.x >= s.y && s.y >= s.z.abs() - 1e-6, "{s}");
+        assert!(
+            (s.x * s.y * s.z - f.determinant()).abs() < 1e-5,
+            "{s} vs det {}",
+            f.determinant()
+        );
+    }
+}
+
+#[test]
+fn the_snow_return_mapping_clamps_the_elastic_part_and_keeps_the_whole_deformation() {
+    use super::motion::Snow;
+    let snow = Snow::default();
+    let q = Quat::from_axis_angle(Vec3::new(0.2, 1.0, -0.4).normalize(), 0.9);
+    // Within the elastic range: unchanged.
+    let small = Mat3::from_quat(q) * Mat3::from_diagonal(Vec3::new(1.005, 0.99, 0.98));
+    assert_eq!(snow.project(small, 1.0), (small, 1.0));
+    // Stretched 10% and squeezed 10%: the elastic part is clamped to [0.975, 1.0075] and
+    // J_P takes the rest, so det F_E J_P = det F.
+    let f = Mat3::from_quat(q) * Mat3::from_diagonal(Vec3::new(1.1, 0.9, 1.0));
+    let (fe, jp) = snow.project(f, 1.0);
+    let (_, s, _) = svd3(fe);
+    assert!(
+        s.max_element() <= 1.0075 + 1e-5 && s.min_element() >= 0.975 - 1e-5,
+        "{s}"
+    );
+    assert!((fe.determinant() * jp - f.determinant()).abs() < 1e-5);
+    assert!((jp - 0.99 / (1.0075 * 0.975)).abs() < 1e-4, "J_P {jp}");
+    // Compacted ice (J_P < 1) is stiffer, stretched softer.
+    assert!(snow.hardening_factor(0.95) > 1.6 && snow.hardening_factor(1.05) < 0.61);
+}

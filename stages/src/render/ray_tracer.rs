@@ -1,5 +1,6 @@
 //! Ray tracing (paper Sec. 6): the ice surface (marching-cubes mesh behind a linear BVH
-//! [LGS*09]) and the water particles as metaballs, with Fresnel reflection and refraction
+//! [LGS*09]) and the water particles as metaballs (or, where a `ParticleSurface` stage made
+//! one, the water's own mesh), with Fresnel reflection and refraction
 //! (IOR 1.31 ice, 1.33 water), absorption inside, shadow rays, the floor and tables, from the
 //! scene's `view` (camera, lights, 720 x 720 by default). Rows are traced in parallel; no
 //! randomness, so a frame is the same on any thread count. `preview: true` traces primary rays
@@ -22,6 +23,7 @@ use crate::render::bvh::{hit_triangle, Aabb, Bvh};
 use crate::render::metaballs::{support_radius, water_drops, Metaballs};
 use crate::render::povray_export::{IOR_ICE, IOR_WATER};
 use crate::support::fields::*;
+use crate::surface::particle_surface::WATER_MESH;
 
 /// Renders PNG frames of the ice and water.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -123,6 +125,8 @@ pub fn refract(d: Vec3, n: Vec3, eta: f32) -> Option<Vec3> {
 pub struct Tracer<'a> {
     mesh: &'a TriangleMesh,
     mesh_bvh: Bvh,
+    /// The water as a mesh (a particle surface), in place of the metaballs.
+    water: Option<(&'a TriangleMesh, Bvh)>,
     balls: Metaballs,
     planes: &'a [Plane],
     lights: Vec<(Vec3, f32)>,
@@ -151,18 +155,7 @@ impl<'a> Tracer<'a> {
         min_weight: f32,
     ) -> Self {
         let t0 = Instant::now();
-        let boxes: Vec<Aabb> = mesh
-            .triangles
-            .iter()
-            .map(|t| {
-                let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
-                Aabb {
-                    min: a.min(b).min(c),
-                    max: a.max(b).max(c),
-                }
-            })
-            .collect();
-        let mesh_bvh = Bvh::build(&boxes);
+        let mesh_bvh = mesh_bvh(mesh);
         let mesh_bvh_ms = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
         let balls = Metaballs::new(balls.0, balls.1, balls.2);
@@ -170,6 +163,7 @@ impl<'a> Tracer<'a> {
         Tracer {
             mesh,
             mesh_bvh,
+            water: None,
             balls,
             planes,
             lights,
@@ -181,23 +175,34 @@ impl<'a> Tracer<'a> {
         }
     }
 
+    /// The water drawn as `mesh` (a closed surface, wound outwards) instead of metaballs;
+    /// the time of its hierarchy is added to [`Tracer::ball_bvh_ms`].
+    pub fn with_water_mesh(mut self, mesh: &'a TriangleMesh) -> Self {
+        let t0 = Instant::now();
+        self.water = Some((mesh, mesh_bvh(mesh)));
+        self.ball_bvh_ms += t0.elapsed().as_secs_f64() * 1e3;
+        self
+    }
+
     /// The nearest hit of the ray `o + t d` with `t` in `(EPS, t_max)`.
     pub fn intersect(&self, o: Vec3, d: Vec3, t_max: f32) -> Option<Hit> {
         let mut best: Option<Hit> = None;
-        let m = self.mesh;
-        let mut tri_hit: Option<(f32, u32)> = None;
-        self.mesh_bvh.traverse(o, d, EPS, t_max, |i, tm| {
-            let [a, b, c] = m.triangles[i as usize].map(|k| m.positions[k as usize]);
-            let t = hit_triangle(o, d, a, b, c, EPS, tm)?;
-            tri_hit = Some((t, i));
-            Some(t)
-        });
-        if let Some((t, i)) = tri_hit {
+        if let Some((t, i)) = nearest_triangle(self.mesh, &self.mesh_bvh, o, d, t_max) {
             best = Some(Hit {
                 t,
-                normal: self.mesh_normal(i, o + d * t),
+                normal: mesh_normal(self.mesh, i, o + d * t),
                 what: Surface::Ice,
             });
+        }
+        let limit = best.map_or(t_max, |h| h.t);
+        if let Some((m, bvh)) = &self.water {
+            if let Some((t, i)) = nearest_triangle(m, bvh, o, d, limit) {
+                best = Some(Hit {
+                    t,
+                    normal: mesh_normal(m, i, o + d * t),
+                    what: Surface::Water,
+                });
+            }
         }
         let limit = best.map_or(t_max, |h| h.t);
         if let Some((t, n)) = self.balls.first_hit(o, d, EPS, limit) {
@@ -230,31 +235,80 @@ impl<'a> Tracer<'a> {
         }
         best
     }
+}
 
-    /// Interpolated vertex normal of triangle `i` at `x` (the face normal without normals).
-    fn mesh_normal(&self, i: u32, x: Vec3) -> Vec3 {
-        let m = self.mesh;
-        let t = m.triangles[i as usize];
-        let [a, b, c] = t.map(|k| m.positions[k as usize]);
-        let face = (b - a).cross(c - a).normalize_or_zero();
-        if m.normals.len() != m.positions.len() {
-            return face;
-        }
-        let area = (b - a).cross(c - a).length().max(1e-30);
-        let wa = (b - x).cross(c - x).length() / area;
-        let wb = (c - x).cross(a - x).length() / area;
-        let wc = 1.0 - wa - wb;
-        let n = m.normals[t[0] as usize] * wa
-            + m.normals[t[1] as usize] * wb
-            + m.normals[t[2] as usize] * wc;
-        let n = n.normalize_or_zero();
-        if n.dot(face) > 0.0 {
-            n
-        } else {
-            face
-        }
+/// The hierarchy over a mesh's triangles.
+fn mesh_bvh(mesh: &TriangleMesh) -> Bvh {
+    let boxes: Vec<Aabb> = mesh
+        .triangles
+        .iter()
+        .map(|t| {
+            let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
+            Aabb {
+                min: a.min(b).min(c),
+                max: a.max(b).max(c),
+            }
+        })
+        .collect();
+    Bvh::build(&boxes)
+}
+
+/// The nearest triangle of `m` the ray `o + t d` hits with `t` in `(EPS, t_max)`: `(t, index)`.
+fn nearest_triangle(
+    m: &TriangleMesh,
+    bvh: &Bvh,
+    o: Vec3,
+    d: Vec3,
+    t_max: f32,
+) -> Option<(f32, u32)> {
+    let mut tri_hit: Option<(f32, u32)> = None;
+    bvh.traverse(o, d, EPS, t_max, |i, tm| {
+        let [a, b, c] = m.triangles[i as usize].map(|k| m.positions[k as usize]);
+        let t = hit_triangle(o, d, a, b, c, EPS, tm)?;
+        tri_hit = Some((t, i));
+        Some(t)
+    });
+    tri_hit
+}
+
+/// Whether the ray `x + t d` meets a triangle of `m` with `t` in `(EPS, limit)` (an any-hit
+/// query: the first triangle found ends the traversal).
+fn blocks(m: &TriangleMesh, bvh: &Bvh, x: Vec3, d: Vec3, limit: f32) -> bool {
+    let mut blocked = false;
+    bvh.traverse(x, d, EPS, limit, |i, tm| {
+        let [a, b, c] = m.triangles[i as usize].map(|k| m.positions[k as usize]);
+        hit_triangle(x, d, a, b, c, EPS, tm)?;
+        blocked = true;
+        // A t_max below t0: every box left on the stack now fails its test.
+        Some(0.5 * EPS)
+    });
+    blocked
+}
+
+/// Interpolated vertex normal of triangle `i` of `m` at `x` (the face normal without normals).
+fn mesh_normal(m: &TriangleMesh, i: u32, x: Vec3) -> Vec3 {
+    let t = m.triangles[i as usize];
+    let [a, b, c] = t.map(|k| m.positions[k as usize]);
+    let face = (b - a).cross(c - a).normalize_or_zero();
+    if m.normals.len() != m.positions.len() {
+        return face;
     }
+    let area = (b - a).cross(c - a).length().max(1e-30);
+    let wa = (b - x).cross(c - x).length() / area;
+    let wb = (c - x).cross(a - x).length() / area;
+    let wc = 1.0 - wa - wb;
+    let n = m.normals[t[0] as usize] * wa
+        + m.normals[t[1] as usize] * wb
+        + m.normals[t[2] as usize] * wc;
+    let n = n.normalize_or_zero();
+    if n.dot(face) > 0.0 {
+        n
+    } else {
+        face
+    }
+}
 
+impl<'a> Tracer<'a> {
     /// Light from `l` that reaches `x`: 1 unobstructed, 0.55 through ice or water (they pass
     /// most light), 0 behind a plane.
     ///
@@ -279,15 +333,11 @@ impl<'a> Tracer<'a> {
             })
             .fold(None, |m: Option<f32>, t| Some(m.map_or(t, |m| m.min(t))));
         let limit = plane.unwrap_or(dist);
-        let m = self.mesh;
-        let mut blocked = false;
-        self.mesh_bvh.traverse(x, d, EPS, limit, |i, tm| {
-            let [a, b, c] = m.triangles[i as usize].map(|k| m.positions[k as usize]);
-            hit_triangle(x, d, a, b, c, EPS, tm)?;
-            blocked = true;
-            // A t_max below t0: every box left on the stack now fails its test.
-            Some(0.5 * EPS)
-        });
+        let blocked = blocks(self.mesh, &self.mesh_bvh, x, d, limit)
+            || self
+                .water
+                .as_ref()
+                .is_some_and(|(m, bvh)| blocks(m, bvh, x, d, limit));
         if blocked || self.balls.first_hit(x, d, EPS, limit).is_some() {
             0.55
         } else if plane.is_some() {
@@ -502,6 +552,7 @@ impl Stage for RayTracer {
             .read_key(Key::Particles)
             .reads(&[&PHASE, &POSITION, &MASS])
             .read_key(Key::resource(SURFACE_MESH))
+            .read_key(Key::resource(WATER_MESH))
     }
 
     fn validate(&self) -> Result<(), Vec<ParamError>> {
@@ -514,7 +565,6 @@ impl Stage for RayTracer {
     }
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
-        let (centres, radii) = water_balls(ctx, self.threshold)?;
         let empty = TriangleMesh::default();
         let mesh_ref = if ctx.has_resource(SURFACE_MESH) {
             Some(ctx.resource::<TriangleMesh>(SURFACE_MESH)?)
@@ -522,6 +572,17 @@ impl Stage for RayTracer {
             None
         };
         let mesh: &TriangleMesh = mesh_ref.as_deref().unwrap_or(&empty);
+        // A particle surface of the water (ParticleSurface) stands in for the metaballs.
+        let water_ref = if ctx.has_resource(WATER_MESH) {
+            Some(ctx.resource::<TriangleMesh>(WATER_MESH)?)
+        } else {
+            None
+        };
+        let (centres, radii) = if water_ref.is_some() {
+            (vec![], vec![])
+        } else {
+            water_balls(ctx, self.threshold)?
+        };
         let scene = ctx.world();
         let lights = scene
             .view
@@ -538,6 +599,10 @@ impl Stage for RayTracer {
             self.max_depth,
             self.min_weight,
         );
+        let tracer = match water_ref.as_deref() {
+            Some(water) => tracer.with_water_mesh(water),
+            None => tracer,
+        };
         let t0 = Instant::now();
         let projection = Projection::new(&scene.view, &scene.domain);
         let (w, h) = (projection.width, projection.height);
@@ -546,6 +611,7 @@ impl Stage for RayTracer {
         let (mesh_ms, ball_ms) = (tracer.mesh_bvh_ms, tracer.ball_bvh_ms);
         drop(tracer);
         drop(mesh_ref);
+        drop(water_ref);
         ctx.record("render_mesh_bvh_ms", mesh_ms);
         ctx.record("render_metaball_bvh_ms", ball_ms);
         ctx.record("render_trace_ms", trace_ms);

@@ -148,6 +148,67 @@ impl SparseGrid {
             });
     }
 
+    /// Hands each z-layer of the box to `f`, in parallel: its index from the box's lowest
+    /// layer and its values in (y, x) order, which `f` sets (all of them, none NaN).
+    pub fn fill_layers(&mut self, f: impl Fn(i32, &mut [f32]) + Sync) {
+        let layer = self.dims.x as usize * self.dims.y as usize;
+        if layer == 0 {
+            return;
+        }
+        self.values
+            .par_chunks_mut(layer)
+            .enumerate()
+            .for_each(|(k, out)| f(k as i32, out));
+    }
+
+    /// Lists as [`SparseGrid::cubes`] every cube of the box whose corners lie on both sides
+    /// of the iso-level (unsampled corners count as 0), in (z, y, x) order.
+    pub fn list_crossing_cubes(&mut self) {
+        let (nx, ny, nz) = (
+            self.dims.x as usize,
+            self.dims.y as usize,
+            self.dims.z as usize,
+        );
+        if nx < 2 || ny < 2 || nz < 2 {
+            self.cubes.clear();
+            return;
+        }
+        let (lo, iso, values) = (self.lo, self.iso, &self.values);
+        let layer = nx * ny;
+        let layers: Vec<Vec<IVec3>> = (0..nz - 1)
+            .into_par_iter()
+            .map(|k| {
+                let v = |i: usize, j: usize, dk: usize| {
+                    let x = values[i + nx * j + layer * (k + dk)];
+                    if x.is_nan() {
+                        0.0
+                    } else {
+                        x
+                    }
+                };
+                let mut out = vec![];
+                for j in 0..ny - 1 {
+                    for i in 0..nx - 1 {
+                        let (mut above, mut below) = (false, false);
+                        for c in 0..8 {
+                            let x = v(i + (c & 1), j + ((c >> 1) & 1), (c >> 2) & 1);
+                            if x > iso {
+                                above = true;
+                            } else {
+                                below = true;
+                            }
+                        }
+                        if above && below {
+                            out.push(lo + IVec3::new(i as i32, j as i32, k as i32));
+                        }
+                    }
+                }
+                out
+            })
+            .collect();
+        self.cubes = layers.concat();
+    }
+
     /// The sampled grid points and their values, in (z, y, x) order.
     pub fn samples(&self) -> impl Iterator<Item = (IVec3, f32)> + '_ {
         let (nx, ny) = (self.dims.x as usize, self.dims.y as usize);

@@ -325,3 +325,65 @@ fn water_on_a_cold_plate_freezes_and_releases_the_latent_heat_it_should() {
         "balance {balance} of {absorbed} J"
     );
 }
+
+/// A 2 cm cube at its melting point dropped from 3 cm onto the floor (0.77 m/s), motion only,
+/// 2.5 mm particles, ice of 3e4 Pa (a wave speed of 6.6 m/s: the impact squeezes it 12%).
+const DROP: &str = r#"(
+    frames: 20, frame_time: 0.0333333, substeps: 1,
+    domain: (min: (0.0, 0.0, 0.0), max: (0.05, 0.08, 0.05)),
+    objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.025, 0.04, 0.025), temperature: 273.15)],
+    effects: ["mpm_motion"],
+    stages: [
+        (type: "MpmSeed", params: (spacing: 0.0025)),
+        (type: "MpmMotion", params: (youngs_modulus: 3e4PLASTICITY)),
+        (type: "Diagnostics"),
+    ],
+)"#;
+
+#[test]
+fn snow_plasticity_keeps_the_dent_of_a_drop_that_elastic_ice_springs_back_from() {
+    let run = |plasticity: &str| {
+        let mut s = sim(&DROP.replace("PLASTICITY", plasticity));
+        for _ in 0..30 {
+            s.step().unwrap();
+        }
+        let p = particles(&s);
+        let (lo, hi) =
+            p.x.iter()
+                .fold((f32::MAX, f32::MIN), |(a, b), x| (a.min(x.y), b.max(x.y)));
+        let ke: f64 = (0..p.x.len())
+            .map(|i| 0.5 * p.mass[i] as f64 * p.v[i].length_squared() as f64)
+            .sum();
+        let jp = s
+            .store
+            .read::<f32>("mpm_jp")
+            .map(|j| j.to_vec())
+            .unwrap_or_default();
+        (hi - lo + 0.0025, ke, jp)
+    };
+    let (elastic, ke_e, none) = run("");
+    let (snow, ke_s, jp) = run(", plasticity: Snow(())");
+    let lowest = jp.iter().copied().fold(f32::MAX, f32::min);
+    let flowed = jp.iter().filter(|&&j| (j - 1.0).abs() > 1e-3).count();
+    eprintln!("height elastic {elastic:.5} m (ke {ke_e:.2e} J), snow {snow:.5} m (ke {ke_s:.2e} J); J_P lowest {lowest}, {flowed} of {} flowed", jp.len());
+    assert!(none.is_empty(), "mpm_jp is declared only with plasticity");
+    // Elastic ice springs back to its 2 cm (measured 19.98 mm, the particles' extent) and
+    // still rings; the snow-plastic cube flows where the floor stopped it (J_P down to 0.76),
+    // keeps a dent (18.49 mm) and is at rest (the flow took the impact's energy).
+    assert!(
+        (elastic - 0.02).abs() < 0.02 * 0.02,
+        "elastic height {elastic}"
+    );
+    assert!(
+        flowed > 0 && lowest < 0.99,
+        "no plastic flow: J_P lowest {lowest}"
+    );
+    assert!(
+        snow < elastic - 0.01 * 0.02,
+        "snow height {snow} against {elastic}"
+    );
+    assert!(
+        ke_s < 1e-2 * ke_e,
+        "snow kinetic energy {ke_s} J against {ke_e} J"
+    );
+}

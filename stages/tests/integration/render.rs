@@ -271,3 +271,55 @@ fn adaptive_depth_control_changes_a_frame_by_well_under_one_level() {
         "50% pruning: mean {coarse} levels against {mean}"
     );
 }
+
+#[test]
+fn a_particle_surface_of_the_water_is_traced_as_water_with_its_silhouette() {
+    use icemelt_stages::surface::particle_surface::Reconstruction;
+    // A ball of 5 mm particles within 10 cm of the origin, reconstructed as the
+    // ParticleSurface stage does and handed to the tracer as the water's mesh.
+    let s = 0.005f32;
+    let k = (0.1 / s) as i32;
+    let mut x = vec![];
+    for i in -k..=k {
+        for j in -k..=k {
+            for l in -k..=k {
+                let p = Vec3::new(i as f32, j as f32, l as f32) * s;
+                if p.length() <= 0.1 {
+                    x.push(p);
+                }
+            }
+        }
+    }
+    let m = vec![1000.0 * s * s * s; x.len()];
+    let r = Reconstruction {
+        radius: 0.5 * s,
+        smoothing_length: 2.0,
+        cube_size: 0.5,
+        threshold: 0.6,
+    };
+    let water = r.mesh(&x, &m).unwrap();
+    // The sphere of the particles' volume.
+    let radius = (3.0 * x.len() as f64 * (s as f64).powi(3) / (4.0 * std::f64::consts::PI)).cbrt();
+    let empty = TriangleMesh::default();
+    let tracer = Tracer::new(&empty, (vec![], vec![], 0.5), &[], vec![], true, 0, 0.0)
+        .with_water_mesh(&water);
+    let (dist, size) = (0.6f32, 200);
+    let area = silhouette(&tracer, &axis_view(dist, size), Surface::Water);
+    let want = expected_area(radius as f32, dist, size);
+    assert!((area / want - 1.0).abs() < 0.03, "{area} px vs {want}");
+    assert_eq!(
+        silhouette(&tracer, &axis_view(dist, size), Surface::Ice),
+        0.0
+    );
+    // A ray through the centre enters at the surface and leaves on the far side.
+    let h = tracer
+        .intersect(Vec3::new(0.0, 0.0, 1.0), -Vec3::Z, f32::INFINITY)
+        .unwrap();
+    assert_eq!(h.what, Surface::Water);
+    assert!(
+        (h.t as f64 - (1.0 - radius)).abs() < s as f64,
+        "entered at {} m",
+        h.t
+    );
+    assert!(h.normal.z > 0.99, "outward normal {}", h.normal);
+}
