@@ -484,6 +484,11 @@ impl<'a> StageCtx<'a> {
         self.time.dt * self.thermal_speedup
     }
 
+    /// Thermal time at the start of this step (`t * thermal_speedup`), s.
+    pub fn thermal_time(&self) -> f64 {
+        self.time.t * self.thermal_speedup
+    }
+
     /// A seed for this stage and step, derived from the scene seed, the stage name, the frame
     /// and the substep: the same on every run and every thread count. `stream` separates
     /// independent random streams of one stage.

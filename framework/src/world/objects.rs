@@ -155,6 +155,12 @@ pub struct Plane {
     /// Contact heat-transfer coefficient with touching particles, W/(m^2 K) (default 50).
     #[serde(default = "default_contact")]
     pub contact_coefficient: f32,
+    /// The surface temperature over time: `(heat time, s; temperature, K)` points, linear
+    /// between them and held before the first and after the last. Heat time runs
+    /// `thermal_speedup` times the scene's time (what the heat stages integrate over). With
+    /// points it replaces `temperature` (a plate that is cooled, then warmed).
+    #[serde(default)]
+    pub schedule: Vec<(f32, f32)>,
 }
 
 fn default_facing() -> Facing {
@@ -372,10 +378,49 @@ impl Object {
 }
 
 impl Plane {
+    /// Whether the plane exchanges heat by contact: it has a temperature or a schedule.
+    pub fn has_temperature(&self) -> bool {
+        self.temperature.is_some() || !self.schedule.is_empty()
+    }
+
+    /// The surface temperature at heat time `t` (s), K: the schedule's where it has points,
+    /// else `temperature`; `None` for an adiabatic plane.
+    pub fn temperature_at(&self, t: f64) -> Option<f32> {
+        let s = &self.schedule;
+        let (first, last) = match (s.first(), s.last()) {
+            (Some(f), Some(l)) => (*f, *l),
+            _ => return self.temperature,
+        };
+        if t <= first.0 as f64 {
+            return Some(first.1);
+        }
+        if t >= last.0 as f64 {
+            return Some(last.1);
+        }
+        let k = s.partition_point(|p| (p.0 as f64) <= t);
+        let (a, b) = (s[k - 1], s[k]);
+        let f = (t - a.0 as f64) / (b.0 - a.0) as f64;
+        Some((a.1 as f64 + f * (b.1 - a.1) as f64) as f32)
+    }
+
     pub(crate) fn check(&self, c: &mut Checks, at: &str) {
         c.range(&format!("{at}.height"), self.height as f64, -1e6, 1e6, "m");
         if let Some(t) = self.temperature {
             temperature(c, &format!("{at}.temperature"), t);
+        }
+        for (i, &(t, k)) in self.schedule.iter().enumerate() {
+            let here = format!("{at}.schedule[{i}]");
+            c.range(&format!("{here}.0"), t as f64, 0.0, 1e12, "s of heat time");
+            temperature(c, &format!("{here}.1"), k);
+            if i > 0 && t <= self.schedule[i - 1].0 {
+                c.fail(
+                    &format!("{here}.0"),
+                    format!(
+                        "the schedule's times must rise; got {t} s after {} s",
+                        self.schedule[i - 1].0
+                    ),
+                );
+            }
         }
         c.range(
             &format!("{at}.contact_coefficient"),
@@ -444,6 +489,59 @@ impl Air {
             0.0,
             1e6,
             "W/(m^2 K)",
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plate(temperature: Option<f32>, schedule: Vec<(f32, f32)>) -> Plane {
+        Plane {
+            name: "plate".into(),
+            height: 0.0,
+            facing: Facing::Up,
+            rect: None,
+            temperature,
+            contact_coefficient: 50.0,
+            schedule,
+        }
+    }
+
+    #[test]
+    fn a_schedule_is_linear_between_its_points_and_held_beyond_them() {
+        let p = plate(Some(250.0), vec![(600.0, 253.15), (660.0, 303.15)]);
+        assert!(p.has_temperature());
+        assert_eq!(p.temperature_at(0.0), Some(253.15));
+        assert_eq!(p.temperature_at(600.0), Some(253.15));
+        assert!((p.temperature_at(630.0).unwrap() - 278.15).abs() < 1e-4);
+        assert_eq!(p.temperature_at(1e6), Some(303.15));
+        // Without points the plane's temperature; with neither, adiabatic.
+        assert_eq!(plate(Some(250.0), vec![]).temperature_at(5.0), Some(250.0));
+        let adiabatic = plate(None, vec![]);
+        assert!(!adiabatic.has_temperature() && adiabatic.temperature_at(5.0).is_none());
+        assert!(plate(None, vec![(0.0, 280.0)]).has_temperature());
+    }
+
+    #[test]
+    fn a_schedule_whose_times_do_not_rise_is_refused_naming_the_point() {
+        let mut c = Checks::default();
+        plate(None, vec![(10.0, 280.0), (10.0, 290.0)]).check(&mut c, "planes[0]");
+        let e = c.finish().unwrap_err();
+        let text: Vec<String> = e.iter().map(|e| e.to_string()).collect();
+        assert!(
+            text.iter()
+                .any(|t| t.contains("planes[0].schedule[1].0") && t.contains("must rise")),
+            "{text:?}"
+        );
+        let mut c = Checks::default();
+        plate(None, vec![(10.0, -5.0)]).check(&mut c, "planes[0]");
+        let e = c.finish().unwrap_err();
+        assert!(
+            e[0].to_string().contains("planes[0].schedule[0].1"),
+            "{}",
+            e[0]
         );
     }
 }

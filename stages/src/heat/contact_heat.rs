@@ -51,7 +51,7 @@ impl Stage for ContactHeat {
             .world()
             .planes
             .iter()
-            .any(|p| p.temperature.is_some() && p.contact_coefficient > 0.0)
+            .any(|p| p.has_temperature() && p.contact_coefficient > 0.0)
         {
             Activity::Run
         } else {
@@ -62,6 +62,8 @@ impl Stage for ContactHeat {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let scene = ctx.world();
         let dt = ctx.thermal_dt();
+        // The plates' temperatures at the step's midpoint (a schedule changes them).
+        let when = ctx.thermal_time() + 0.5 * dt;
         let lat = ctx
             .lattice()?
             .ok_or_else(|| StageError::Other("ContactHeat needs the ice lattice".into()))?;
@@ -88,7 +90,7 @@ impl Stage for ContactHeat {
                         continue;
                     }
                     for plane in &scene.planes {
-                        let Some(tp) = plane.temperature else {
+                        let Some(tp) = plane.temperature_at(when) else {
                             continue;
                         };
                         if !face_on_plane(lat, c, d, std::slice::from_ref(plane)) {

@@ -308,6 +308,8 @@ impl Stage for MpmHeat {
         let world = ctx.world();
         let objects = &world.objects;
         let dt = ctx.thermal_dt();
+        // The plates' temperatures at the step's midpoint (a schedule changes them).
+        let when = ctx.thermal_time() + 0.5 * dt;
         let (x, m, ph, ob) = (
             ctx.read(&POSITION)?.to_vec(),
             ctx.read(&MASS)?.to_vec(),
@@ -459,7 +461,7 @@ impl Stage for MpmHeat {
                     // under a layer counts whole.
                     let strict = 0.25 * dx;
                     if let (Some(pl), None) = (plane_at(p, -strict), plane_at(here, -strict)) {
-                        if let Some(t) = pl.temperature {
+                        if let Some(t) = pl.temperature_at(when) {
                             let h = pl.contact_coefficient as f64;
                             let up = [i as i64, j as i64, kk as i64];
                             let mut o = up;

@@ -94,6 +94,7 @@ mod tests {
             rect,
             temperature: None,
             contact_coefficient: 50.0,
+            schedule: vec![],
         }
     }
 

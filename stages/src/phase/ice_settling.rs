@@ -396,6 +396,7 @@ mod tests {
                 rect,
                 temperature: None,
                 contact_coefficient: 0.0,
+                schedule: vec![],
             };
             // A table under part of the lattice, and perhaps a ceiling on top.
             let mut planes = vec![plane(2.0, Facing::Up, Some((Vec2::ZERO, Vec2::new(2.0, 2.0))))];

@@ -326,10 +326,67 @@ fn water_on_a_cold_plate_freezes_and_releases_the_latent_heat_it_should() {
     );
 }
 
+#[test]
+fn ice_frozen_on_a_plate_melts_again_when_the_plate_warms_and_returns_its_latent_heat() {
+    // The freezing scene above, whose plate warms from -20 C to 30 C between 800 and 900 s of
+    // heat (frames 50 to 56), then holds: 144 particles freeze by frame 40, the ice (cooled
+    // towards the plate) warms back until frame 91, and all of it has melted by frame 110.
+    let text = REFREEZE.replace(
+        "temperature: Some(253.15),",
+        "temperature: Some(253.15), schedule: [(800.0, 253.15), (900.0, 303.15)],",
+    );
+    let mut s = sim(&text);
+    let m = 1000.0f64 * 0.0025f64.powi(3);
+    let (mut peak, mut peak_latent, mut first_melt) = (0.0f64, 0.0f64, None);
+    let (mut ice, mut converted, mut balance, mut absorbed) = (0.0, 0.0, 0.0, 0.0);
+    let mut moved = 0.0f64;
+    for f in 1..=120 {
+        let r = s.step().unwrap();
+        ice = r.get("ice_particles").unwrap();
+        converted = r.get("latent_converted_J").unwrap();
+        balance = r.get("energy_balance_J").unwrap();
+        let now = r.get("energy_absorbed_J").unwrap();
+        moved += (now - absorbed).abs();
+        absorbed = now;
+        if ice > peak {
+            (peak, peak_latent) = (ice, converted);
+        }
+        if f > 50 && ice < peak && first_melt.is_none() {
+            first_melt = Some(f);
+        }
+        if f % 10 == 0 {
+            eprintln!("frame {f}: {ice} ice particles, latent {converted:.2} J, absorbed {absorbed:.2} J, balance {balance:.2e} J");
+        }
+    }
+    eprintln!("peak {peak} frozen (latent {peak_latent:.2} J), first melt at frame {first_melt:?}, end {ice} ice, latent {converted:.3e} J; heat moved {moved:.1} J, balance {balance:.2e} J");
+    // It froze while the plate was cold, and only melted after it warmed.
+    assert!(peak > 50.0, "only {peak} particles froze");
+    assert!(
+        first_melt.is_some_and(|f| f > 50),
+        "melting began at {first_melt:?}"
+    );
+    // All of it melted again, and the latent heat freezing released came back: the booked
+    // latent heat is that of the ice left (none).
+    assert_eq!(ice, 0.0, "{ice} particles still frozen");
+    assert!(
+        (peak_latent + peak * m * 333.5e3).abs() < 1e-6 * peak_latent.abs(),
+        "latent {peak_latent} J for {peak} frozen"
+    );
+    assert!(
+        converted.abs() < 1e-6 * peak_latent.abs(),
+        "latent {converted} J left with no ice"
+    );
+    // The ledger closes over the heat moved both ways.
+    assert!(
+        balance.abs() <= 1e-6 * moved,
+        "balance {balance} J of {moved} J moved"
+    );
+}
+
 /// A 2 cm cube at its melting point dropped from 3 cm onto the floor (0.77 m/s), motion only,
 /// 2.5 mm particles, ice of 3e4 Pa (a wave speed of 6.6 m/s: the impact squeezes it 12%).
 const DROP: &str = r#"(
-    frames: 20, frame_time: 0.0333333, substeps: 1,
+    frames: 30, frame_time: 0.0333333, substeps: 1,
     domain: (min: (0.0, 0.0, 0.0), max: (0.05, 0.08, 0.05)),
     objects: [(shape: Box(size: (0.02, 0.02, 0.02)), center: (0.025, 0.04, 0.025), temperature: 273.15)],
     effects: ["mpm_motion"],

@@ -224,6 +224,7 @@ fn adaptive_depth_control_changes_a_frame_by_well_under_one_level() {
         rect: None,
         temperature: None,
         contact_coefficient: 50.0,
+        schedule: vec![],
     }];
     let view = View {
         camera: Some(Camera {
