@@ -244,11 +244,21 @@ impl Stage for MarchingCubes {
 
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         let mesh = polygonise(&*ctx.resource::<SparseGrid>(DENSITY_FIELD)?);
-        ctx.record_count("triangles", mesh.triangles.len() as f64);
-        ctx.record("surface_volume_m3", mesh.signed_volume());
-        ctx.set_resource(SURFACE_MESH, mesh)?;
-        Ok(())
+        publish(ctx, SURFACE_MESH, "", mesh)
     }
+}
+
+/// Hands `mesh` on as the resource `name`, recording its triangles (`{prefix}triangles`) and
+/// enclosed volume (`{prefix}surface_volume_m3`) for the report.
+pub fn publish(
+    ctx: &mut StageCtx<'_>,
+    name: &str,
+    prefix: &str,
+    mesh: TriangleMesh,
+) -> Result<(), StageError> {
+    ctx.record_count(&format!("{prefix}triangles"), mesh.triangles.len() as f64);
+    ctx.record(&format!("{prefix}surface_volume_m3"), mesh.signed_volume());
+    ctx.set_resource(name, mesh)
 }
 
 #[cfg(test)]

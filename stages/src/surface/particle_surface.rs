@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::support::constants::RHO_WATER;
 use crate::support::fields::*;
-use crate::surface::marching_cubes::polygonise;
+use crate::surface::marching_cubes::{polygonise, publish};
 use crate::surface::sparse_grid::SparseGrid;
 use crate::water::dfsph::Cubic;
 use crate::water::neighbours::Grid;
@@ -323,15 +323,11 @@ impl Stage for ParticleSurface {
     fn run(&mut self, ctx: &mut StageCtx<'_>) -> Result<(), StageError> {
         if self.phases != Phases::Ice {
             let mesh = self.surface(ctx, WATER, RHO_WATER)?.unwrap_or_default();
-            ctx.record_count("water_triangles", mesh.triangles.len() as f64);
-            ctx.record("water_surface_volume_m3", mesh.signed_volume());
-            ctx.set_resource(WATER_MESH, mesh)?;
+            publish(ctx, WATER_MESH, "water_", mesh)?;
         }
         if self.phases != Phases::Water {
             let mesh = self.surface(ctx, ICE, RHO_ICE_DEFAULT)?.unwrap_or_default();
-            ctx.record_count("triangles", mesh.triangles.len() as f64);
-            ctx.record("surface_volume_m3", mesh.signed_volume());
-            ctx.set_resource(SURFACE_MESH, mesh)?;
+            publish(ctx, SURFACE_MESH, "", mesh)?;
         }
         Ok(())
     }
