@@ -10,7 +10,7 @@ use crate::framework::error::{Error as SimError, SceneError};
 use crate::framework::exporters::{mesh_obj, read_vtp};
 use crate::framework::glam::Vec3;
 use crate::stages::support::constants::RHO_WATER;
-use crate::stages::surface::particle_surface::{ParticleSurface, Reconstruction};
+use crate::stages::surface::particle_surface::{ParticleSurface, Reconstruction, RHO_ICE_DEFAULT};
 
 /// What to reconstruct and how.
 #[derive(Clone, Debug)]
@@ -108,7 +108,11 @@ pub fn run(job: &SurfaceJob) -> Result<SurfaceResult, SimError> {
             format!("no particles of phase {} in the file", job.phase),
         ));
     }
-    let rho = if job.phase == 0 { 917.0 } else { RHO_WATER };
+    let rho = if job.phase == 0 {
+        RHO_ICE_DEFAULT
+    } else {
+        RHO_WATER
+    };
     let r = job.stage.reconstruction(&m, rho);
     let mut ms = vec![];
     let mut mesh = None;

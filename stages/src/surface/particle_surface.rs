@@ -38,7 +38,7 @@ pub const WATER_MESH: &str = "water_mesh";
 
 /// Density of ice for the default particle radius of the ice particles, kg/m^3 (the
 /// objects' default; the radius is an estimate, `particle_radius` sets it exactly).
-const RHO_ICE_DEFAULT: f64 = 917.0;
+pub const RHO_ICE_DEFAULT: f64 = 917.0;
 
 /// The most grid points a surface may sample (4 bytes each: 1 GiB).
 pub const MAX_POINTS: usize = 1 << 28;
@@ -243,8 +243,9 @@ impl StageType for ParticleSurface {
 }
 
 impl ParticleSurface {
-    /// The reconstruction of the particles of `phase` among `phase_of`, with this stage's
-    /// radius (or the default from their masses).
+    /// The reconstruction with this stage's parameters for particles of masses `mass` (kg)
+    /// and rest density `rho` (kg/m^3): its `particle_radius`, or by default half the cube
+    /// root of their median volume `m / rho`.
     pub fn reconstruction(&self, mass: &[f32], rho: f64) -> Reconstruction {
         let radius = if self.particle_radius > 0.0 {
             self.particle_radius
